@@ -1,0 +1,48 @@
+"""The command line, run as a user would."""
+
+import subprocess
+import sys
+
+import numpy as np
+import trimesh
+from typer.testing import CliRunner
+
+from springjax.cli import app
+
+runner = CliRunner()
+
+
+def test_help():
+    res = runner.invoke(app, ["--help"])
+    assert res.exit_code == 0
+    assert "info" in res.output and "template" in res.output
+
+
+def test_info(template):
+    res = runner.invoke(app, ["info"])
+    assert res.exit_code == 0, res.output
+    assert "13380 vertices" in res.output and "26756 triangles" in res.output
+    assert "upper_torso" in res.output
+
+
+def test_template_export_obj_and_ply(tmp_path, template):
+    for suffix in (".obj", ".ply"):
+        out = tmp_path / f"t{suffix}"
+        res = runner.invoke(app, ["template", "--out", str(out)])
+        assert res.exit_code == 0, res.output
+        m = trimesh.load(out, process=False)
+        assert m.vertices.shape == (13380, 3)
+        np.testing.assert_allclose(m.vertices, template.vertices, atol=1e-5)
+    ply = trimesh.load(tmp_path / "t.ply", process=False)
+    assert len(np.unique(ply.visual.face_colors[:, :3], axis=0)) == 16
+
+
+def test_template_bad_suffix(tmp_path):
+    res = runner.invoke(app, ["template", "--out", str(tmp_path / "t.stl")])
+    assert res.exit_code == 1
+    assert "unsupported mesh format '.stl'" in res.output
+
+
+def test_console_script_entry_point():
+    res = subprocess.run([sys.executable, "-m", "springjax", "--help"], capture_output=True, text=True)
+    assert res.returncode == 0 and "template" in res.stdout
