@@ -1,0 +1,31 @@
+"""The public surface is small and pinned: a change to it is a deliberate, reviewed change."""
+
+import springjax as sj
+
+EXPECTED = {
+    "PART_NAMES",
+    "AssetError",
+    "PoissonSolver",
+    "Template",
+    "__version__",
+    "collapse_linear",
+    "deformation_matrices",
+    "evaluate_collapsed",
+    "load_template",
+    "reconstruct",
+}
+
+
+def test_all_is_pinned():
+    assert set(sj.__all__) == EXPECTED
+
+
+def test_every_public_name_is_documented():
+    for name in sj.__all__:
+        obj = getattr(sj, name)
+        if callable(obj):
+            assert obj.__doc__ and len(obj.__doc__.strip()) > 20, name
+
+
+def test_version():
+    assert sj.__version__.count(".") >= 2
