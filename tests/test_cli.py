@@ -46,3 +46,16 @@ def test_template_bad_suffix(tmp_path):
 def test_console_script_entry_point():
     res = subprocess.run([sys.executable, "-m", "springjax", "--help"], capture_output=True, text=True)
     assert res.returncode == 0 and "template" in res.stdout
+
+
+def test_written_files_have_normal_permissions(tmp_path):
+    import os
+
+    from springjax import io
+
+    umask = os.umask(0)
+    os.umask(umask)
+    out = io.atomic_write_bytes(tmp_path / "x.bin", b"abc")
+    assert out.read_bytes() == b"abc"
+    assert (out.stat().st_mode & 0o777) == (0o666 & ~umask)
+    assert [p.name for p in tmp_path.iterdir()] == ["x.bin"]  # no temp file left behind
