@@ -6,11 +6,22 @@ The public surface is small; everything listed in ``__all__`` is documented and 
 from importlib.metadata import PackageNotFoundError, version
 
 from .assets import AssetError as AssetError
+from .dataset import DatasetError as DatasetError
+from .dataset import build_dataset as build_dataset
+from .dataset import load_dataset as load_dataset
+from .dataset import save_dataset as save_dataset
 from .deformation import PoissonSolver as PoissonSolver
 from .deformation import collapse_linear as collapse_linear
 from .deformation import deformation_matrices as deformation_matrices
 from .deformation import evaluate_collapsed as evaluate_collapsed
 from .deformation import reconstruct as reconstruct
+from .population import Population as Population
+from .population import SamplerSettings as SamplerSettings
+from .population import sample_population as sample_population
+from .scans import Scan as Scan
+from .scans import read_scan as read_scan
+from .scans import simulate_scan as simulate_scan
+from .scans import write_scan as write_scan
 from .template import PART_NAMES as PART_NAMES
 from .template import Template as Template
 from .template import load_template as load_template
@@ -23,12 +34,23 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 __all__ = [
     "PART_NAMES",
     "AssetError",
+    "DatasetError",
     "PoissonSolver",
+    "Population",
+    "SamplerSettings",
+    "Scan",
     "Template",
     "__version__",
+    "build_dataset",
     "collapse_linear",
     "deformation_matrices",
     "evaluate_collapsed",
+    "load_dataset",
     "load_template",
+    "read_scan",
     "reconstruct",
+    "sample_population",
+    "save_dataset",
+    "simulate_scan",
+    "write_scan",
 ]

@@ -73,3 +73,104 @@ def template(
 
 def main() -> None:  # pragma: no cover - console entry point
     app()
+
+
+dataset_app = typer.Typer(help="Build and inspect population datasets.", no_args_is_help=True)
+scan_app = typer.Typer(help="Simulate and inspect raw scans.", no_args_is_help=True)
+app.add_typer(dataset_app, name="dataset")
+app.add_typer(scan_app, name="scan")
+
+
+@dataset_app.command("build")
+def dataset_build(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output dataset file (.npz).")],
+    n: Annotated[int, typer.Option("--n", help="Number of bodies.")] = 3000,
+    seed: Annotated[int, typer.Option(help="Population seed.")] = 0,
+    sex: Annotated[str, typer.Option(help="both, female or male.")] = "both",
+    chunk: Annotated[int, typer.Option(help="Bodies per resumable chunk.")] = 250,
+    asymmetry: Annotated[float, typer.Option(help="Left/right asymmetry of local edits (sd).")] = 0.0,
+) -> None:
+    """Sample a population and write it; an interrupted build resumes where it stopped."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from springjax.dataset import DatasetError, build_dataset
+    from springjax.population import SamplerSettings
+
+    try:
+        settings = SamplerSettings(sex=sex, asymmetry_sd=asymmetry)
+    except ValueError as err:
+        _fail(str(err))
+    t0 = time.perf_counter()
+    columns = (TextColumn("bodies"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns, transient=False) as bar:
+        task = bar.add_task("build", total=n)
+        try:
+            build_dataset(
+                out,
+                n,
+                seed=seed,
+                settings=settings,
+                chunk=chunk,
+                on_progress=lambda d, _: bar.update(task, completed=d),
+            )
+        except (DatasetError, ValueError, OSError) as err:
+            _fail(str(err))
+    dt = time.perf_counter() - t0
+    typer.echo(f"wrote {out}: {n} bodies in {dt:.1f} s ({n / dt:.0f} bodies/s)")
+
+
+@dataset_app.command("info")
+def dataset_info(path: Annotated[Path, typer.Argument(help="A dataset file.")]) -> None:
+    """Print a dataset's provenance and a short summary."""
+    import json
+
+    from springjax.dataset import DatasetError, load_dataset
+
+    try:
+        pop, meta = load_dataset(path)
+    except DatasetError as err:
+        _fail(str(err))
+    typer.echo(json.dumps({k: v for k, v in meta.items() if k != "settings"}, indent=1))
+    stature = pop.vertices[:, :, 1].max(axis=1)
+    for s in ("female", "male"):
+        m = pop.sex == s
+        if m.any():
+            typer.echo(f"{s:>6}: {int(m.sum())} bodies, stature {stature[m].mean():.3f} ± {stature[m].std():.3f} m")
+
+
+@scan_app.command("simulate")
+def scan_simulate(
+    dataset: Annotated[Path, typer.Option("--dataset", help="Dataset file to take the body from.")],
+    index: Annotated[int, typer.Option("--index", help="Body index in the dataset.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output scan (.ply) — sidecars are written beside it.")],
+    seed: Annotated[int, typer.Option(help="Scan seed (holes, noise, motion).")] = 0,
+    kind: Annotated[str, typer.Option(help="points (a ~150k point cloud) or mesh (re-triangulated).")] = "points",
+    n_points: Annotated[int, typer.Option(help="Samples of a point-cloud scan.")] = 150_000,
+    noise_mm: Annotated[float, typer.Option(help="Gaussian noise, millimetres.")] = 1.0,
+    outliers: Annotated[float, typer.Option(help="Fraction of outlier points.")] = 0.0,
+) -> None:
+    """Simulate a raw scan of one dataset body, with ground truth in the sidecars."""
+    from springjax.dataset import DatasetError, load_dataset
+    from springjax.scans import simulate_scan, write_scan
+
+    try:
+        pop, _ = load_dataset(dataset)
+        if not 0 <= index < len(pop):
+            _fail(f"--index {index} is out of range: the dataset has {len(pop)} bodies (0..{len(pop) - 1})")
+        t0 = time.perf_counter()
+        scan = simulate_scan(
+            pop.vertices[index],
+            seed=seed,
+            kind=kind,
+            n_points=n_points,
+            noise=noise_mm / 1000,
+            outlier_fraction=outliers,
+        )
+        write_scan(out, scan)
+    except (DatasetError, ValueError, OSError) as err:
+        _fail(str(err))
+    typer.echo(
+        f"wrote {out}: {len(scan.points)} points{'' if scan.faces is None else f', {len(scan.faces)} faces'}, "
+        f"{len(scan.markers)} markers, holes {scan.meta['hole_fraction_of_surface']:.1%} of the surface "
+        f"({time.perf_counter() - t0:.2f} s)"
+    )

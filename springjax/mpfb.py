@@ -154,12 +154,22 @@ def parse_target(data: bytes, name: str = "<bytes>") -> Target:
             data = gzip.decompress(data)
         except (OSError, EOFError) as err:
             raise ValueError(f"target {name}: not a valid gzip file ({err})") from err
-    rows = [ln.split() for ln in data.decode("ascii").splitlines() if ln.strip() and not ln.startswith("#")]
-    if any(len(r) != 4 for r in rows):
-        bad = next(r for r in rows if len(r) != 4)
-        raise ValueError(f"target {name}: expected 'index dx dy dz' rows, got {' '.join(bad)!r}")
-    idx = np.array([int(r[0]) for r in rows], dtype=np.int32)
-    off = np.array([[float(x) for x in r[1:]] for r in rows], dtype=np.float32).reshape(-1, 3)
+    text = data.decode("ascii")
+    if "#" in text:
+        text = "\n".join(ln for ln in text.splitlines() if not ln.lstrip().startswith("#"))
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    fields = text.split()
+    if len(fields) != 4 * len(lines):
+        bad = next(ln for ln in lines if len(ln.split()) != 4)
+        raise ValueError(f"target {name}: expected 'index dx dy dz' rows, got {bad.strip()!r}")
+    try:
+        table = np.array(fields, dtype=np.float64).reshape(-1, 4)
+    except ValueError as err:
+        raise ValueError(f"target {name}: non-numeric value ({err})") from err
+    idx = table[:, 0].astype(np.int32)
+    if not np.array_equal(idx, table[:, 0]):
+        raise ValueError(f"target {name}: vertex indices must be integers")
+    off = table[:, 1:].astype(np.float32)
     order = np.argsort(idx, kind="stable")
     idx, off = idx[order], off[order]
     if len(np.unique(idx)) != len(idx):

@@ -59,3 +59,20 @@ def test_written_files_have_normal_permissions(tmp_path):
     assert out.read_bytes() == b"abc"
     assert (out.stat().st_mode & 0o777) == (0o666 & ~umask)
     assert [p.name for p in tmp_path.iterdir()] == ["x.bin"]  # no temp file left behind
+
+
+def test_dataset_and_scan_commands(tmp_path):
+    data = tmp_path / "d.npz"
+    res = runner.invoke(app, ["dataset", "build", "--n", "6", "--chunk", "3", "--out", str(data)])
+    assert res.exit_code == 0, res.output
+    assert "6 bodies" in res.output and data.is_file()
+    res = runner.invoke(app, ["dataset", "info", str(data)])
+    assert res.exit_code == 0 and '"n": 6' in res.output
+    out = tmp_path / "s.ply"
+    res = runner.invoke(app, ["scan", "simulate", "--dataset", str(data), "--index", "2", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert out.is_file() and (tmp_path / "s.markers.json").is_file() and (tmp_path / "s.truth.npz").is_file()
+    res = runner.invoke(app, ["scan", "simulate", "--dataset", str(data), "--index", "9", "--out", str(out)])
+    assert res.exit_code == 1 and "out of range" in res.output
+    res = runner.invoke(app, ["dataset", "info", str(tmp_path / "nope.npz")])
+    assert res.exit_code == 1 and "no dataset file" in res.output

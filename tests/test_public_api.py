@@ -5,14 +5,25 @@ import springjax as sj
 EXPECTED = {
     "PART_NAMES",
     "AssetError",
+    "DatasetError",
     "PoissonSolver",
+    "Population",
+    "SamplerSettings",
+    "Scan",
     "Template",
     "__version__",
+    "build_dataset",
     "collapse_linear",
     "deformation_matrices",
     "evaluate_collapsed",
+    "load_dataset",
     "load_template",
+    "read_scan",
     "reconstruct",
+    "sample_population",
+    "save_dataset",
+    "simulate_scan",
+    "write_scan",
 }
 
 

@@ -1,0 +1,497 @@
+"""Bodies in correspondence from MakeHuman's phenotype space, and a population sampler.
+
+**Phenotype → body.** A body is ``base + Σᵢ wᵢ · targetᵢ`` over MakeHuman's shape targets.
+The ``targets/macrodetails`` files are the corners of a multilinear phenotype space; each
+file name lists the corner it belongs to (``universal-female-young-maxmuscle-minweight``),
+and ``macrodetails/macro.json`` gives each variable's breakpoints. A corner's weight is the
+product of one weight per variable, each a piecewise-linear "hat" of the variable's value:
+
+==============  =========================================================================
+variable        corner weights (value x in [0, 1])
+==============  =========================================================================
+gender          female 1 − x, male x
+age             baby/child/young/old: hats with breakpoints 0, 0.1875, 0.5, 1 (MakeHuman's
+                ages 1, 11, 25 and 90 years; see :func:`age_value`)
+muscle, weight  min/average/max: hats with breakpoints 0, 0.5, 1
+height          minheight max(0, 1 − 2x), maxheight max(0, 2x − 1) (average: no target)
+proportions     uncommonproportions max(0, 1 − 2x), idealproportions max(0, 2x − 1)
+race            african, asian, caucasian: the three blend values divided by their sum
+cupsize,        min/average/max hats with breakpoints 0, 0.5, 1 (breast targets exist
+firmness        for the female corners only)
+==============  =========================================================================
+
+Families of targets and the variables whose weights multiply: ``{race}-{gender}-{age}``;
+``universal-{gender}-{age}-{muscle}-{weight}``; ``height/{gender}-{age}-{muscle}-{weight}-{h}``;
+``proportions/…-{p}``; ``breast/{gender}-{age}-{muscle}-{weight}-{cup}-{firmness}``. A
+corner without a file (MakeHuman omits corners equal to the base) contributes nothing.
+
+**Local edits** are MakeHuman's ``measure-*`` and ``*-scale-*`` modifiers of the body (not
+the face), each a value in [−1, 1]: v > 0 applies the ``…-incr`` target with weight v, v < 0
+the ``…-decr`` target with weight −v. Sided modifiers (arms, legs, feet, hands) have a left
+and a right value.
+
+Bodies are returned in metres, standing on the floor (lowest vertex at y = 0).
+"""
+
+import dataclasses
+import itertools
+from functools import cache
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import mpfb
+from .template import Template, load_template
+
+__all__ = [
+    "EDIT_GROUPS",
+    "PHENOTYPE_NAMES",
+    "BodyGenerator",
+    "Population",
+    "age_value",
+    "load_generator",
+    "phenotype_weights",
+    "sample_population",
+]
+
+PHENOTYPE_NAMES: tuple[str, ...] = (
+    "gender",
+    "age",
+    "muscle",
+    "weight",
+    "height",
+    "proportions",
+    "african",
+    "asian",
+    "caucasian",
+    "cupsize",
+    "firmness",
+)
+
+# Modifier groups of target.json that shape the body (the face groups are left out).
+EDIT_GROUPS = ("arms", "legs", "torso", "hip", "neck", "feet", "hands", "head")
+
+_HAT3 = (0.0, 0.5, 1.0)
+_CORNERS = {
+    "gender": (("female", "male"), (0.0, 1.0)),
+    "age": (("baby", "child", "young", "old"), (0.0, 0.1875, 0.5, 1.0)),
+    "muscle": (("minmuscle", "averagemuscle", "maxmuscle"), _HAT3),
+    "weight": (("minweight", "averageweight", "maxweight"), _HAT3),
+    "cupsize": (("mincup", "averagecup", "maxcup"), _HAT3),
+    "firmness": (("minfirmness", "averagefirmness", "maxfirmness"), _HAT3),
+}
+
+
+def _hats(x: np.ndarray, knots: tuple[float, ...]) -> np.ndarray:
+    """Piecewise-linear partition of unity: (n, len(knots)) weights of x over the knots."""
+    x = np.clip(np.asarray(x, dtype=np.float64), knots[0], knots[-1])
+    out = np.zeros((len(x), len(knots)))
+    for k in range(len(knots) - 1):
+        lo, hi = knots[k], knots[k + 1]
+        inside = (x >= lo) & (x <= hi) if k == len(knots) - 2 else (x >= lo) & (x < hi)
+        t = (x - lo) / (hi - lo)
+        out[inside, k] += 1 - t[inside]
+        out[inside, k + 1] += t[inside]
+    return out
+
+
+def variable_weights(name: str, x: np.ndarray) -> dict[str, np.ndarray]:
+    """Weights of each corner of one phenotype variable, ``{corner name: (n,) weights}``."""
+    x = np.asarray(x, dtype=np.float64)
+    if name == "height":
+        return {"minheight": np.maximum(0, 1 - 2 * x), "maxheight": np.maximum(0, 2 * x - 1)}
+    if name == "proportions":
+        return {"uncommonproportions": np.maximum(0, 1 - 2 * x), "idealproportions": np.maximum(0, 2 * x - 1)}
+    names, knots = _CORNERS[name]
+    w = _hats(x, knots)
+    return {n: w[:, i] for i, n in enumerate(names)}
+
+
+def age_value(years) -> np.ndarray:
+    """MakeHuman's age value in [0, 1] for an age in years (1 → 0, 11 → 0.1875, 25 → 0.5, 90 → 1)."""
+    y = np.asarray(years, dtype=np.float64)
+    return np.asarray(np.interp(y, [1.0, 11.0, 25.0, 90.0], [0.0, 0.1875, 0.5, 1.0]))
+
+
+def _check_phenotypes(phenotypes: np.ndarray) -> np.ndarray:
+    p = np.asarray(phenotypes, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != len(PHENOTYPE_NAMES):
+        raise ValueError(f"phenotypes must have shape (n, {len(PHENOTYPE_NAMES)}) ({', '.join(PHENOTYPE_NAMES)})")
+    if not np.isfinite(p).all():
+        raise ValueError("phenotypes contain NaN or Inf")
+    bad = (p < 0) | (p > 1)
+    if bad.any():
+        i, j = np.argwhere(bad)[0]
+        raise ValueError(f"phenotype {PHENOTYPE_NAMES[j]!r} of body {i} is {p[i, j]:g}; values must lie in [0, 1]")
+    if (p[:, 6:9].sum(axis=1) <= 0).any():
+        raise ValueError("the race blend (african, asian, caucasian) must not be all zero")
+    return p
+
+
+def phenotype_weights(phenotypes: np.ndarray) -> dict[str, np.ndarray]:
+    """Weight of every macro corner target for each body: ``{target name: (n,) weights}``.
+
+    Args:
+        phenotypes: (n, 11) values in [0, 1] in the order of :data:`PHENOTYPE_NAMES`.
+    """
+    p = _check_phenotypes(phenotypes)
+    col = {n: p[:, i] for i, n in enumerate(PHENOTYPE_NAMES)}
+    gw = {v: variable_weights(v, col[v]) for v in ("gender", "age", "muscle", "weight", "height", "proportions")}
+    race = p[:, 6:9] / p[:, 6:9].sum(axis=1, keepdims=True)
+    races = dict(zip(("african", "asian", "caucasian"), race.T, strict=True))
+    cup, firm = variable_weights("cupsize", col["cupsize"]), variable_weights("firmness", col["firmness"])
+    out: dict[str, np.ndarray] = {}
+    for g, a in itertools.product(gw["gender"], gw["age"]):
+        ga = gw["gender"][g] * gw["age"][a]
+        for r, rw in races.items():
+            out[f"macrodetails/{r}-{g}-{a}"] = rw * ga
+        for m, w in itertools.product(gw["muscle"], gw["weight"]):
+            gamw = ga * gw["muscle"][m] * gw["weight"][w]
+            stem = f"{g}-{a}-{m}-{w}"
+            out[f"macrodetails/universal-{stem}"] = gamw
+            for h, hw in gw["height"].items():
+                out[f"macrodetails/height/{stem}-{h}"] = gamw * hw
+            for q, qw in gw["proportions"].items():
+                out[f"macrodetails/proportions/{stem}-{q}"] = gamw * qw
+            for c, f in itertools.product(cup, firm):
+                out[f"breast/{stem}-{c}-{f}"] = gamw * cup[c] * firm[f]
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Modifier:
+    """One local edit: ``value > 0`` applies ``positive`` with weight value, ``< 0`` ``negative``."""
+
+    name: str
+    positive: str
+    negative: str
+
+
+@cache
+def edit_modifiers() -> tuple[Modifier, ...]:
+    """The body-shape modifiers of ``targets/target.json`` (groups :data:`EDIT_GROUPS`)."""
+    cat = mpfb.load_target_catalogue()
+    names = set(mpfb.list_targets())
+    mods = []
+    for group in EDIT_GROUPS:
+        for c in cat[group]["categories"]:
+            if "measure" not in c["name"] and "scale" not in c["name"]:
+                continue
+            base = c["name"].removesuffix("-decr-incr")
+            opp = c["opposites"]
+            sides = (("l", "left"), ("r", "right")) if c["has_left_and_right"] else (("", "unsided"),)
+            for short, side in sides:
+                pos, neg = f"{group}/{opp[f'positive-{side}']}", f"{group}/{opp[f'negative-{side}']}"
+                if pos in names and neg in names:
+                    mods.append(Modifier(f"{group}/{base}" + (f"-{short}" if short else ""), pos, neg))
+    return tuple(mods)
+
+
+class BodyGenerator:
+    """Turns phenotypes and local edits into vertices: ``base + W @ T`` (see the module docstring).
+
+    The targets are held as one sparse CSR matrix T (targets × 3V, float32, metres). The
+    product with the weights is done in chunks as a dense GEMM over the targets actually
+    used, because the macro corners touch 99% of the vertices: densifying those rows costs
+    ~100 MB and turns a ~20 s sparse product for 3,000 bodies into ~2 s (measured by
+    ``benchmarks/population.py``).
+    """
+
+    def __init__(self, template: Template | None = None):
+        self.template = template or load_template()
+        n_v = self.template.n_vertices
+        available = set(mpfb.list_targets())
+        probe = phenotype_weights(np.full((1, len(PHENOTYPE_NAMES)), 0.5))
+        macro = [n for n in probe if n in available]
+        self.modifiers = edit_modifiers()
+        edit_targets = [t for m in self.modifiers for t in (m.positive, m.negative)]
+        self.target_names: tuple[str, ...] = tuple(macro + edit_targets)
+        self._index = {n: i for i, n in enumerate(self.target_names)}
+        self.targets = _cached_target_matrix(self.target_names, n_v)
+        self.base = np.asarray(self.template.vertices, dtype=np.float64).reshape(-1)
+        self._dense: np.ndarray | None = None
+
+    @property
+    def edit_names(self) -> tuple[str, ...]:
+        """Names of the local edits, in the column order of ``edits`` arrays."""
+        return tuple(m.name for m in self.modifiers)
+
+    def weights(self, phenotypes: np.ndarray, edits: np.ndarray | None = None) -> np.ndarray:
+        """(n, n_targets) weight matrix W for phenotypes (n, 11) and edits (n, n_edits) in [−1, 1]."""
+        p = _check_phenotypes(phenotypes)
+        n = len(p)
+        w = np.zeros((n, len(self.target_names)))
+        for name, val in phenotype_weights(p).items():
+            j = self._index.get(name)
+            if j is not None:
+                w[:, j] = val
+        if edits is not None:
+            e = np.asarray(edits, dtype=np.float64)
+            if e.shape != (n, len(self.modifiers)):
+                raise ValueError(f"edits must have shape ({n}, {len(self.modifiers)}), got {e.shape}")
+            if not np.isfinite(e).all() or (np.abs(e) > 1).any():
+                raise ValueError("edit values must be finite and lie in [-1, 1]")
+            for k, m in enumerate(self.modifiers):
+                w[:, self._index[m.positive]] = np.maximum(e[:, k], 0)
+                w[:, self._index[m.negative]] = np.maximum(-e[:, k], 0)
+        return w
+
+    def edits_from_dict(self, values: dict[str, float], n: int = 1) -> np.ndarray:
+        """An (n, n_edits) edit array from ``{edit name: value}`` (unknown names are an error)."""
+        e = np.zeros((n, len(self.modifiers)))
+        names = self.edit_names
+        for k, v in values.items():
+            if k not in names:
+                import difflib
+
+                close = difflib.get_close_matches(k, names, n=3)
+                hint = f" Did you mean {', '.join(close)}?" if close else ""
+                raise ValueError(f"unknown edit {k!r}.{hint}")
+            e[:, names.index(k)] = v
+        return e
+
+    def bodies(self, phenotypes: np.ndarray, edits: np.ndarray | None = None, *, chunk: int = 100) -> np.ndarray:
+        """Vertices (n, V, 3) float32 in metres, each body standing on y = 0."""
+        w = self.weights(phenotypes, edits).astype(np.float32)
+        if self._dense is None:
+            self._dense = self.targets.toarray()
+        out = np.empty((len(w), self.template.n_vertices, 3), dtype=np.float32)
+        for s in range(0, len(w), chunk):
+            wc = w[s : s + chunk]
+            used = np.flatnonzero(np.abs(wc).sum(axis=0) > 0)
+            flat = wc[:, used] @ self._dense[used] + self.base.astype(np.float32)
+            v = flat.reshape(len(wc), -1, 3)
+            v[..., 1] -= v[..., 1].min(axis=1, keepdims=True)
+            out[s : s + chunk] = v
+        return out
+
+
+_TARGET_CACHE_VERSION = 1
+
+
+def _build_target_matrix(names: tuple[str, ...], n_vertices: int) -> sp.csr_matrix:
+    rows, cols, vals = [], [], []
+    for i, name in enumerate(names):
+        t = mpfb.load_target(name)
+        keep = t.indices < n_vertices
+        idx = t.indices[keep]
+        rows.append(np.full(3 * len(idx), i))
+        cols.append((3 * idx[:, None] + np.arange(3)).reshape(-1))
+        vals.append((t.offsets[keep] * mpfb.DECIMETRE).reshape(-1))
+    return sp.csr_matrix(
+        (np.concatenate(vals).astype(np.float32), (np.concatenate(rows), np.concatenate(cols))),
+        shape=(len(names), 3 * n_vertices),
+    )
+
+
+def _cached_target_matrix(names: tuple[str, ...], n_vertices: int) -> sp.csr_matrix:
+    """The targets as CSR, read from (or written to) the springjax cache.
+
+    Parsing the ~700 gzip text files takes ~10 s; the cached matrix loads in well under one.
+    The cache file is keyed by the data wheel's hash and the list of target names, written
+    atomically, and rebuilt when it does not load or does not match.
+    """
+    import hashlib
+    import io as _io
+
+    from . import assets
+    from .io import atomic_write_bytes
+
+    key = hashlib.sha256(
+        "\n".join([assets.WHEEL_SHA256, str(_TARGET_CACHE_VERSION), str(n_vertices), *names]).encode()
+    ).hexdigest()[:16]
+    path = assets.cache_dir() / f"targets-{key}.npz"
+    try:
+        with np.load(path) as z:
+            if str(z["key"]) == key:
+                m = sp.csr_matrix((z["data"], z["indices"], z["indptr"]), shape=tuple(z["shape"]))
+                if m.shape == (len(names), 3 * n_vertices):
+                    return m
+    except (OSError, KeyError, ValueError):
+        pass
+    m = _build_target_matrix(names, n_vertices)
+    buf = _io.BytesIO()
+    np.savez(buf, key=np.array(key), data=m.data, indices=m.indices, indptr=m.indptr, shape=np.array(m.shape))
+    try:
+        atomic_write_bytes(path, buf.getvalue())
+    except OSError:
+        pass  # an unwritable cache only costs the rebuild next time
+    return m
+
+
+@cache
+def load_generator() -> BodyGenerator:
+    """The :class:`BodyGenerator` of the default template (built once per process)."""
+    return BodyGenerator()
+
+
+@dataclasses.dataclass(frozen=True)
+class Population:
+    """Bodies in correspondence with the template, and the values that made each one.
+
+    Attributes:
+        vertices: (n, V, 3) float32, metres, each body standing on y = 0.
+        phenotypes: (n, 11) values in [0, 1], columns :data:`PHENOTYPE_NAMES`.
+        edits: (n, n_edits) local-edit values in [−1, 1], columns ``edit_names``.
+        sex: (n,) ``"female"`` / ``"male"``.
+        age_years: (n,) the sampled age in years.
+        edit_names: names of the edit columns.
+        seed: the sampler seed; body i depends only on (seed, i).
+        indices: (n,) the body index i of each row (rows are ``range(start, start + n)``).
+    """
+
+    vertices: np.ndarray
+    phenotypes: np.ndarray
+    edits: np.ndarray
+    sex: np.ndarray
+    age_years: np.ndarray
+    edit_names: tuple[str, ...]
+    seed: int
+    indices: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.vertices)
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplerSettings:
+    """Distributions of :func:`sample_population` (every value is a documented default).
+
+    Phenotype values are drawn per body from truncated normals on [0, 1] (``(mean, sd)``);
+    ages uniformly in years; the race blend from a flat Dirichlet; each local edit from
+    N(0, ``edit_sd``) clipped to [−1, 1], left and right equal unless ``asymmetry_sd`` > 0
+    adds an independent N(0, asymmetry_sd) per side. Edits that change lengths along the
+    body's axis (``*-height``, ``*-scale-vert``, ``*-dist`` along the spine) use the smaller
+    ``vertical_edit_sd``: at 0.25 they alone spread stature by ±8 cm (sd), twice the spread
+    the height variable is meant to set.
+    """
+
+    sex: str = "both"
+    age_range: tuple[float, float] = (18.0, 80.0)
+    height: tuple[float, float] = (0.52, 0.045)
+    weight: tuple[float, float] = (0.62, 0.22)
+    muscle: tuple[float, float] = (0.5, 0.2)
+    proportions: tuple[float, float] = (0.6, 0.2)
+    cupsize: tuple[float, float] = (0.5, 0.2)
+    firmness: tuple[float, float] = (0.5, 0.2)
+    gender_spread: float = 0.05
+    edit_sd: float = 0.25
+    vertical_edit_sd: float = 0.1
+    asymmetry_sd: float = 0.0
+
+    def __post_init__(self):
+        if self.sex not in ("both", "female", "male"):
+            raise ValueError(f"sex must be 'both', 'female' or 'male', got {self.sex!r}")
+        lo, hi = self.age_range
+        if not 18 <= lo <= hi <= 90:
+            raise ValueError(f"age_range must lie within 18..90 years, got {self.age_range}")
+        if min(self.edit_sd, self.vertical_edit_sd, self.asymmetry_sd) < 0:
+            raise ValueError("edit_sd, vertical_edit_sd and asymmetry_sd must be >= 0")
+
+
+_VERTICAL = (
+    "measure-lowerleg-height",
+    "measure-upperleg-height",
+    "measure-neck-height",
+    "measure-napetowaist-dist",
+    "measure-waisttohip-dist",
+)
+
+
+def _truncnorm(rng: np.random.Generator, mean: float, sd: float) -> float:
+    for _ in range(100):
+        x = rng.normal(mean, sd)
+        if 0.0 <= x <= 1.0:
+            return float(x)
+    return float(np.clip(mean, 0.0, 1.0))
+
+
+def sample_parameters(
+    indices: np.ndarray, seed: int, settings: SamplerSettings, modifiers: tuple[Modifier, ...]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Phenotypes, edits, sex and age of bodies ``indices``; body i uses only the stream (seed, i)."""
+    n = len(indices)
+    ph = np.zeros((n, len(PHENOTYPE_NAMES)))
+    ed = np.zeros((n, len(modifiers)))
+    sex = np.empty(n, dtype="<U6")
+    ages = np.zeros(n)
+    vertical = np.array([m.name.split("/")[1].startswith(_VERTICAL) or "-scale-vert" in m.name for m in modifiers])
+    sd_per_edit = np.where(vertical, settings.vertical_edit_sd, settings.edit_sd)
+    sided = {}
+    for k, m in enumerate(modifiers):
+        if m.name.endswith(("-l", "-r")):
+            sided.setdefault(m.name[:-2], []).append(k)
+    for row, i in enumerate(indices):
+        rng = np.random.default_rng([seed, int(i)])
+        s = settings.sex if settings.sex != "both" else ("female" if rng.random() < 0.5 else "male")
+        g = abs(rng.normal(0, settings.gender_spread))
+        gender = min(g, 1.0) if s == "female" else max(1.0 - g, 0.0)
+        years = rng.uniform(*settings.age_range)
+        race = rng.dirichlet(np.ones(3))
+        ph[row] = [
+            gender,
+            float(age_value(years)),
+            _truncnorm(rng, *settings.muscle),
+            _truncnorm(rng, *settings.weight),
+            _truncnorm(rng, *settings.height),
+            _truncnorm(rng, *settings.proportions),
+            *race,
+            _truncnorm(rng, *settings.cupsize),
+            _truncnorm(rng, *settings.firmness),
+        ]
+        e = rng.normal(0, 1, len(modifiers)) * sd_per_edit
+        for ks in sided.values():  # symmetric by default: right = left (+ asymmetry)
+            e[ks] = e[ks[0]] + (rng.normal(0, settings.asymmetry_sd, len(ks)) if settings.asymmetry_sd else 0)
+        ed[row] = np.clip(e, -1, 1)
+        sex[row] = s
+        ages[row] = years
+    return ph, ed, sex, ages
+
+
+def sample_population(
+    n: int,
+    *,
+    seed: int = 0,
+    start: int = 0,
+    settings: SamplerSettings | None = None,
+    **overrides,
+) -> Population:
+    """Sample ``n`` adult bodies in correspondence with the template.
+
+    Each body is an independent draw from its own random stream ``(seed, i)``, so body i is
+    the same whether it is drawn in a population of 114 or 3,000, and a build can be split
+    into chunks (``start``) and resumed.
+
+    Args:
+        n: number of bodies (> 0).
+        seed: the population's seed.
+        start: index of the first body (the rows are bodies ``start … start + n − 1``).
+        settings: a :class:`SamplerSettings`; keyword ``overrides`` replace its fields
+            (e.g. ``sex="female"``, ``asymmetry_sd=0.1``).
+
+    Returns:
+        A :class:`Population` (vertices (n, 13380, 3) float32, metres).
+
+    Example:
+        >>> pop = sample_population(12, seed=0)
+        >>> pop.vertices.shape
+        (12, 13380, 3)
+    """
+    if not isinstance(n, int | np.integer) or n <= 0:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    if start < 0:
+        raise ValueError(f"start must be >= 0, got {start}")
+    settings = dataclasses.replace(settings or SamplerSettings(), **overrides)
+    gen = load_generator()
+    idx = np.arange(start, start + n)
+    ph, ed, sex, ages = sample_parameters(idx, seed, settings, gen.modifiers)
+    return Population(
+        vertices=gen.bodies(ph, ed),
+        phenotypes=ph.astype(np.float32),
+        edits=ed.astype(np.float32),
+        sex=sex,
+        age_years=ages.astype(np.float32),
+        edit_names=gen.edit_names,
+        seed=int(seed),
+        indices=idx,
+    )

@@ -1,0 +1,365 @@
+"""A body-scanner simulator with ground truth, and scan files (PLY + sidecar).
+
+:func:`simulate_scan` turns a body in correspondence with the template into what a body
+scanner delivers, keeping everything needed to score a registration against the truth:
+
+* **new topology** — ``kind="points"``: ``n_points`` samples drawn uniformly by area on the
+  surface, with normals interpolated from the vertex normals; ``kind="mesh"``: the surface
+  re-triangulated by subdividing every edge longer than ``mesh_edge`` (new vertices, new
+  faces, no vertex of the template's list kept by index);
+* **holes** where scanners leave them (:data:`DEFAULT_HOLES`): every sample within a hole's
+  radius of its centre landmark (Euclidean, on the body) is removed; the soles go entirely
+  (samples below ``sole_height`` whose normal points down). A hole larger than
+  ``max_hole_fraction`` of the surface is an error;
+* **noise** — isotropic Gaussian, ``noise`` metres (1 mm by default);
+* **outliers** — optional, ``outlier_fraction`` of extra points uniform in the bounding box;
+* **rigid motion** — a random rotation of at most ``max_rotation_deg`` about a random axis
+  and a translation of at most ``max_translation`` per axis, applied to samples and markers;
+* **markers** — the template landmarks on the body, each with its own Gaussian noise
+  (``marker_noise``), like CAESAR's 73 markers.
+
+The ground truth (:class:`ScanTruth`) holds the source vertices, the rigid motion, for each
+scan sample the source face and barycentric coordinates of its noise-free origin, which
+samples lie within ``boundary_band`` of a hole boundary, and which template vertices lie in
+a hole.
+"""
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from . import mesh
+from .io import atomic_write_bytes
+from .template import Template, load_template
+
+__all__ = ["DEFAULT_HOLES", "Scan", "ScanTruth", "read_scan", "simulate_scan", "write_scan"]
+
+# hole name -> (centre landmark, radius in metres)
+DEFAULT_HOLES: dict[str, tuple[str, float]] = {
+    "armpit_l": ("axilla_l", 0.045),
+    "armpit_r": ("axilla_r", 0.045),
+    "crotch": ("crotch", 0.05),
+    "top_of_head": ("top_of_head", 0.05),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanTruth:
+    """What the simulator knows and a scanner would not.
+
+    Attributes:
+        source_vertices: (V, 3) the body the scan was made of (before the rigid motion).
+        rotation: (3, 3), translation: (3,): scan = source @ rotation.T + translation.
+        face_index: (P,) source face of each sample's noise-free origin (−1 for outliers).
+        barycentric: (P, 3) barycentric coordinates of that origin in the source face.
+        near_hole: (P,) the sample lies within ``boundary_band`` of a hole's edge.
+        is_outlier: (P,) the sample is an added outlier.
+        vertex_in_hole: (V,) the template vertex lies inside a hole (no data there).
+    """
+
+    source_vertices: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+    face_index: np.ndarray
+    barycentric: np.ndarray
+    near_hole: np.ndarray
+    is_outlier: np.ndarray
+    vertex_in_hole: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class Scan:
+    """A raw scan: points with normals (and faces for a mesh scan), markers, optional truth.
+
+    Attributes:
+        points: (P, 3) float32 metres.
+        normals: (P, 3) float32 unit normals.
+        faces: (G, 3) int32 triangles over ``points`` for a mesh scan, else ``None``.
+        markers: marker name -> (3,) position.
+        truth: the :class:`ScanTruth` when the scan is simulated.
+        meta: settings the scan was made with.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    faces: np.ndarray | None
+    markers: dict[str, np.ndarray]
+    truth: ScanTruth | None = None
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def kind(self) -> str:
+        return "mesh" if self.faces is not None else "points"
+
+
+def _random_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angle = np.deg2rad(rng.uniform(-max_deg, max_deg))
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+
+
+def _sample_surface(v, f, n, rng):
+    areas = mesh.face_areas(v, f)
+    face = rng.choice(len(f), size=n, p=areas / areas.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    return face, bary
+
+
+def _subdivide(v, f, max_edge):
+    """Re-triangulate by edge subdivision; returns new vertices, faces, and each vertex's
+    (source face, barycentric) origin."""
+    import trimesh
+
+    nv, nf, index = trimesh.remesh.subdivide_to_size(v, f, max_edge=max_edge, return_index=True)
+    owner = np.full(len(nv), -1)
+    owner[nf.reshape(-1)] = np.repeat(index, 3)
+    tri = v[f[owner]]
+    bary = trimesh.triangles.points_to_barycentric(tri, nv)
+    return nv, nf, owner, np.clip(bary, 0, 1)
+
+
+def simulate_scan(
+    vertices: np.ndarray,
+    *,
+    seed: int = 0,
+    kind: str = "points",
+    n_points: int = 150_000,
+    mesh_edge: float = 0.012,
+    noise: float = 0.001,
+    holes: dict[str, tuple[str, float]] | None = None,
+    sole_holes: bool = True,
+    sole_height: float = 0.012,
+    boundary_band: float = 0.01,
+    max_hole_fraction: float = 0.2,
+    marker_noise: float = 0.002,
+    max_rotation_deg: float = 5.0,
+    max_translation: float = 0.05,
+    outlier_fraction: float = 0.0,
+    template: Template | None = None,
+) -> Scan:
+    """Simulate a raw body scan of ``vertices`` (V, 3), in correspondence with the template.
+
+    See the module docstring for what each setting does. Returns a :class:`Scan` whose
+    ``truth`` holds the ground truth.
+
+    Example:
+        >>> scan = simulate_scan(pop.vertices[0], seed=1)
+        >>> scan.points.shape, sorted(scan.markers)[:2]
+        ((143…, 3), ['acromion_l', 'acromion_r'])
+    """
+    t = template or load_template()
+    v = np.asarray(vertices, dtype=np.float64)
+    if v.shape != (t.n_vertices, 3):
+        raise ValueError(f"vertices must have shape ({t.n_vertices}, 3), got {v.shape}")
+    if not np.isfinite(v).all():
+        raise ValueError("vertices contain NaN or Inf")
+    if kind not in ("points", "mesh"):
+        raise ValueError(f"kind must be 'points' or 'mesh', got {kind!r}")
+    if n_points < 1000:
+        raise ValueError(f"n_points must be at least 1000, got {n_points}")
+    for name, val in (("noise", noise), ("marker_noise", marker_noise), ("outlier_fraction", outlier_fraction)):
+        if val < 0:
+            raise ValueError(f"{name} must be >= 0, got {val}")
+    holes = DEFAULT_HOLES if holes is None else holes
+    for name, (lm, radius) in holes.items():
+        if lm not in t.landmarks:
+            raise ValueError(f"hole {name!r} is centred on unknown landmark {lm!r}")
+        if radius <= 0:
+            raise ValueError(f"hole {name!r} has radius {radius}; it must be > 0")
+    rng = np.random.default_rng(seed)
+    f = t.faces
+    vn = mesh.vertex_normals(v, f)
+    if kind == "points":
+        face, bary = _sample_surface(v, f, n_points, rng)
+        clean = np.einsum("pk,pkj->pj", bary, v[f[face]])
+        normals = np.einsum("pk,pkj->pj", bary, vn[f[face]])
+        faces_out = None
+    else:
+        clean, faces_out, face, bary = _subdivide(v, f, mesh_edge)
+        normals = np.einsum("pk,pkj->pj", bary, vn[f[face]])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+
+    # Holes: distance of each sample to each hole centre on the source body.
+    removed = np.zeros(len(clean), dtype=bool)
+    near = np.zeros(len(clean), dtype=bool)
+    vertex_in_hole = np.zeros(t.n_vertices, dtype=bool)
+    for _name, (lm, radius) in holes.items():
+        c = v[t.landmarks[lm]]
+        d = np.linalg.norm(clean - c, axis=1)
+        removed |= d < radius
+        near |= np.abs(d - radius) < boundary_band
+        vertex_in_hole |= np.linalg.norm(v - c, axis=1) < radius
+    if sole_holes:
+        floor = v[:, 1].min()
+        sole = (clean[:, 1] < floor + sole_height) & (normals[:, 1] < -0.5)
+        sole_v = (v[:, 1] < floor + sole_height) & (vn[:, 1] < -0.5)
+        ring = (clean[:, 1] < floor + sole_height + boundary_band) & ~sole
+        removed |= sole
+        near |= ring & (normals[:, 1] < 0.3)
+        vertex_in_hole |= sole_v
+    areas = mesh.face_areas(v, f)
+    hole_faces = vertex_in_hole[f].all(axis=1)
+    fraction = areas[hole_faces].sum() / areas.sum()
+    if fraction > max_hole_fraction:
+        raise ValueError(
+            f"the holes cover {fraction:.0%} of the body surface (more than max_hole_fraction="
+            f"{max_hole_fraction:.0%}); use smaller radii"
+        )
+    keep = ~removed
+    if faces_out is not None:
+        keep_faces = keep[faces_out].all(axis=1)
+        faces_out = faces_out[keep_faces]
+        used = np.zeros(len(clean), dtype=bool)
+        used[faces_out.reshape(-1)] = True
+        keep &= used
+        remap = np.cumsum(keep) - 1
+        faces_out = remap[faces_out].astype(np.int32)
+    clean, normals, face, bary, near = clean[keep], normals[keep], face[keep], bary[keep], near[keep]
+    pts = clean + rng.normal(scale=noise, size=clean.shape) if noise > 0 else clean.copy()
+
+    n_out = round(outlier_fraction * len(pts)) if faces_out is None else 0
+    is_out = np.zeros(len(pts) + n_out, dtype=bool)
+    if n_out:
+        lo, hi = v.min(0) - 0.1, v.max(0) + 0.1
+        out_pts = rng.uniform(lo, hi, size=(n_out, 3))
+        out_n = rng.normal(size=(n_out, 3))
+        out_n /= np.linalg.norm(out_n, axis=1, keepdims=True)
+        pts, normals = np.concatenate([pts, out_pts]), np.concatenate([normals, out_n])
+        face = np.concatenate([face, np.full(n_out, -1)])
+        bary = np.concatenate([bary, np.zeros((n_out, 3))])
+        near = np.concatenate([near, np.zeros(n_out, dtype=bool)])
+        is_out[-n_out:] = True
+
+    rot = _random_rotation(rng, max_rotation_deg)
+    trans = rng.uniform(-max_translation, max_translation, size=3)
+    pts = pts @ rot.T + trans
+    normals = normals @ rot.T
+    markers = {name: (v[i] + rng.normal(scale=marker_noise, size=3)) @ rot.T + trans for name, i in t.landmarks.items()}
+    truth = ScanTruth(
+        source_vertices=v.astype(np.float32),
+        rotation=rot,
+        translation=trans,
+        face_index=face.astype(np.int32),
+        barycentric=bary.astype(np.float32),
+        near_hole=near,
+        is_outlier=is_out,
+        vertex_in_hole=vertex_in_hole,
+    )
+    meta = {
+        "seed": seed,
+        "kind": kind,
+        "n_points": n_points,
+        "mesh_edge": mesh_edge,
+        "noise": noise,
+        "holes": {k: list(val) for k, val in holes.items()},
+        "sole_holes": sole_holes,
+        "marker_noise": marker_noise,
+        "max_rotation_deg": max_rotation_deg,
+        "max_translation": max_translation,
+        "outlier_fraction": outlier_fraction,
+        "hole_fraction_of_surface": float(fraction),
+    }
+    return Scan(
+        points=pts.astype(np.float32),
+        normals=normals.astype(np.float32),
+        faces=faces_out,
+        markers={k: np.asarray(m, dtype=np.float64) for k, m in markers.items()},
+        truth=truth,
+        meta=meta,
+    )
+
+
+# ---- files ----------------------------------------------------------------------------------
+
+
+def _ply_bytes(points: np.ndarray, normals: np.ndarray, faces: np.ndarray | None) -> bytes:
+    header = [
+        "ply",
+        "format binary_little_endian 1.0",
+        "comment springjax scan (metres)",
+        f"element vertex {len(points)}",
+        *(f"property float {p}" for p in ("x", "y", "z", "nx", "ny", "nz")),
+    ]
+    if faces is not None:
+        header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
+    header.append("end_header")
+    body = np.concatenate([points, normals], axis=1).astype("<f4").tobytes()
+    if faces is not None:
+        rec = np.zeros(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        rec["n"] = 3
+        rec["i"] = faces
+        body += rec.tobytes()
+    return ("\n".join(header) + "\n").encode("ascii") + body
+
+
+def _sidecars(path: Path) -> tuple[Path, Path]:
+    stem = path.with_suffix("")
+    return stem.with_name(stem.name + ".markers.json"), stem.with_name(stem.name + ".truth.npz")
+
+
+def write_scan(path: str | os.PathLike, scan: Scan) -> Path:
+    """Write ``SCAN.ply`` (binary, points + normals [+ faces]) and its sidecars:
+    ``SCAN.markers.json`` (markers and settings) and, for simulated scans, ``SCAN.truth.npz``."""
+    path = Path(path)
+    if path.suffix.lower() != ".ply":
+        raise ValueError(f"scans are written as .ply, got {path}")
+    atomic_write_bytes(path, _ply_bytes(scan.points, scan.normals, scan.faces))
+    mj, tz = _sidecars(path)
+    side = {"markers": {k: [float(x) for x in m] for k, m in scan.markers.items()}, "meta": scan.meta, "units": "m"}
+    atomic_write_bytes(mj, json.dumps(side, indent=1).encode())
+    if scan.truth is not None:
+        import io as _io
+
+        buf = _io.BytesIO()
+        np.savez(buf, **dataclasses.asdict(scan.truth))
+        atomic_write_bytes(tz, buf.getvalue())
+    return path
+
+
+def read_scan(path: str | os.PathLike) -> Scan:
+    """Read a scan: a PLY/OBJ mesh or point cloud (via trimesh), plus sidecars if present.
+
+    Normals come from the file when it has them; otherwise ``normals`` are estimated later by
+    whoever needs them (registration), and are returned here as zeros.
+    """
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"no scan file at {path}")
+    try:
+        loaded = trimesh.load(path, process=False)
+    except Exception as err:  # trimesh raises many types for unreadable files
+        raise ValueError(f"could not read {path} as a mesh or point cloud: {err}") from err
+    faces = None
+    if isinstance(loaded, trimesh.Trimesh):
+        points = np.asarray(loaded.vertices, dtype=np.float32)
+        faces = np.asarray(loaded.faces, dtype=np.int32) if len(loaded.faces) else None
+    elif isinstance(loaded, trimesh.PointCloud):
+        points = np.asarray(loaded.vertices, dtype=np.float32)
+    else:
+        raise ValueError(f"{path} holds a {type(loaded).__name__}, expected one mesh or point cloud")
+    normals = np.zeros_like(points)
+    ply = loaded.metadata.get("_ply_raw", {}).get("vertex", {}).get("data") if hasattr(loaded, "metadata") else None
+    if ply is not None and all(k in ply.dtype.names for k in ("nx", "ny", "nz")):
+        normals = np.stack([ply["nx"], ply["ny"], ply["nz"]], axis=1).astype(np.float32)
+    elif faces is not None:
+        normals = np.asarray(loaded.vertex_normals, dtype=np.float32)
+    mj, tz = _sidecars(path)
+    markers, meta = {}, {}
+    if mj.is_file():
+        side = json.loads(mj.read_text())
+        markers = {k: np.asarray(m, dtype=np.float64) for k, m in side.get("markers", {}).items()}
+        meta = side.get("meta", {})
+    truth = None
+    if tz.is_file():
+        with np.load(tz) as z:
+            truth = ScanTruth(**{k: z[k] for k in z.files})
+    return Scan(points=points, normals=normals, faces=faces, markers=markers, truth=truth, meta=meta)
