@@ -15,6 +15,10 @@ from .deformation import collapse_linear as collapse_linear
 from .deformation import deformation_matrices as deformation_matrices
 from .deformation import evaluate_collapsed as evaluate_collapsed
 from .deformation import reconstruct as reconstruct
+from .measurements import MEASUREMENTS as MEASUREMENTS
+from .measurements import SEMANTIC_PARAMETERS as SEMANTIC_PARAMETERS
+from .measurements import TAPE_MEASURES as TAPE_MEASURES
+from .measurements import measure as measure
 from .population import Population as Population
 from .population import SamplerSettings as SamplerSettings
 from .population import sample_population as sample_population
@@ -32,7 +36,10 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0"
 
 __all__ = [
+    "MEASUREMENTS",
     "PART_NAMES",
+    "SEMANTIC_PARAMETERS",
+    "TAPE_MEASURES",
     "AssetError",
     "DatasetError",
     "PoissonSolver",
@@ -47,6 +54,7 @@ __all__ = [
     "evaluate_collapsed",
     "load_dataset",
     "load_template",
+    "measure",
     "read_scan",
     "reconstruct",
     "sample_population",

@@ -174,3 +174,41 @@ def scan_simulate(
         f"{len(scan.markers)} markers, holes {scan.meta['hole_fraction_of_surface']:.1%} of the surface "
         f"({time.perf_counter() - t0:.2f} s)"
     )
+
+
+_UNITS = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
+
+
+@app.command("measure")
+def measure_cmd(
+    mesh_file: Annotated[Path, typer.Argument(help="A body mesh (OBJ/PLY) in correspondence with the template.")],
+    names: Annotated[
+        list[str] | None, typer.Option("--names", "-n", help="Measurements (repeat); all by default.")
+    ] = None,
+    units: Annotated[str, typer.Option(help="Output unit for lengths: m, cm or mm.")] = "cm",
+    json_out: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+) -> None:
+    """Measure a body: the 23 semantic parameters and the tape-measure set."""
+    import json
+
+    import numpy as np
+    import trimesh
+
+    from springjax.measurements import MEASUREMENTS, measure
+
+    if units not in _UNITS:
+        _fail(f"--units must be m, cm or mm, got {units!r}")
+    try:
+        loaded = trimesh.load(mesh_file, process=False)
+        vertices = np.asarray(loaded.vertices, dtype=np.float64)
+        values = measure(vertices, names or None)
+    except (ValueError, OSError) as err:
+        _fail(str(err))
+    scale = _UNITS[units]
+    out = {k: round(float(v) * (scale if MEASUREMENTS[k].unit == "m" else 1.0), 3) for k, v in values.items()}
+    if json_out:
+        typer.echo(json.dumps({"units": {"length": units, "weight": "kg"}, "values": out}, indent=1))
+        return
+    for k, v in out.items():
+        unit = units if MEASUREMENTS[k].unit == "m" else "kg"
+        typer.echo(f"{k:<34} {v:10.2f} {unit}")

@@ -101,6 +101,7 @@ LANDMARK_RULES: dict[str, str] = {
     "chin": "lowest mid-sagittal head vertex in front of the neck (menton)",
     "opisthocranion": "most backward head vertex above the sellion's height minus 2 cm",
     "cervicale": "mid-sagittal back vertex at the height of the back of the neck / upper-torso ring (C7)",
+    "nuchale": "mid-sagittal back vertex at the height of the back of the head / neck ring",
     "suprasternale": "most forward vertex of the neck / upper-torso ring (jugular notch)",
     "omphalion": "deepest point of the navel: mid-sagittal torso front, most recessed against its neighbours",
     "crotch": "lowest mid-sagittal lower-torso vertex",
@@ -304,6 +305,10 @@ def _compute_landmarks(v: np.ndarray, parts: np.ndarray, bones: list[str], adjac
     back_ring_y = y[neck_ring[z[neck_ring] < 0]].mean()
     nape = allv[mid & (z < 0) & ((parts == pi("neck")) | (parts == pi("upper_torso")))]
     lm["cervicale"] = argbest(nape, -np.abs(y - back_ring_y))
+    skull_ring = ring("head", "neck")
+    skull_back_y = y[skull_ring[z[skull_ring] < 0]].mean()
+    occiput = allv[mid & (z < 0) & ((parts == pi("head")) | (parts == pi("neck")))]
+    lm["nuchale"] = argbest(occiput, -np.abs(y - skull_back_y))
     lm["suprasternale"] = argbest(neck_ring, z)
     crotch_cands = allv[(parts == pi("lower_torso")) & mid]
     lm["crotch"] = argbest(crotch_cands, -y)

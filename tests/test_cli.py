@@ -76,3 +76,16 @@ def test_dataset_and_scan_commands(tmp_path):
     assert res.exit_code == 1 and "out of range" in res.output
     res = runner.invoke(app, ["dataset", "info", str(tmp_path / "nope.npz")])
     assert res.exit_code == 1 and "no dataset file" in res.output
+
+
+def test_measure_command(tmp_path, template):
+    import json
+
+    res = runner.invoke(app, ["template", "--out", str(tmp_path / "t.obj")])
+    assert res.exit_code == 0
+    res = runner.invoke(app, ["measure", str(tmp_path / "t.obj"), "--names", "stature", "--names", "waist", "--json"])
+    assert res.exit_code == 0, res.output
+    values = json.loads(res.output)["values"]
+    assert abs(values["stature"] - 100 * template.stature) < 0.01
+    res = runner.invoke(app, ["measure", str(tmp_path / "t.obj"), "--names", "statue"])
+    assert res.exit_code == 1 and "Did you mean stature" in res.output

@@ -3,7 +3,10 @@
 import springjax as sj
 
 EXPECTED = {
+    "MEASUREMENTS",
     "PART_NAMES",
+    "SEMANTIC_PARAMETERS",
+    "TAPE_MEASURES",
     "AssetError",
     "DatasetError",
     "PoissonSolver",
@@ -18,6 +21,7 @@ EXPECTED = {
     "evaluate_collapsed",
     "load_dataset",
     "load_template",
+    "measure",
     "read_scan",
     "reconstruct",
     "sample_population",

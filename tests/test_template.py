@@ -18,6 +18,7 @@ EXPECTED = {
     "opisthocranion": ({"head"}, (0.92, 0.96)),
     "cervicale": ({"neck", "upper_torso"}, (0.83, 0.87)),
     "suprasternale": ({"neck", "upper_torso"}, (0.80, 0.86)),
+    "nuchale": ({"head", "neck"}, (0.86, 0.91)),
     "omphalion": ({"lower_torso", "upper_torso"}, (0.57, 0.63)),
     "crotch": ({"lower_torso"}, (0.43, 0.49)),
     "ear_lateral_{s}": ({"head"}, (0.90, 0.95)),

@@ -1,0 +1,692 @@
+"""Differentiable body measurements: the paper's 23 semantic parameters and a tape-measure set.
+
+Every measurement is defined once, on the template, by landmarks and parts (the table
+:data:`MEASUREMENTS`, rendered in ``docs/measurements.md``), and evaluated in JAX on any
+vertex array in correspondence with the template — batched, jit-compiled, differentiable.
+
+Kinds:
+
+* **length** — Euclidean distance between landmarks, or a sum along a chain of them;
+* **height** — vertical distance (y) from the floor (the body's lowest vertex) or between
+  two landmarks;
+* **circumference** — what a tape reads: the perimeter of the *convex hull* of the body's
+  cross-section by a plane placed by landmarks on the current body (horizontal planes
+  :data:`PLANE_OFFSET` = 0.5 mm above the landmark height, see there), restricted to the
+  measurement's parts (one thigh, the upper torso, …). The section points are the crossings
+  of the plane with the parts' edges, x_e = a + t (b − a), t = d_a / (d_a − d_b), where
+  d = (x − p₀)·n is the signed distance to the plane; only edges whose ends lie on opposite
+  sides count (an end on the plane counts). The hull perimeter follows from Cauchy's formula,
+
+      P = ∫₀^{2π} h(θ) dθ,    h(θ) = max_e ⟨x_e − p₀, cos θ e₁ + sin θ e₂⟩,
+
+  evaluated with K equally spaced directions at half steps (K = 720; the rectangle rule is
+  exact to O(1/K²) on a hull; see ``benchmarks/measurements.py`` for the measured error).
+  The edge set is fixed, the plane moves with the body, so the measure follows the shape instead of a fixed vertex loop;
+  gradients flow through the crossing points that span the hull;
+* **breadth / depth** — the hull's extent across / along the body: h(0) + h(π) and
+  h(π/2) + h(3π/2) of the same section (the paper's "breadth" and "thickness");
+* **volume / weight** — the enclosed volume by the divergence theorem, V = Σ_f (a·(b×c))/6;
+  weight = density × V with the density a setting (default 1000 kg/m³, water: whole-body
+  densities are 985–1060 kg/m³, so this errs by at most ~6%).
+
+A **maximum** girth (maximum hip, maximum calf, maximum thigh) is the largest of the girths
+of several parallel planes spread over the stated range (a smooth-enough max: the gradient
+goes to the winning plane).
+"""
+
+import dataclasses
+import difflib
+from collections.abc import Sequence
+from functools import cache
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._typing import AnyArray
+from .template import Template, load_template
+
+__all__ = [
+    "MEASUREMENTS",
+    "SEMANTIC_PARAMETERS",
+    "TAPE_MEASURES",
+    "Measurement",
+    "measure",
+    "measurement_names",
+    "resolve_names",
+    "section_extents",
+]
+
+N_DIRECTIONS = 720
+# Horizontal planes sit this far above their landmark height. A plane through a landmark also
+# passes through its mirror vertex on a symmetric body, and the section of a polyhedral
+# surface is not differentiable where a vertex lies on the plane (the crossed edges change);
+# half a millimetre away it is smooth, and a girth changes by far less than that.
+PLANE_OFFSET = 5e-4
+DEFAULT_DENSITY = 1000.0  # kg/m³
+
+
+@dataclasses.dataclass(frozen=True)
+class Measurement:
+    """One measurement definition.
+
+    Attributes:
+        name: canonical name (snake_case).
+        kind: ``length``, ``height``, ``circumference``, ``breadth``, ``depth`` or ``weight``.
+        unit: ``m`` or ``kg``.
+        parts: the template parts the measurement belongs to (and, for sections, is cut from).
+        definition: the rule in words (rendered in the docs).
+        landmarks: landmarks used (a chain for lengths; the plane's anchors for sections).
+        plane: for sections, ``("horizontal", frac)`` — a horizontal plane at the height
+            ``y(l₀) + frac · (y(l₁) − y(l₀))`` of the first two landmarks (frac 0 with one
+            landmark) — or ``("axis", frac)`` — a plane normal to the segment l₀→l₁ through
+            the point at ``frac`` along it.
+        sweep: for maximum girths: (from, to, count) offsets of extra planes, as fractions of
+            the same landmark interval (horizontal) or of the axis.
+        aliases: other names users know it by.
+    """
+
+    name: str
+    kind: str
+    unit: str
+    parts: tuple[str, ...]
+    definition: str
+    landmarks: tuple[str, ...] = ()
+    plane: tuple[str, float] | None = None
+    sweep: tuple[float, float, int] | None = None
+    aliases: tuple[str, ...] = ()
+
+
+def _m(name, kind, parts, definition, landmarks=(), plane=None, sweep=None, aliases=(), unit="m"):
+    return Measurement(name, kind, unit, tuple(parts), definition, tuple(landmarks), plane, sweep, tuple(aliases))
+
+
+L, R = "_l", "_r"
+TORSO = ("upper_torso", "lower_torso")
+
+# The paper's Table I, in its order (L = 23). "check circumference" (21) is read as the
+# neck circumference. Sided ones are measured on the body's left.
+_SEMANTIC = [
+    _m("forearm_length", "length", ["forearm_l"], "radiale to stylion", ["radiale_l", "stylion_l"]),
+    _m("upper_arm_length", "length", ["upper_arm_l"], "acromion to radiale", ["acromion_l", "radiale_l"]),
+    _m("head_height", "height", ["head"], "vertical, chin (menton) to top of head", ["chin", "top_of_head"]),
+    _m(
+        "neck_height", "height", ["neck"], "vertical, cervicale to nuchale (back of the neck)", ["cervicale", "nuchale"]
+    ),
+    _m("thigh_length", "length", ["thigh_l"], "trochanter to lateral knee", ["trochanter_l", "knee_lateral_l"]),
+    _m(
+        "calf_length",
+        "length",
+        ["calf_l"],
+        "lateral knee to lateral malleolus",
+        ["knee_lateral_l", "lateral_malleolus_l"],
+    ),
+    _m("foot_length", "length", ["foot_l"], "heel to toe tip, in the floor plane", ["heel_l", "toe_tip_l"]),
+    _m(
+        "head_circumference",
+        "circumference",
+        ["head"],
+        "horizontal, at the glabella",
+        ["glabella"],
+        ("horizontal", 0.0),
+    ),
+    _m(
+        "upper_arm_circumference",
+        "circumference",
+        ["upper_arm_l"],
+        "normal to the upper arm, half-way acromion-radiale",
+        ["acromion_l", "radiale_l"],
+        ("axis", 0.5),
+        aliases=("biceps_circumference",),
+    ),
+    _m(
+        "forearm_circumference",
+        "circumference",
+        ["forearm_l"],
+        "normal to the forearm, 30% of the way radiale-stylion",
+        ["radiale_l", "stylion_l"],
+        ("axis", 0.3),
+    ),
+    _m(
+        "chest_breadth",
+        "breadth",
+        ["upper_torso"],
+        "width of the horizontal section at the bust point",
+        ["nipple_l"],
+        ("horizontal", 0.0),
+        aliases=("chest_circumference_breadth",),
+    ),
+    _m(
+        "chest_thickness",
+        "depth",
+        ["upper_torso"],
+        "depth of the horizontal section at the bust point",
+        ["nipple_l"],
+        ("horizontal", 0.0),
+        aliases=("chest_depth", "chest_circumference_thickness"),
+    ),
+    _m(
+        "waist_breadth",
+        "breadth",
+        TORSO,
+        "width of the horizontal section at the natural waist",
+        ["omphalion", "nipple_l"],
+        ("horizontal", 0.15),
+        aliases=("waist_circumference_breadth",),
+    ),
+    _m(
+        "waist_thickness",
+        "depth",
+        TORSO,
+        "depth of the horizontal section at the natural waist",
+        ["omphalion", "nipple_l"],
+        ("horizontal", 0.15),
+        aliases=("waist_depth", "waist_circumference_thickness"),
+    ),
+    _m(
+        "hip_breadth",
+        "breadth",
+        ("lower_torso", "thigh_l", "thigh_r"),
+        "width of the horizontal section at the buttock",
+        ["gluteal_l"],
+        ("horizontal", 0.0),
+        aliases=("hip_circumference_breadth",),
+    ),
+    _m(
+        "hip_thickness",
+        "depth",
+        ("lower_torso", "thigh_l", "thigh_r"),
+        "depth of the horizontal section at the buttock",
+        ["gluteal_l"],
+        ("horizontal", 0.0),
+        aliases=("hip_depth", "hip_circumference_thickness"),
+    ),
+    _m(
+        "thigh_circumference",
+        "circumference",
+        ["thigh_l"],
+        "horizontal, 2 cm below the crotch (left thigh)",
+        ["crotch", "knee_lateral_l"],
+        ("horizontal", 0.06),
+        aliases=("max_thigh_circumference",),
+    ),
+    _m(
+        "knee_circumference",
+        "circumference",
+        ["thigh_l", "calf_l"],
+        "horizontal, at the lateral knee",
+        ["knee_lateral_l"],
+        ("horizontal", 0.0),
+    ),
+    _m(
+        "calf_circumference",
+        "circumference",
+        ["calf_l"],
+        "maximum over horizontal planes 45-75% up from malleolus to knee",
+        ["lateral_malleolus_l", "knee_lateral_l"],
+        ("horizontal", 0.45),
+        (0.45, 0.75, 7),
+    ),
+    _m(
+        "ankle_circumference",
+        "circumference",
+        ["calf_l"],
+        "horizontal, 25% up from the malleolus to the knee (minimum leg)",
+        ["lateral_malleolus_l", "knee_lateral_l"],
+        ("horizontal", 0.25),
+    ),
+    _m(
+        "neck_circumference",
+        "circumference",
+        ["neck"],
+        "horizontal, half-way suprasternale-chin (the paper's 'check')",
+        ["suprasternale", "chin"],
+        ("horizontal", 0.5),
+        aliases=("check_circumference", "neck_girth"),
+    ),
+    _m(
+        "shoulder_breadth",
+        "length",
+        ["upper_torso"],
+        "acromion to acromion (biacromial)",
+        ["acromion_l", "acromion_r"],
+        aliases=("biacromial_breadth",),
+    ),
+    _m(
+        "upper_body_height",
+        "height",
+        TORSO,
+        "vertical, crotch to cervicale",
+        ["crotch", "cervicale"],
+        aliases=("torso_height",),
+    ),
+]
+
+_TAPE = [
+    _m(
+        "stature",
+        "height",
+        ["head", "foot_l", "foot_r"],
+        "vertical, floor to top of head",
+        ["top_of_head"],
+        aliases=("height", "body_height"),
+    ),
+    _m(
+        "weight",
+        "weight",
+        PART_ALL := (),
+        "enclosed volume x density (1000 kg/m³ by default)",
+        unit="kg",
+        aliases=("mass", "body_mass"),
+    ),
+    _m(
+        "chest_circumference",
+        "circumference",
+        ["upper_torso"],
+        "horizontal, at the bust point (arms excluded)",
+        ["nipple_l"],
+        ("horizontal", 0.0),
+        aliases=("bust_circumference", "chest", "bust", "chest_girth"),
+    ),
+    _m(
+        "underbust_circumference",
+        "circumference",
+        ["upper_torso"],
+        "horizontal, 35% of the way bust point to navel",
+        ["nipple_l", "omphalion"],
+        ("horizontal", 0.35),
+        aliases=("underbust",),
+    ),
+    _m(
+        "natural_waist_circumference",
+        "circumference",
+        TORSO,
+        "horizontal, 15% of the way navel to bust point",
+        ["omphalion", "nipple_l"],
+        ("horizontal", 0.15),
+        aliases=("waist_circumference", "waist", "natural_waist"),
+    ),
+    _m(
+        "belly_button_waist_circumference",
+        "circumference",
+        TORSO,
+        "horizontal, at the navel (omphalion)",
+        ["omphalion"],
+        ("horizontal", 0.0),
+        aliases=("omphalion_waist_circumference", "belly_waist"),
+    ),
+    _m(
+        "max_hip_circumference",
+        "circumference",
+        ("lower_torso", "thigh_l", "thigh_r"),
+        "maximum over horizontal planes from 40% below to 40% above the buttock point, of the crotch-buttock interval",
+        ["gluteal_l", "crotch"],
+        ("horizontal", 0.0),
+        (-0.4, 0.4, 9),
+        aliases=("hip_circumference", "hips", "hip"),
+    ),
+    _m(
+        "gluteal_hip_circumference",
+        "circumference",
+        ("lower_torso", "thigh_l", "thigh_r"),
+        "horizontal, at the buttock point",
+        ["gluteal_l"],
+        ("horizontal", 0.0),
+        aliases=("seat_circumference",),
+    ),
+    _m(
+        "max_thigh_circumference",
+        "circumference",
+        ["thigh_l"],
+        "horizontal, 2 cm below the crotch (left thigh)",
+        ["crotch", "knee_lateral_l"],
+        ("horizontal", 0.06),
+        aliases=("thigh",),
+    ),
+    _m(
+        "knee_girth",
+        "circumference",
+        ["thigh_l", "calf_l"],
+        "horizontal, at the lateral knee",
+        ["knee_lateral_l"],
+        ("horizontal", 0.0),
+        aliases=("knee",),
+    ),
+    _m(
+        "calf_girth",
+        "circumference",
+        ["calf_l"],
+        "maximum over horizontal planes 45-75% up from malleolus to knee",
+        ["lateral_malleolus_l", "knee_lateral_l"],
+        ("horizontal", 0.45),
+        (0.45, 0.75, 7),
+        aliases=("calf",),
+    ),
+    _m(
+        "ankle_girth",
+        "circumference",
+        ["calf_l"],
+        "horizontal, 25% up from the malleolus to the knee",
+        ["lateral_malleolus_l", "knee_lateral_l"],
+        ("horizontal", 0.25),
+        aliases=("ankle",),
+    ),
+    _m(
+        "upper_arm_girth",
+        "circumference",
+        ["upper_arm_l"],
+        "normal to the upper arm, half-way acromion-radiale",
+        ["acromion_l", "radiale_l"],
+        ("axis", 0.5),
+        aliases=("upper_arm", "arm_circumference"),
+    ),
+    _m(
+        "wrist_circumference",
+        "circumference",
+        ["forearm_l", "hand_l"],
+        "normal to the forearm, at the stylion",
+        ["radiale_l", "stylion_l"],
+        ("axis", 0.97),
+        aliases=("wrist",),
+    ),
+    _m(
+        "neck_girth_tape",
+        "circumference",
+        ["neck"],
+        "horizontal, half-way suprasternale-chin",
+        ["suprasternale", "chin"],
+        ("horizontal", 0.5),
+        aliases=("neck",),
+    ),
+    _m(
+        "across_back",
+        "breadth",
+        ["upper_torso"],
+        "width of the upper-torso section 3 cm above the armpits (straight)",
+        ["axilla_l", "acromion_l"],
+        ("horizontal", 0.25),
+        aliases=("back_width",),
+    ),
+    _m(
+        "arm_length",
+        "length",
+        ["upper_arm_l", "forearm_l"],
+        "acromion - radiale - stylion (a chain)",
+        ["acromion_l", "radiale_l", "stylion_l"],
+        aliases=("sleeve_length", "shoulder_elbow_wrist"),
+    ),
+    _m(
+        "shoulder_to_mid_hand",
+        "length",
+        ["upper_arm_l", "forearm_l", "hand_l"],
+        "acromion - radiale - stylion, then half-way stylion-dactylion",
+        ["acromion_l", "radiale_l", "stylion_l", "dactylion_l"],
+    ),
+    _m(
+        "inseam",
+        "height",
+        ["lower_torso"],
+        "vertical, floor to crotch",
+        ["crotch"],
+        aliases=("crotch_height", "inside_leg"),
+    ),
+    _m(
+        "outer_waist_to_floor",
+        "height",
+        ["lower_torso"],
+        "vertical, floor to the iliac crest (side waist)",
+        ["iliac_crest_l"],
+        aliases=("waist_height",),
+    ),
+    _m("neck_to_gluteal_hip", "height", TORSO, "vertical, buttock point to cervicale", ["gluteal_l", "cervicale"]),
+    _m(
+        "natural_waist_rise",
+        "height",
+        ["lower_torso"],
+        "vertical, crotch to the natural waist plane",
+        ["crotch", "omphalion", "nipple_l"],
+        aliases=("waist_rise",),
+    ),
+]
+del PART_ALL
+
+SEMANTIC_PARAMETERS: tuple[str, ...] = tuple(m.name for m in _SEMANTIC)
+TAPE_MEASURES: tuple[str, ...] = tuple(m.name for m in _TAPE)
+MEASUREMENTS: dict[str, Measurement] = {m.name: m for m in (*_SEMANTIC, *_TAPE)}
+_ALIASES = {a: m.name for m in MEASUREMENTS.values() for a in (m.name, *m.aliases)}
+
+
+def measurement_names(group: str = "all") -> tuple[str, ...]:
+    """Canonical names: ``"semantic"`` (the paper's 23, in order), ``"tape"``, or ``"all"``."""
+    if group == "semantic":
+        return SEMANTIC_PARAMETERS
+    if group == "tape":
+        return TAPE_MEASURES
+    if group == "all":
+        return tuple(MEASUREMENTS)
+    raise ValueError(f"group must be 'semantic', 'tape' or 'all', got {group!r}")
+
+
+def resolve_names(names: str | Sequence[str] | None) -> tuple[str, ...]:
+    """Canonical names for ``names`` (aliases accepted); unknown names suggest the nearest."""
+    if names is None:
+        return tuple(MEASUREMENTS)
+    if isinstance(names, str):
+        names = [names]
+    out = []
+    for n in names:
+        key = str(n).strip().lower().replace("-", "_").replace(" ", "_")
+        if key not in _ALIASES:
+            close = difflib.get_close_matches(key, list(_ALIASES), n=3, cutoff=0.5)
+            hint = f" Did you mean {', '.join(close)}?" if close else ""
+            raise ValueError(f"unknown measurement {n!r}.{hint} See springjax.measurements.measurement_names().")
+        out.append(_ALIASES[key])
+    return tuple(dict.fromkeys(out))
+
+
+# ---- the section machinery ------------------------------------------------------------------
+
+
+def section_extents(
+    vertices: jax.Array,
+    edges: np.ndarray,
+    origin: jax.Array,
+    normal: jax.Array,
+    reference: jax.Array,
+    n_directions: int = N_DIRECTIONS,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Hull perimeter, breadth and depth of the section of ``edges`` by a plane (Cauchy's formula).
+
+    Args:
+        vertices: (V, 3) positions.
+        edges: (E, 2) candidate edges (vertex indices).
+        origin: (3,) a point of the plane; normal: (3,) its normal (any length).
+        reference: (3,) direction of the in-plane axis e₁ (breadth is measured along e₁, depth
+            along e₂ = n × e₁); projected onto the plane and normalised.
+
+    Returns:
+        ``(perimeter, breadth, depth)`` of the convex hull of the crossing points (metres).
+        With fewer than two crossings the result is 0.
+    """
+    n = normal / jnp.linalg.norm(normal)
+    e1 = reference - jnp.dot(reference, n) * n
+    e1 = e1 / jnp.linalg.norm(e1)
+    e2 = jnp.cross(n, e1)
+    a, b = vertices[edges[:, 0]], vertices[edges[:, 1]]
+    da, db = (a - origin) @ n, (b - origin) @ n
+    # Half-open sides: an end exactly on the plane counts as a crossing. Planes placed at a
+    # landmark's height pass through that landmark's vertex, which is often the extreme point
+    # of the section (the buttock point for the hip depth); a strict test would drop it.
+    crosses = (da > 0) != (db > 0)
+    denom = jnp.where(crosses, da - db, 1.0)
+    t = jnp.where(crosses, da / denom, 0.5)
+    p = a + t[:, None] * (b - a) - origin
+    q = jnp.stack([p @ e1, p @ e2], axis=1)  # (E, 2)
+    # Directions at half steps: on a mirror-symmetric body the axis directions are normal to
+    # hull edges joining mirrored points (across the bust, say), where the support function
+    # has a kink; sampling beside them keeps the discrete integral differentiable.
+    theta = (jnp.arange(n_directions, dtype=vertices.dtype) + 0.5) * (2 * jnp.pi / n_directions)
+    u = jnp.concatenate(
+        [
+            jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1),
+            jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], dtype=vertices.dtype),
+        ]
+    ).astype(q.dtype)
+    # Elementwise (not q @ u.T) so XLA fuses it into the max: no (E, K) array is stored.
+    proj = jnp.where(crosses[:, None], q[:, :1] * u[:, 0] + q[:, 1:] * u[:, 1], -jnp.inf)
+    h = jnp.max(proj, axis=0)
+    valid = jnp.sum(crosses) >= 2
+    h = jnp.where(valid, h, 0.0)
+    perimeter = jnp.sum(h[:n_directions]) * (2 * jnp.pi / n_directions)
+    axes = h[n_directions:]
+    return perimeter, axes[0] + axes[2], axes[1] + axes[3]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Compiled:
+    """Index arrays of every measurement on one template (built once)."""
+
+    landmark_index: dict[str, int]
+    edges: dict[str, np.ndarray]
+    faces: np.ndarray
+
+
+@cache
+def _compiled(template: Template) -> _Compiled:
+    edges = {}
+    for m in MEASUREMENTS.values():
+        if m.plane is None:
+            continue
+        sel = np.isin(template.face_parts, [template.part_index(p) for p in m.parts])
+        f = template.faces[sel]
+        e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+        e.sort(axis=1)
+        edges[m.name] = np.unique(e, axis=0).astype(np.int32)
+    return _Compiled(dict(template.landmarks), edges, np.asarray(template.faces))
+
+
+def _section(v, m: Measurement, c: _Compiled):
+    lm = [v[c.landmark_index[n]] for n in m.landmarks]
+    up = jnp.array([0.0, 1.0, 0.0], dtype=v.dtype)
+    x_axis = jnp.array([1.0, 0.0, 0.0], dtype=v.dtype)
+    mode, frac = m.plane
+    fracs = [frac] if m.sweep is None else [float(x) for x in np.linspace(*m.sweep)]  # weak-typed scalars
+    outs = []
+    for fr in fracs:
+        if mode == "horizontal":
+            y = lm[0][1] if len(lm) == 1 or fr == 0 else lm[0][1] + fr * (lm[1][1] - lm[0][1])
+            y = y + PLANE_OFFSET
+            if len(lm) == 1 and m.sweep is not None:
+                raise ValueError(f"{m.name}: a sweep needs two landmarks")
+            # Perimeter, breadth and depth do not depend on where in the plane the origin is.
+            origin = jnp.zeros(3, dtype=v.dtype).at[1].set(y)
+            normal, ref = up, x_axis
+        else:
+            axis = lm[1] - lm[0]
+            origin = lm[0] + fr * axis
+            # e₁ across the limb, in the plane spanned by the limb axis and the vertical.
+            normal, ref = axis, jnp.cross(axis, jnp.array([0.0, 0.0, 1.0], dtype=v.dtype))
+        outs.append(section_extents(v, c.edges[m.name], origin, normal, ref))
+    per = jnp.stack([o[0] for o in outs])
+    best = jnp.argmax(per)
+    return per[best], jnp.stack([o[1] for o in outs])[best], jnp.stack([o[2] for o in outs])[best]
+
+
+def _evaluate_one(v, m: Measurement, c: _Compiled, density):
+    lm = {n: v[c.landmark_index[n]] for n in m.landmarks}
+    floor = jnp.min(v[:, 1])
+    if m.kind == "weight":
+        f = c.faces
+        a, b, cc = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        return density * jnp.sum(jnp.einsum("ij,ij->i", a, jnp.cross(b, cc))) / 6.0
+    if m.kind in ("circumference", "breadth", "depth"):
+        per, breadth, depth = _section(v, m, c)
+        return {"circumference": per, "breadth": breadth, "depth": depth}[m.kind]
+    pts = [lm[n] for n in m.landmarks]
+    if m.kind == "height":
+        if m.name == "natural_waist_rise":
+            waist = lm["omphalion"][1] + 0.15 * (lm["nipple_l"][1] - lm["omphalion"][1])
+            return waist - lm["crotch"][1]
+        if len(pts) == 1:
+            return pts[0][1] - floor
+        return pts[1][1] - pts[0][1]
+    if m.name == "foot_length":
+        d = pts[1] - pts[0]
+        return jnp.sqrt(d[0] ** 2 + d[2] ** 2)
+    if m.name == "shoulder_to_mid_hand":
+        chain = sum(jnp.linalg.norm(pts[i + 1] - pts[i]) for i in range(2))
+        return chain + 0.5 * jnp.linalg.norm(pts[3] - pts[2])
+    return sum(jnp.linalg.norm(pts[i + 1] - pts[i]) for i in range(len(pts) - 1))
+
+
+@cache
+def _measure_fn(names: tuple[str, ...], template: Template):
+    c = _compiled(template)
+    ms = [MEASUREMENTS[n] for n in names]
+
+    def one(v, density):
+        return jnp.stack([_evaluate_one(v, m, c, density) for m in ms])
+
+    return jax.jit(one)
+
+
+def _check(vertices, template: Template):
+    shape = jnp.shape(vertices)
+    if len(shape) < 2 or shape[-2:] != (template.n_vertices, 3):
+        raise ValueError(f"vertices must have shape (..., {template.n_vertices}, 3) to match the template, got {shape}")
+    if isinstance(vertices, jax.core.Tracer):
+        return
+    v = np.asarray(vertices)
+    if not np.issubdtype(v.dtype, np.floating):
+        raise ValueError(f"vertices must be floating point, got {v.dtype}")
+    if not np.isfinite(v).all():
+        raise ValueError("vertices contain NaN or Inf values")
+    height = v[..., 1].max(axis=-1) - v[..., 1].min(axis=-1)
+    if (height > 3.0).any() or (height < 0.3).any():
+        bad = float(np.ravel(height)[np.argmax(np.abs(np.log(np.ravel(height) / 1.7)))])
+        unit = " (millimetres? springjax works in metres: divide by 1000)" if bad > 500 else ""
+        unit = unit or (" (centimetres? divide by 100)" if bad > 30 else "")
+        raise ValueError(f"a body is {bad:g} tall, which looks like the wrong unit{unit}; expected metres")
+
+
+def measure(
+    vertices: AnyArray,
+    names: str | Sequence[str] | None = None,
+    *,
+    density: float | int = DEFAULT_DENSITY,
+    template: Template | None = None,
+) -> dict[str, jax.Array]:
+    """Measure bodies in correspondence with the template.
+
+    Args:
+        vertices: (…, V, 3) in metres; any leading batch dimensions.
+        names: measurement names or aliases (see :data:`MEASUREMENTS`); all by default.
+        density: body density for ``weight``, kg/m³.
+        template: the template the vertices correspond to (the default template).
+
+    Returns:
+        ``{name: (…) array}`` in metres (weight in kilograms), in the order asked.
+
+    Raises:
+        ValueError: wrong shape, NaN, a unit that looks wrong, unknown names.
+
+    Example:
+        >>> m = measure(pop.vertices, ["stature", "waist"])
+        >>> m["natural_waist_circumference"].shape
+        (3000,)
+    """
+    t = template or load_template()
+    _check(vertices, t)
+    if not 100 <= float(density) <= 5000:
+        raise ValueError(f"density must be in kg/m³ (a body is about 1000), got {density}")
+    canon = resolve_names(names)
+    v = jnp.asarray(vertices)
+    if not jnp.issubdtype(v.dtype, jnp.floating):
+        v = v.astype(jnp.float32)
+    fn = _measure_fn(canon, t)
+    d = jnp.asarray(density, dtype=v.dtype)
+    lead = v.shape[:-2]
+    flat = v.reshape(-1, t.n_vertices, 3)
+    # Bodies go through in small groups (lax.map) so memory stays bounded for any batch.
+    vals = jax.lax.map(lambda x: fn(x, d), flat, batch_size=8).reshape(*lead, len(canon))
+    return {n: vals[..., i] for i, n in enumerate(canon)}

@@ -1,0 +1,199 @@
+"""Measurements: analytic shapes, agreement with the trimesh reference, gradients, transforms, errors."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from springjax import measurements as M
+from springjax._reference import reference_section
+from springjax.population import sample_population
+
+TOL_ANALYTIC = 5e-4  # 0.5 mm, the issue's bound for analytic shapes
+TOL_REFERENCE = 1e-3  # 1 mm against the trimesh/ConvexHull reference
+
+SECTIONS = [n for n, m in M.MEASUREMENTS.items() if m.plane is not None]
+
+
+def _tube(profile, heights):
+    """A closed-side tube mesh: rings of 2-D ``profile`` points (k, 2) in x-z at ``heights``."""
+    k = len(profile)
+    v = np.array([[x, y, z] for y in heights for x, z in profile])
+    faces = []
+    for r in range(len(heights) - 1):
+        for i in range(k):
+            a, b = r * k + i, r * k + (i + 1) % k
+            c, d = a + k, b + k
+            faces += [[a, b, d], [a, d, c]]
+    f = np.array(faces)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e.sort(axis=1)
+    return jnp.asarray(v), np.unique(e, axis=0)
+
+
+def _cut(v, edges, y=0.37):
+    up, x = jnp.array([0.0, 1.0, 0.0]), jnp.array([1.0, 0.0, 0.0])
+    return [float(a) for a in M.section_extents(v, edges, jnp.array([0.0, y, 0.0]), up, x)]
+
+
+def test_cylinder():
+    r, k = 0.15, 200  # 200 segments: the polygon is 0.04 mm shorter than the circle
+    th = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    v, e = _tube(np.stack([r * np.cos(th), r * np.sin(th)], 1), np.linspace(0, 1, 30))
+    per, breadth, depth = _cut(v, e)
+    assert per == pytest.approx(2 * np.pi * r, abs=TOL_ANALYTIC)
+    assert breadth == pytest.approx(2 * r, abs=TOL_ANALYTIC) and depth == pytest.approx(2 * r, abs=TOL_ANALYTIC)
+
+
+def test_elliptic_cylinder():
+    a, b, k = 0.16, 0.10, 240
+    th = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    v, e = _tube(np.stack([a * np.cos(th), b * np.sin(th)], 1), np.linspace(0, 1, 30))
+    h = ((a - b) / (a + b)) ** 2
+    ramanujan = np.pi * (a + b) * (1 + 3 * h / (10 + np.sqrt(4 - 3 * h)))
+    per, breadth, depth = _cut(v, e)
+    assert per == pytest.approx(ramanujan, abs=TOL_ANALYTIC)
+    assert breadth == pytest.approx(2 * a, abs=TOL_ANALYTIC) and depth == pytest.approx(2 * b, abs=TOL_ANALYTIC)
+
+
+def test_box():
+    w, d, n = 0.30, 0.20, 20
+    side = np.linspace(0, 1, n, endpoint=False)
+    ring = np.concatenate([
+        np.stack([-w / 2 + w * side, np.full(n, -d / 2)], 1),
+        np.stack([np.full(n, w / 2), -d / 2 + d * side], 1),
+        np.stack([w / 2 - w * side, np.full(n, d / 2)], 1),
+        np.stack([np.full(n, -w / 2), d / 2 - d * side], 1),
+    ])  # fmt: skip
+    v, e = _tube(ring, np.linspace(0, 1, 10))
+    per, breadth, depth = _cut(v, e)
+    assert per == pytest.approx(2 * (w + d), abs=TOL_ANALYTIC)
+    assert breadth == pytest.approx(w, abs=TOL_ANALYTIC) and depth == pytest.approx(d, abs=TOL_ANALYTIC)
+
+
+def test_concave_section_reads_like_a_tape():
+    # A star-shaped (concave) section: the tape spans the hull, not the star's long outline.
+    k = 400
+    th = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    rad = 0.15 + 0.03 * np.cos(5 * th)
+    v, e = _tube(np.stack([rad * np.cos(th), rad * np.sin(th)], 1), np.linspace(0, 1, 8))
+    per = _cut(v, e, y=0.5)[0]
+    outline = np.sum(
+        np.linalg.norm(np.diff(np.stack([rad * np.cos(th), rad * np.sin(th)], 1), axis=0, append=[[0.18, 0]]), axis=1)
+    )
+    assert per < outline - 0.05
+    from scipy.spatial import ConvexHull
+
+    assert per == pytest.approx(ConvexHull(np.stack([rad * np.cos(th), rad * np.sin(th)], 1)).area, abs=TOL_ANALYTIC)
+
+
+@pytest.fixture(scope="module")
+def bodies():
+    return sample_population(8, seed=11).vertices
+
+
+@pytest.fixture(scope="module")
+def measured(bodies):
+    return M.measure(bodies, SECTIONS)
+
+
+def test_sections_agree_with_reference(template, bodies, measured):
+    for i in range(len(bodies)):
+        for name in SECTIONS:
+            per, breadth, depth = reference_section(bodies[i], name, template)
+            kind = M.MEASUREMENTS[name].kind
+            ref = {"circumference": per, "breadth": breadth, "depth": depth}[kind]
+            assert float(measured[name][i]) == pytest.approx(ref, abs=TOL_REFERENCE), name
+
+
+def test_template_values_are_sensible(template):
+    m = {k: float(v) for k, v in M.measure(template.vertices).items()}
+    assert m["stature"] == pytest.approx(template.stature, abs=1e-6)
+    assert 45 < m["weight"] < 70
+    assert 0.5 < m["head_circumference"] < 0.62
+    assert m["chest_circumference"] > m["natural_waist_circumference"]
+    assert m["max_hip_circumference"] >= m["gluteal_hip_circumference"] - 1e-9
+    assert m["calf_circumference"] > m["ankle_circumference"]
+    assert 0.4 < m["inseam"] / m["stature"] < 0.5
+    assert all(v > 0 for v in m.values())
+
+
+def test_weight_is_volume_times_density(template):
+    import trimesh
+
+    vol = trimesh.Trimesh(template.vertices, template.faces).volume
+    assert float(M.measure(template.vertices, "weight")["weight"]) == pytest.approx(1000 * vol, rel=1e-9)
+    assert float(M.measure(template.vertices, "weight", density=1050)["weight"]) == pytest.approx(1050 * vol, rel=1e-9)
+
+
+def test_scaling_is_linear(template):
+    m1 = M.measure(template.vertices, ["stature", "chest_circumference", "forearm_length", "weight"])
+    m2 = M.measure(template.vertices * 1.1, ["stature", "chest_circumference", "forearm_length", "weight"])
+    for k in ("stature", "forearm_length"):
+        assert float(m2[k]) == pytest.approx(1.1 * float(m1[k]), rel=1e-6)
+    # The horizontal plane sits PLANE_OFFSET (not 1.1 x PLANE_OFFSET) above its landmark.
+    assert float(m2["chest_circumference"]) == pytest.approx(1.1 * float(m1["chest_circumference"]), rel=1e-3)
+    assert float(m2["weight"]) == pytest.approx(1.331 * float(m1["weight"]), rel=1e-6)
+
+
+def test_batched_jit_and_shapes(bodies, measured):
+    names = ["chest_circumference", "stature"]
+    batched = M.measure(bodies[:2], names)
+    for i in range(2):
+        single = M.measure(bodies[i], names)
+        for n in names:
+            np.testing.assert_allclose(batched[n][i], single[n], rtol=1e-6)
+    jitted = jax.jit(lambda v: M.measure(v, names)["chest_circumference"])(jnp.asarray(bodies[:2]))
+    np.testing.assert_allclose(jitted, batched["chest_circumference"], rtol=1e-6)
+    assert M.measure(bodies.reshape(2, 4, -1, 3), "stature")["stature"].shape == (2, 4)
+
+
+def test_gradients_finite_and_match_differences(bodies):
+    names = list(M.MEASUREMENTS)
+    v = jnp.asarray(bodies[0], dtype=jnp.float64)
+
+    def total(x):
+        m = M.measure(x, names)
+        return sum(m[n] for n in names)
+
+    g = jax.grad(total)(v)
+    assert bool(jnp.isfinite(g).all())
+    direction = jnp.asarray(np.random.default_rng(0).normal(size=v.shape))
+    for name in ("chest_circumference", "forearm_length", "weight", "stature", "hip_thickness"):
+        f = lambda x, n=name: M.measure(x, n)[n]  # noqa: E731
+        _, tangent = jax.jvp(f, (v,), (direction,))
+        eps = 1e-7
+        fd = (f(v + eps * direction) - f(v - eps * direction)) / (2 * eps)
+        assert float(tangent) == pytest.approx(float(fd), rel=1e-4, abs=1e-6), name
+
+
+def test_names_and_aliases():
+    assert len(M.SEMANTIC_PARAMETERS) == 23
+    assert M.SEMANTIC_PARAMETERS[0] == "forearm_length" and M.SEMANTIC_PARAMETERS[-1] == "upper_body_height"
+    assert M.resolve_names(["waist", "Chest", "check circumference"]) == (
+        "natural_waist_circumference",
+        "chest_circumference",
+        "neck_circumference",
+    )
+    with pytest.raises(
+        ValueError, match=r"unknown measurement 'wasit_circumference'\. Did you mean waist_circumference"
+    ):
+        M.resolve_names("wasit_circumference")
+
+
+def test_bad_inputs(template):
+    v = template.vertices
+    with pytest.raises(ValueError, match=r"shape \(\.\.\., 13380, 3\)"):
+        M.measure(v[:100])
+    bad = v.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        M.measure(bad)
+    with pytest.raises(ValueError, match="millimetres"):
+        M.measure(v * 1000)
+    with pytest.raises(ValueError, match="centimetres"):
+        M.measure(v * 100)
+    with pytest.raises(ValueError, match="wrong unit"):
+        M.measure(v * 0.1)
+    with pytest.raises(ValueError, match="density must be in kg/m³"):
+        M.measure(v, "weight", density=1.0)
