@@ -28,7 +28,7 @@ def main():
     t = sj.load_template()
     v = sample_population(args.n, seed=123).vertices.astype(np.float64)
     names = [n for n, m in MEASUREMENTS.items() if m.plane is not None]
-    measure(v[:2], names)  # compile
+    jax.block_until_ready(measure(v, names))  # compile for this batch shape first
     t0 = time.perf_counter()
     got = {k: np.asarray(x) for k, x in measure(v, names).items()}
     jax_s = time.perf_counter() - t0

@@ -10,21 +10,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull
 
-from .measurements import MEASUREMENTS, PLANE_OFFSET
+from .measurements import MEASUREMENTS, _planes
 from .template import Template
-
-
-def _planes(v: np.ndarray, m, t: Template):
-    lm = [v[t.landmarks[n]] for n in m.landmarks]
-    mode, frac = m.plane
-    fracs = [frac] if m.sweep is None else list(np.linspace(*m.sweep))
-    for fr in fracs:
-        if mode == "horizontal":
-            y = (lm[0][1] if len(lm) == 1 else lm[0][1] + fr * (lm[1][1] - lm[0][1])) + PLANE_OFFSET
-            yield np.array([0.0, y, 0.0]), np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])
-        else:
-            axis = lm[1] - lm[0]
-            yield lm[0] + fr * axis, axis, np.cross(axis, [0.0, 0.0, 1.0])
 
 
 def reference_section(vertices: np.ndarray, name: str, template: Template) -> tuple[float, float, float]:
@@ -34,7 +21,8 @@ def reference_section(vertices: np.ndarray, name: str, template: Template) -> tu
     faces = template.faces[np.isin(template.face_parts, [template.part_index(p) for p in m.parts])]
     sub = trimesh.Trimesh(v, faces, process=False)
     best = (-1.0, 0.0, 0.0)
-    for origin, normal, ref in _planes(v, m, template):
+    # The plane rule is the measurement's definition, shared; the slicing and hull are not.
+    for origin, normal, ref in _planes([v[template.landmarks[n]] for n in m.landmarks], m, np):
         n = normal / np.linalg.norm(normal)
         e1 = ref - (ref @ n) * n
         e1 /= np.linalg.norm(e1)

@@ -494,6 +494,7 @@ def section_extents(
     normal: jax.Array,
     reference: jax.Array,
     n_directions: int = N_DIRECTIONS,
+    max_crossings: int = 256,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Hull perimeter, breadth and depth of the section of ``edges`` by a plane (Cauchy's formula).
 
@@ -506,7 +507,8 @@ def section_extents(
 
     Returns:
         ``(perimeter, breadth, depth)`` of the convex hull of the crossing points (metres).
-        With fewer than two crossings the result is 0.
+        With fewer than two crossings the result is 0; with more than ``max_crossings``
+        crossing edges it is NaN (see the comment in the code).
     """
     n = normal / jnp.linalg.norm(normal)
     e1 = reference - jnp.dot(reference, n) * n
@@ -518,6 +520,15 @@ def section_extents(
     # landmark's height pass through that landmark's vertex, which is often the extreme point
     # of the section (the buttock point for the hip depth); a strict test would drop it.
     crosses = (da > 0) != (db > 0)
+    if len(edges) > max_crossings:
+        # Only crossing edges matter, ~50-170 of the 400-12,000 candidates (measured over
+        # 200 population bodies): keep max_crossings of them before scanning the directions.
+        # More crossings than that would lose hull points, so the result turns NaN instead.
+        n_cross = jnp.sum(crosses)
+        _, keep = jax.lax.top_k(crosses.astype(vertices.dtype), max_crossings)
+        a, b, da, db, crosses = a[keep], b[keep], da[keep], db[keep], crosses[keep]
+    else:
+        n_cross = jnp.sum(crosses)
     denom = jnp.where(crosses, da - db, 1.0)
     t = jnp.where(crosses, da / denom, 0.5)
     p = a + t[:, None] * (b - a) - origin
@@ -539,7 +550,45 @@ def section_extents(
     h = jnp.where(valid, h, 0.0)
     perimeter = jnp.sum(h[:n_directions]) * (2 * jnp.pi / n_directions)
     axes = h[n_directions:]
-    return perimeter, axes[0] + axes[2], axes[1] + axes[3]
+    overflow = n_cross > max_crossings
+    nan = jnp.asarray(jnp.nan, dtype=perimeter.dtype)
+    return tuple(jnp.where(overflow, nan, x) for x in (perimeter, axes[0] + axes[2], axes[1] + axes[3]))
+
+
+# Candidate edges of a section are those of its parts within this distance of the plane(s)
+# on the template (or crossing them). Planes are placed by landmarks, so on a body in
+# correspondence they cut close to the same ring of edges; 4 cm is several rings of slack.
+# The trimesh reference, which slices the whole parts, checks that nothing is lost.
+SECTION_BAND = 0.12
+
+
+def _section_key(m: Measurement) -> tuple:
+    return (m.parts, m.landmarks, m.plane, m.sweep)
+
+
+def _planes(lm: list, m: Measurement, xp) -> list[tuple]:
+    """(origin, normal, in-plane reference) of each plane of a section measurement.
+
+    ``lm`` holds the positions of ``m.landmarks``; ``xp`` is ``numpy`` or ``jax.numpy``.
+    """
+    mode, frac = m.plane
+    fracs = [frac] if m.sweep is None else [float(x) for x in np.linspace(*m.sweep)]  # weak-typed scalars
+    if mode == "horizontal" and len(lm) == 1 and m.sweep is not None:
+        raise ValueError(f"{m.name}: a sweep needs two landmarks")
+    dtype = lm[0].dtype
+    out = []
+    for fr in fracs:
+        if mode == "horizontal":
+            y = lm[0][1] if len(lm) == 1 or fr == 0 else lm[0][1] + fr * (lm[1][1] - lm[0][1])
+            y = y + PLANE_OFFSET
+            # Perimeter, breadth and depth do not depend on where in the plane the origin is.
+            origin = xp.zeros(3, dtype=dtype).at[1].set(y) if xp is jnp else np.array([0.0, y, 0.0])
+            out.append((origin, xp.array([0.0, 1.0, 0.0], dtype=dtype), xp.array([1.0, 0.0, 0.0], dtype=dtype)))
+        else:
+            axis = lm[1] - lm[0]
+            # e₁ across the limb, in the plane spanned by the limb axis and the vertical.
+            out.append((lm[0] + fr * axis, axis, xp.cross(axis, xp.array([0.0, 0.0, 1.0], dtype=dtype))))
+    return out
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -547,52 +596,45 @@ class _Compiled:
     """Index arrays of every measurement on one template (built once)."""
 
     landmark_index: dict[str, int]
-    edges: dict[str, np.ndarray]
+    section_edges: dict[tuple, np.ndarray]
     faces: np.ndarray
 
 
 @cache
 def _compiled(template: Template) -> _Compiled:
+    v = np.asarray(template.vertices, dtype=np.float64)
     edges = {}
     for m in MEASUREMENTS.values():
-        if m.plane is None:
+        key = _section_key(m)
+        if m.plane is None or key in edges:
             continue
         sel = np.isin(template.face_parts, [template.part_index(p) for p in m.parts])
         f = template.faces[sel]
         e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
         e.sort(axis=1)
-        edges[m.name] = np.unique(e, axis=0).astype(np.int32)
+        e = np.unique(e, axis=0)
+        keep = np.zeros(len(e), dtype=bool)
+        for origin, normal, _ in _planes([v[template.landmarks[n]] for n in m.landmarks], m, np):
+            d = (v - origin) @ (normal / np.linalg.norm(normal))
+            da, db = d[e[:, 0]], d[e[:, 1]]
+            keep |= (np.minimum(np.abs(da), np.abs(db)) < SECTION_BAND) | ((da > 0) != (db > 0))
+        edges[key] = e[keep].astype(np.int32)
     return _Compiled(dict(template.landmarks), edges, np.asarray(template.faces))
 
 
 def _section(v, m: Measurement, c: _Compiled):
+    """(perimeter, breadth, depth) of a section measurement; the largest girth for sweeps."""
     lm = [v[c.landmark_index[n]] for n in m.landmarks]
-    up = jnp.array([0.0, 1.0, 0.0], dtype=v.dtype)
-    x_axis = jnp.array([1.0, 0.0, 0.0], dtype=v.dtype)
-    mode, frac = m.plane
-    fracs = [frac] if m.sweep is None else [float(x) for x in np.linspace(*m.sweep)]  # weak-typed scalars
-    outs = []
-    for fr in fracs:
-        if mode == "horizontal":
-            y = lm[0][1] if len(lm) == 1 or fr == 0 else lm[0][1] + fr * (lm[1][1] - lm[0][1])
-            y = y + PLANE_OFFSET
-            if len(lm) == 1 and m.sweep is not None:
-                raise ValueError(f"{m.name}: a sweep needs two landmarks")
-            # Perimeter, breadth and depth do not depend on where in the plane the origin is.
-            origin = jnp.zeros(3, dtype=v.dtype).at[1].set(y)
-            normal, ref = up, x_axis
-        else:
-            axis = lm[1] - lm[0]
-            origin = lm[0] + fr * axis
-            # e₁ across the limb, in the plane spanned by the limb axis and the vertical.
-            normal, ref = axis, jnp.cross(axis, jnp.array([0.0, 0.0, 1.0], dtype=v.dtype))
-        outs.append(section_extents(v, c.edges[m.name], origin, normal, ref))
+    edges = c.section_edges[_section_key(m)]
+    outs = [section_extents(v, edges, o, n, r) for o, n, r in _planes(lm, m, jnp)]
+    if len(outs) == 1:
+        return outs[0]
     per = jnp.stack([o[0] for o in outs])
     best = jnp.argmax(per)
     return per[best], jnp.stack([o[1] for o in outs])[best], jnp.stack([o[2] for o in outs])[best]
 
 
-def _evaluate_one(v, m: Measurement, c: _Compiled, density):
+def _evaluate_one(v, m: Measurement, c: _Compiled, density, sections: dict):
     lm = {n: v[c.landmark_index[n]] for n in m.landmarks}
     floor = jnp.min(v[:, 1])
     if m.kind == "weight":
@@ -600,7 +642,10 @@ def _evaluate_one(v, m: Measurement, c: _Compiled, density):
         a, b, cc = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
         return density * jnp.sum(jnp.einsum("ij,ij->i", a, jnp.cross(b, cc))) / 6.0
     if m.kind in ("circumference", "breadth", "depth"):
-        per, breadth, depth = _section(v, m, c)
+        key = _section_key(m)
+        if key not in sections:  # circumference, breadth and depth of one plane: one section
+            sections[key] = _section(v, m, c)
+        per, breadth, depth = sections[key]
         return {"circumference": per, "breadth": breadth, "depth": depth}[m.kind]
     pts = [lm[n] for n in m.landmarks]
     if m.kind == "height":
@@ -625,9 +670,16 @@ def _measure_fn(names: tuple[str, ...], template: Template):
     ms = [MEASUREMENTS[n] for n in names]
 
     def one(v, density):
-        return jnp.stack([_evaluate_one(v, m, c, density) for m in ms])
+        sections: dict = {}
+        return jnp.stack([_evaluate_one(v, m, c, density, sections) for m in ms])
 
-    return jax.jit(one)
+    def batched(flat, density):
+        # Bodies go through in small groups (lax.map) so memory stays bounded for any batch.
+        return jax.lax.map(lambda x: one(x, density), flat, batch_size=8)
+
+    # Compiled once per (names, template) and batch shape; lax.map outside jit would re-trace
+    # and recompile on every call (measured: 560 ms per body instead of a few).
+    return jax.jit(batched)
 
 
 def _check(vertices, template: Template):
@@ -687,6 +739,11 @@ def measure(
     d = jnp.asarray(density, dtype=v.dtype)
     lead = v.shape[:-2]
     flat = v.reshape(-1, t.n_vertices, 3)
-    # Bodies go through in small groups (lax.map) so memory stays bounded for any batch.
-    vals = jax.lax.map(lambda x: fn(x, d), flat, batch_size=8).reshape(*lead, len(canon))
+    vals = fn(flat, d).reshape(*lead, len(canon))
+    if not isinstance(vals, jax.core.Tracer) and bool(jnp.isnan(vals).any()):
+        bad = [n for i, n in enumerate(canon) if bool(jnp.isnan(vals[..., i]).any())]
+        raise ValueError(
+            f"measurements {bad} are undefined on this body: a cutting plane crossed more edges than "
+            "springjax allows for a section; is the body in correspondence with the template?"
+        )
     return {n: vals[..., i] for i, n in enumerate(canon)}
