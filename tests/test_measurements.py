@@ -31,9 +31,17 @@ def _tube(profile, heights):
     return jnp.asarray(v), np.unique(e, axis=0)
 
 
-def _cut(v, edges, y=0.37):
+def _cut(v, edges, y=0.37, max_crossings=1024):
     up, x = jnp.array([0.0, 1.0, 0.0]), jnp.array([1.0, 0.0, 0.0])
-    return [float(a) for a in M.section_extents(v, edges, jnp.array([0.0, y, 0.0]), up, x)]
+    origin = jnp.array([0.0, y, 0.0])
+    return [float(a) for a in M.section_extents(v, edges, origin, up, x, max_crossings=max_crossings)]
+
+
+def test_too_many_crossings_is_nan_not_a_wrong_girth():
+    th = np.linspace(0, 2 * np.pi, 300, endpoint=False)
+    v, e = _tube(np.stack([0.1 * np.cos(th), 0.1 * np.sin(th)], 1), np.linspace(0, 1, 30))
+    assert all(np.isnan(x) for x in _cut(v, e, max_crossings=256))  # 600 crossing edges (2 per quad)
+    assert _cut(v, e, max_crossings=1024)[0] == pytest.approx(2 * np.pi * 0.1, abs=TOL_ANALYTIC)
 
 
 def test_cylinder():
