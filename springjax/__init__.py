@@ -19,6 +19,8 @@ from .measurements import MEASUREMENTS as MEASUREMENTS
 from .measurements import SEMANTIC_PARAMETERS as SEMANTIC_PARAMETERS
 from .measurements import TAPE_MEASURES as TAPE_MEASURES
 from .measurements import measure as measure
+from .model import SpringModel as SpringModel
+from .model import load_default_model as load_default_model
 from .population import Population as Population
 from .population import SamplerSettings as SamplerSettings
 from .population import sample_population as sample_population
@@ -46,6 +48,7 @@ __all__ = [
     "Population",
     "SamplerSettings",
     "Scan",
+    "SpringModel",
     "Template",
     "__version__",
     "build_dataset",
@@ -53,6 +56,7 @@ __all__ = [
     "deformation_matrices",
     "evaluate_collapsed",
     "load_dataset",
+    "load_default_model",
     "load_template",
     "measure",
     "read_scan",

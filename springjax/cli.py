@@ -212,3 +212,78 @@ def measure_cmd(
     for k, v in out.items():
         unit = units if MEASUREMENTS[k].unit == "m" else "kg"
         typer.echo(f"{k:<34} {v:10.2f} {unit}")
+
+
+def _say(msg: str) -> None:
+    typer.secho(f"  {msg} …", fg=typer.colors.BRIGHT_BLACK, err=True)
+
+
+@app.command()
+def train(
+    dataset: Annotated[Path, typer.Option("--dataset", help="Dataset file (from `springjax dataset build`).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output model file (.npz).")],
+    components: Annotated[int, typer.Option(help="PCA components.")] = 60,
+    epsilon: Annotated[float, typer.Option(help="Geodesic threshold of the local mapping, metres.")] = 0.25,
+) -> None:
+    """Train a SPRING model (PCA, global and local mapping) on a dataset."""
+    from springjax.dataset import DatasetError
+    from springjax.model import SpringModel
+
+    t0 = time.perf_counter()
+    try:
+        model = SpringModel.train(dataset, n_components=components, epsilon=epsilon, on_progress=_say)
+        model.save(out)
+    except (DatasetError, ValueError, OSError) as err:
+        _fail(str(err))
+    typer.echo(
+        f"wrote {out}: {model.info['n_bodies']} bodies, {model.info['n_components']} components "
+        f"({time.perf_counter() - t0:.1f} s)"
+    )
+
+
+def _parse_change(text: str) -> tuple[str, float]:
+    if "=" not in text:
+        _fail(f"--set takes NAME=VALUE (e.g. calf_circumference=+5cm), got {text!r}")
+    name, value = text.split("=", 1)
+    value = value.strip().lower()
+    scale = 1.0
+    for suffix, factor in (("mm", 1e-3), ("cm", 1e-2), ("m", 1.0)):
+        if value.endswith(suffix):
+            value, scale = value[: -len(suffix)], factor
+            break
+    else:
+        _fail(f"give a unit for {name}: e.g. {name}=+5cm (cm, mm or m)")
+    try:
+        return name.strip(), float(value) * scale
+    except ValueError:
+        _fail(f"not a number: {text!r}")
+    raise AssertionError  # unreachable: _fail raises
+
+
+@app.command()
+def reshape(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output mesh (.obj or .ply).")],
+    set_: Annotated[list[str], typer.Option("--set", help="NAME=CHANGE, e.g. calf_circumference=+5cm (repeat).")],
+    mapping: Annotated[str, typer.Option(help="local or global.")] = "local",
+    model_path: Annotated[
+        Path | None, typer.Option("--model", help="Model file; the default model if omitted.")
+    ] = None,
+) -> None:
+    """Reshape the mean body by changing semantic parameters, and write the mesh."""
+    import numpy as np
+
+    from springjax import io
+    from springjax.model import ModelError, SpringModel, load_default_model
+
+    changes = dict(_parse_change(s) for s in set_)
+    try:
+        model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
+        v0 = model.generate(model.mean_parameters, mapping=mapping)
+        v = model.reshape(None, changes, mapping=mapping)
+        io.write_mesh(out, np.asarray(v), model.template.faces)
+    except (ModelError, ValueError, OSError) as err:
+        _fail(str(err))
+    d = model.measure(v) - model.measure(v0)
+    typer.echo(f"wrote {out} ({mapping} mapping). Change in each semantic parameter (cm):")
+    for name, x in zip(model.parameter_names, d, strict=True):
+        typer.echo(f"  {name:<26} {100 * float(x):+7.2f}")

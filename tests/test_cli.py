@@ -89,3 +89,18 @@ def test_measure_command(tmp_path, template):
     assert abs(values["stature"] - 100 * template.stature) < 0.01
     res = runner.invoke(app, ["measure", str(tmp_path / "t.obj"), "--names", "statue"])
     assert res.exit_code == 1 and "Did you mean stature" in res.output
+
+
+def test_train_and_reshape_commands(tmp_path):
+    data = tmp_path / "d.npz"
+    assert runner.invoke(app, ["dataset", "build", "--n", "12", "--out", str(data)]).exit_code == 0
+    model = tmp_path / "m.npz"
+    res = runner.invoke(app, ["train", "--dataset", str(data), "--out", str(model), "--components", "5"])
+    assert res.exit_code == 0, res.output
+    out = tmp_path / "r.obj"
+    args = ["reshape", "--model", str(model), "--set", "calf_circumference=+5cm", "--out", str(out)]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert out.is_file() and "calf_circumference" in res.output
+    res = runner.invoke(app, ["reshape", "--model", str(model), "--set", "calf_circumference=5", "--out", str(out)])
+    assert res.exit_code == 1 and "give a unit" in res.output

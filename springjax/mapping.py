@@ -1,0 +1,215 @@
+"""PCA of deformations, the global mapping, and the local mapping with geodesic masks (paper §IV).
+
+Notation: n bodies, F faces, s̃ᵢ ∈ R^{9F} the flattened deformation matrices of body i (row-
+major 3×3 per face), fᵢ ∈ R^L its semantic parameters, x = [f; 1] ∈ R^{L+1}.
+
+* **PCA (Eq. 1)**: s̃ᵢ ≈ U βᵢ + μ. Computed by a randomized SVD (Halko, Martinsson & Tropp
+  2011; two power iterations) of the centred float32 data, so 3,000 bodies × 240,804 values
+  (2.9 GB) are never copied to float64 nor squared into a 240k × 240k covariance.
+* **Global mapping (Eq. 2)**: p = M x with M (k × (L+1)) the least-squares fit of the PCA
+  coefficients β on x.
+* **Local mapping (Eq. 3–4)**: for each face i, sᵢ = Nᵢ (φᵢ ⊙ x) with Nᵢ (9 × (L+1)) the
+  least-squares fit over the training bodies. With X the (n × (L+1)) design matrix and
+  Φᵢ = diag(φᵢ), Nᵢᵀ = (Φᵢ XᵀX Φᵢ + λI)⁻¹ Φᵢ Xᵀ Sᵢ: all faces share XᵀX and one GEMM XᵀS, so
+  the per-face work is one (L+1)² solve, vmapped over faces. λ (``ridge``, relative to the
+  mean diagonal of XᵀX) is tiny and only keeps the masked system well posed; masked entries
+  of Nᵢ come out exactly 0.
+* **φ (the masks)**: φᵢ,ₗ = 1 when the exact geodesic distance (libigl) from Vᵢ, the vertex
+  nearest face i's centroid, to C_j, the vertex nearest the centroid of part j, is below ε
+  for a part j bound to parameter l (:data:`PARAMETER_PARTS`); φᵢ,L (the constant) is 1.
+  Exact, not the heat method: on the template the heat method is off by up to 9.3 cm
+  (mean 1.8 cm) against exact distances, comparable to the ε-scale decisions it would make.
+"""
+
+import hashlib
+from functools import cache
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .measurements import SEMANTIC_PARAMETERS
+from .template import Template
+
+__all__ = [
+    "PARAMETER_PARTS",
+    "fit_global",
+    "fit_local",
+    "geodesic_mask",
+    "part_centre_distances",
+    "randomized_pca",
+]
+
+_BOTH = {
+    "forearm": ("forearm_l", "forearm_r"),
+    "upper_arm": ("upper_arm_l", "upper_arm_r"),
+    "thigh": ("thigh_l", "thigh_r"),
+    "calf": ("calf_l", "calf_r"),
+    "foot": ("foot_l", "foot_r"),
+}
+
+# Which rigid parts each of the 23 semantic parameters belongs to (paper §IV-B: "forearm
+# length and circumference belong to the forearm part"). Limb parameters bind both sides:
+# the training bodies are left/right symmetric, and a reshaped body should stay so.
+PARAMETER_PARTS: dict[str, tuple[str, ...]] = {
+    "forearm_length": _BOTH["forearm"],
+    "upper_arm_length": _BOTH["upper_arm"],
+    "head_height": ("head",),
+    "neck_height": ("neck",),
+    "thigh_length": _BOTH["thigh"],
+    "calf_length": _BOTH["calf"],
+    "foot_length": _BOTH["foot"],
+    "head_circumference": ("head",),
+    "upper_arm_circumference": _BOTH["upper_arm"],
+    "forearm_circumference": _BOTH["forearm"],
+    "chest_breadth": ("upper_torso",),
+    "chest_thickness": ("upper_torso",),
+    "waist_breadth": ("lower_torso",),
+    "waist_thickness": ("lower_torso",),
+    "hip_breadth": ("lower_torso",),
+    "hip_thickness": ("lower_torso",),
+    "thigh_circumference": _BOTH["thigh"],
+    "knee_circumference": _BOTH["calf"],
+    "calf_circumference": _BOTH["calf"],
+    "ankle_circumference": _BOTH["calf"],
+    "neck_circumference": ("neck",),
+    "shoulder_breadth": ("upper_torso",),
+    "upper_body_height": ("upper_torso", "lower_torso"),
+}
+assert tuple(PARAMETER_PARTS) == SEMANTIC_PARAMETERS  # a module invariant, not user input
+
+
+def randomized_pca(
+    data: np.ndarray, k: int, *, oversample: int = 20, power_iterations: int = 2, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """PCA of the rows of ``data`` (n × d, float32) by a randomized SVD.
+
+    Returns:
+        ``(mean (d,), components U (d, k), coefficients β (n, k), singular values (k,))`` with
+        data ≈ β Uᵀ + mean and U orthonormal. ``data`` is centred in place (no copy).
+    """
+    n, d = data.shape
+    k = min(k, n - 1)
+    mean = data.mean(axis=0, dtype=np.float64).astype(np.float32)
+    data -= mean
+    rng = np.random.default_rng(seed)
+    omega = rng.standard_normal((d, k + oversample)).astype(np.float32)
+    y = data @ omega  # (n, k + p)
+    for _ in range(power_iterations):
+        q, _ = np.linalg.qr(y)
+        y = data @ (data.T @ q)
+    q, _ = np.linalg.qr(y)
+    small = q.T @ data  # (k + p, d)
+    u_small, sing, vt = np.linalg.svd(small.astype(np.float64), full_matrices=False)
+    comps = vt[:k].T.astype(np.float32)  # (d, k)
+    coeffs = (q @ u_small[:, :k] * sing[:k]).astype(np.float32)  # (n, k)
+    return mean, comps, coeffs, sing[:k]
+
+
+def design_matrix(params: np.ndarray) -> np.ndarray:
+    """x = [f; 1] for each body: (n, L + 1)."""
+    p = np.asarray(params, dtype=np.float64)
+    return np.concatenate([p, np.ones((len(p), 1))], axis=1)
+
+
+def fit_global(params: np.ndarray, coeffs: np.ndarray) -> np.ndarray:
+    """M (k × (L+1)) minimising Σᵢ ‖M xᵢ − βᵢ‖² (Eq. 2), by least squares."""
+    x = design_matrix(params)
+    m, *_ = np.linalg.lstsq(x, np.asarray(coeffs, dtype=np.float64), rcond=None)
+    return m.T
+
+
+def fit_local(params: np.ndarray, matrices: np.ndarray, mask: np.ndarray, *, ridge: float = 1e-8) -> np.ndarray:
+    """Per-face N (F × 9 × (L+1)) minimising Σᵢ ‖N_f (φ_f ⊙ xᵢ) − s_{i,f}‖² (Eqs. 3-4).
+
+    Args:
+        params: (n, L) semantic parameters; matrices: (n, F, 9) float32 deformations.
+        mask: (F, L + 1) φ in {0, 1} (the last column, the constant, is 1).
+        ridge: λ relative to the mean diagonal of XᵀX (see the module docstring).
+    """
+    x = design_matrix(params)
+    n, f, _ = matrices.shape
+    xtx = x.T @ x
+    lam = ridge * np.trace(xtx) / len(xtx)
+    # Xᵀ S for all faces at once: one (L+1, n) @ (n, 9F) GEMM in float32.
+    xts = (x.T.astype(np.float32) @ matrices.reshape(n, -1)).reshape(len(x.T), f, 9).astype(np.float64)
+    xts = np.moveaxis(xts, 1, 0)  # (F, L+1, 9)
+    phi = np.asarray(mask, dtype=np.float64)
+    return np.asarray(_solve_faces(jnp.asarray(phi), jnp.asarray(xtx), jnp.asarray(xts), lam))
+
+
+@jax.jit
+def _solve_faces(phi, xtx, xts, lam):
+    """All faces' masked normal equations in one vmapped (L+1)² solve: N_f = (Φ XᵀX Φ + λI)⁻¹ Φ XᵀS_f."""
+
+    def one(phi_f, xts_f):
+        a = phi_f[:, None] * xtx * phi_f[None, :] + lam * jnp.eye(len(phi_f), dtype=xtx.dtype)
+        return jnp.linalg.solve(a, phi_f[:, None] * xts_f).T  # (9, L+1)
+
+    return jax.vmap(one)(phi, xts)
+
+
+def _template_key(template: Template) -> str:
+    h = hashlib.sha256(np.ascontiguousarray(template.vertices).tobytes())
+    h.update(np.ascontiguousarray(template.faces).tobytes())
+    return h.hexdigest()[:16]
+
+
+@cache
+def part_centre_distances(template: Template) -> np.ndarray:
+    """(16, V) exact geodesic distances from each part's centre vertex C_j to every vertex.
+
+    C_j is the template vertex nearest the centroid of part j. Computed with libigl (about
+    1.5 s per part) and cached on disk in the springjax cache, keyed by the template.
+    """
+    import igl
+
+    from . import assets
+    from .io import atomic_write_bytes
+
+    path = assets.cache_dir() / f"geodesics-{_template_key(template)}.npy"
+    try:
+        d = np.load(path)
+        if d.shape == (len(template.part_names), template.n_vertices):
+            return d
+    except (OSError, ValueError):
+        pass
+    v = np.asarray(template.vertices, dtype=np.float64)
+    f = np.asarray(template.faces, dtype=np.int64)
+    rows = []
+    for j in range(len(template.part_names)):
+        idx = np.flatnonzero(template.vertex_parts == j)
+        centre = idx[np.argmin(np.linalg.norm(v[idx] - v[idx].mean(axis=0), axis=1))]
+        rows.append(igl.exact_geodesic(v, f, VS=np.array([centre], np.int64), VT=np.arange(len(v), dtype=np.int64)))
+    d = np.stack(rows)
+    import io as _io
+
+    buf = _io.BytesIO()
+    np.save(buf, d)
+    try:
+        atomic_write_bytes(path, buf.getvalue())
+    except OSError:
+        pass
+    return d
+
+
+def geodesic_mask(template: Template, epsilon: float = 0.25, parameters=SEMANTIC_PARAMETERS) -> np.ndarray:
+    """φ (F × (L+1)): which parameters may influence each face (module docstring, Eq. 4).
+
+    Args:
+        epsilon: the geodesic threshold ε in metres (0.25 m by default: a part's own faces
+            and the adjacent ends of its neighbours, e.g. the calf reaches the knee and ankle).
+    """
+    if epsilon <= 0:
+        raise ValueError(f"epsilon must be > 0 metres, got {epsilon}")
+    d = part_centre_distances(template)  # (16, V)
+    v = np.asarray(template.vertices)
+    centroid = v[template.faces].mean(axis=1)
+    corner = np.argmin(np.linalg.norm(v[template.faces] - centroid[:, None], axis=2), axis=1)
+    vi = template.faces[np.arange(template.n_faces), corner]  # V_i, the corner nearest the centroid
+    phi = np.zeros((template.n_faces, len(parameters) + 1))
+    for l_idx, name in enumerate(parameters):
+        parts = [template.part_index(p) for p in PARAMETER_PARTS[name]]
+        phi[:, l_idx] = (d[parts][:, vi].min(axis=0) < epsilon).astype(float)
+    phi[:, -1] = 1.0
+    return phi
