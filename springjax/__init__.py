@@ -15,6 +15,8 @@ from .deformation import collapse_linear as collapse_linear
 from .deformation import deformation_matrices as deformation_matrices
 from .deformation import evaluate_collapsed as evaluate_collapsed
 from .deformation import reconstruct as reconstruct
+from .fitting import FitResult as FitResult
+from .fitting import fit_measurements as fit_measurements
 from .measurements import MEASUREMENTS as MEASUREMENTS
 from .measurements import SEMANTIC_PARAMETERS as SEMANTIC_PARAMETERS
 from .measurements import TAPE_MEASURES as TAPE_MEASURES
@@ -44,6 +46,7 @@ __all__ = [
     "TAPE_MEASURES",
     "AssetError",
     "DatasetError",
+    "FitResult",
     "PoissonSolver",
     "Population",
     "SamplerSettings",
@@ -55,6 +58,7 @@ __all__ = [
     "collapse_linear",
     "deformation_matrices",
     "evaluate_collapsed",
+    "fit_measurements",
     "load_dataset",
     "load_default_model",
     "load_template",

@@ -35,7 +35,7 @@ from .template import Template, load_template
 
 __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_model"]
 
-MODEL_FORMAT_VERSION = 1
+MODEL_FORMAT_VERSION = 2
 
 
 class ModelError(ValueError):
@@ -49,6 +49,7 @@ class SpringModel(eqx.Module):
         parameter_names: the L = 23 semantic parameters, in Table I order.
         mean_parameters: (L,) mean over the training bodies (metres).
         std_parameters: (L,) their standard deviation.
+        cov_parameters: (L, L) their covariance (the fitting prior).
         global_basis, global_offset: collapsed global mapping, vertices = f @ B + c.
         local_basis, local_offset: collapsed local mapping.
         pca_basis, pca_offset: collapsed PCA: vertices = β @ B + c (β: PCA coefficients).
@@ -60,6 +61,7 @@ class SpringModel(eqx.Module):
 
     mean_parameters: jax.Array
     std_parameters: jax.Array
+    cov_parameters: jax.Array
     global_basis: jax.Array
     global_offset: jax.Array
     local_basis: jax.Array
@@ -283,6 +285,7 @@ class SpringModel(eqx.Module):
         model = cls(
             mean_parameters=jnp.asarray(params.mean(axis=0), f32),
             std_parameters=jnp.asarray(params.std(axis=0), f32),
+            cov_parameters=jnp.asarray(np.cov(params.T), f32),
             global_basis=jnp.asarray(gb, f32),
             global_offset=jnp.asarray(gc, f32),
             local_basis=jnp.asarray(lb, f32),
@@ -305,6 +308,7 @@ class SpringModel(eqx.Module):
     _ARRAYS = (
         "mean_parameters",
         "std_parameters",
+        "cov_parameters",
         "global_basis",
         "global_offset",
         "local_basis",
