@@ -35,7 +35,7 @@ __all__ = ["FitResult", "fit_measurements"]
 _LIMITS = {"m": (0.02, 2.6), "kg": (15.0, 350.0)}
 # One default solver object: the compiled fit is cached per solver, so a fresh default per
 # call would recompile every time.
-DEFAULT_SOLVER = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-9)
+DEFAULT_SOLVER = optx.LevenbergMarquardt(rtol=1e-5, atol=1e-6)  # float32 resolves ~1e-7 relative
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,7 +145,7 @@ def fit_measurements(
         n_residual: K, PCA residual directions used beyond the semantic parameters (0: none).
         residual_scale: prior scale of those directions, as a fraction of their training sd.
         mapping: ``"local"`` or ``"global"``.
-        solver: an optimistix least-squares solver (LevenbergMarquardt(1e-6, 1e-9) by default).
+        solver: an optimistix least-squares solver (LevenbergMarquardt(rtol=1e-5, atol=1e-6) by default).
         max_steps: solver step limit.
         uncertainty_for: unstated measurements to predict with uncertainties (default: the
             tape-measure set, less the targets).
@@ -236,10 +236,27 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
         m = measure(v, which, template=model.template)
         return jnp.stack([m[n] for n in which])
 
+    # The targets' measurements with a custom VJP: the forward pass of a linearisation
+    # computes their Jacobian once (n_targets backward passes); the backward rule is then a
+    # matrix product. optimistix builds the least-squares Jacobian from one VJP per residual
+    # row, and most rows are prior terms: without this, each of them would pay a full
+    # backward pass through the sections (measured: 190 ms per LM step for two targets).
+    @jax.custom_vjp
+    def measured_targets(v):
+        return measured(v, names)
+
+    def _fwd(v):
+        return measured(v, names), jax.jacrev(lambda u: measured(u, names))(v)
+
+    def _bwd(jac, ct):
+        return (jnp.tensordot(ct, jac, axes=1),)
+
+    measured_targets.defvjp(_fwd, _bwd)
+
     def residual(x, args):
         target, tol = args
         _, v = body(x)
-        r_t = (measured(v, names) - target) / tol
+        r_t = (measured_targets(v) - target) / tol
         prior = [x[:n_par] * sqrt_w]
         if k_res:
             prior.append(x[n_par:] / sigma_b * sqrt_w)
