@@ -287,3 +287,161 @@ def reshape(
     typer.echo(f"wrote {out} ({mapping} mapping). Change in each semantic parameter (cm):")
     for name, x in zip(model.parameter_names, d, strict=True):
         typer.echo(f"  {name:<26} {100 * float(x):+7.2f}")
+
+
+def _parse_value(name: str, text: str) -> float:
+    """'178cm' / '1780mm' / '1.78m' / '72kg' -> metres or kilograms."""
+    t = text.strip().lower()
+    for suffix, factor in (("mm", 1e-3), ("cm", 1e-2), ("kg", 1.0), ("m", 1.0)):
+        if t.endswith(suffix):
+            try:
+                return float(t[: -len(suffix)]) * factor
+            except ValueError:
+                break
+    _fail(f"--{name.replace('_', '-')} needs a number with a unit (e.g. 178cm, 72kg), got {text!r}")
+    raise AssertionError  # unreachable
+
+
+def _render_png(path: Path, bodies: list, faces, titles: list[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from springjax.render import render_views
+
+    fig, axes = plt.subplots(1, 2 * len(bodies), figsize=(3.2 * 2 * len(bodies), 5.5))
+    for i, (v, title) in enumerate(zip(bodies, titles, strict=True)):
+        render_views(axes[2 * i : 2 * i + 2], np.asarray(v), faces)
+        axes[2 * i].set_title(f"{title} (front)", fontsize=8)
+        axes[2 * i + 1].set_title("side", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+_FIT_OPTIONS = (
+    "stature", "chest", "underbust", "waist", "hips", "neck", "thigh", "calf", "ankle", "upper_arm", "wrist",
+    "inseam", "arm_length", "weight",
+)  # fmt: skip
+
+
+@app.command()
+def fit(
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Output mesh (.obj or .ply); a .png render is written beside it.")
+    ],
+    stature: Annotated[str | None, typer.Option(help="e.g. 178cm")] = None,
+    chest: Annotated[str | None, typer.Option(help="chest / bust circumference")] = None,
+    underbust: Annotated[str | None, typer.Option()] = None,
+    waist: Annotated[str | None, typer.Option(help="natural waist circumference")] = None,
+    hips: Annotated[str | None, typer.Option(help="maximum hip circumference")] = None,
+    neck: Annotated[str | None, typer.Option()] = None,
+    thigh: Annotated[str | None, typer.Option()] = None,
+    calf: Annotated[str | None, typer.Option()] = None,
+    ankle: Annotated[str | None, typer.Option()] = None,
+    upper_arm: Annotated[str | None, typer.Option()] = None,
+    wrist: Annotated[str | None, typer.Option()] = None,
+    inseam: Annotated[str | None, typer.Option()] = None,
+    arm_length: Annotated[str | None, typer.Option()] = None,
+    weight: Annotated[str | None, typer.Option(help="e.g. 72kg")] = None,
+    model_path: Annotated[
+        Path | None, typer.Option("--model", help="Model file; the default model if omitted.")
+    ] = None,
+) -> None:
+    """Fit a body to tape measurements; print target / achieved / error and write mesh + PNG."""
+    import numpy as np
+
+    from springjax import io
+    from springjax.fitting import fit_measurements
+    from springjax.model import ModelError, SpringModel, load_default_model
+
+    given = dict(
+        zip(
+            _FIT_OPTIONS,
+            (
+                stature,
+                chest,
+                underbust,
+                waist,
+                hips,
+                neck,
+                thigh,
+                calf,
+                ankle,
+                upper_arm,
+                wrist,
+                inseam,
+                arm_length,
+                weight,
+            ),
+            strict=True,
+        )
+    )
+    targets = {k: _parse_value(k, v) for k, v in given.items() if v is not None}
+    if not targets:
+        _fail("give at least one measurement, e.g. --stature 178cm --waist 86cm")
+    try:
+        model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
+        result = fit_measurements(model, targets)
+        io.write_mesh(out, np.asarray(result.vertices), model.template.faces)
+        _render_png(out.with_suffix(".png"), [result.vertices], model.template.faces, ["fitted body"])
+    except (ModelError, ValueError, OSError) as err:
+        _fail(str(err))
+    typer.echo(result.table(targets))
+    if bool(result.implausible):
+        typer.secho(f"warning: the fit is {float(result.prior_distance):.1f} sd from the training population", err=True)
+    typer.echo(f"wrote {out} and {out.with_suffix('.png')}")
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder.")] = Path("springjax-demo"),
+    model_path: Annotated[
+        Path | None, typer.Option("--model", help="Model file; the default model if omitted.")
+    ] = None,
+) -> None:
+    """The main job: build/load the default model, reshape the mean body, fit a body, write it all."""
+    import json
+
+    import numpy as np
+
+    from springjax import io
+    from springjax.fitting import fit_measurements
+    from springjax.model import load_default_model
+
+    t0 = time.perf_counter()
+    from springjax.model import SpringModel
+
+    typer.echo("springjax demo: loading the model (the default one is built on first use: ~1-2 min) …")
+    model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
+    out.mkdir(parents=True, exist_ok=True)
+    faces = model.template.faces
+    f = model.mean_parameters
+    mean_body = model.generate(f)
+    rows = {}
+    bodies, titles = [mean_body], ["mean body"]
+    for mp in ("local", "global"):
+        v = model.reshape(f, {"calf_circumference": 0.05}, mapping=mp)
+        io.write_mesh(out / f"calf_plus_5cm_{mp}.obj", np.asarray(v), faces)
+        d = np.asarray(model.measure(v) - model.measure(model.generate(f, mapping=mp))) * 100
+        rows[mp] = {n: round(float(x), 3) for n, x in zip(model.parameter_names, d, strict=True)}
+        bodies.append(v)
+        titles.append(f"+5 cm calf, {mp}")
+    io.write_mesh(out / "mean_body.obj", np.asarray(mean_body), faces)
+    targets = {"stature": 1.78, "chest_circumference": 1.00, "natural_waist_circumference": 0.86,
+               "max_hip_circumference": 1.02}  # fmt: skip
+    fitted = fit_measurements(model, targets)
+    io.write_mesh(out / "fitted_body.obj", np.asarray(fitted.vertices), faces)
+    bodies.append(fitted.vertices)
+    titles.append("fitted to 4 measurements")
+    _render_png(out / "demo.png", bodies, faces, titles)
+    table = fitted.table(targets)
+    (out / "fit_table.txt").write_text(table + "\n")
+    (out / "table2_calf_plus_5cm_cm.json").write_text(json.dumps(rows, indent=1))
+    typer.echo("\n+5 cm calf circumference on the mean body (change in cm):")
+    for name in ("calf_circumference", "thigh_circumference", "forearm_length", "chest_breadth", "waist_breadth"):
+        typer.echo(f"  {name:<22} local {rows['local'][name]:+6.2f}   global {rows['global'][name]:+6.2f}")
+    typer.echo("\nFitted to four tape measurements:\n" + table)
+    typer.echo(f"\nwrote meshes, tables and demo.png to {out.resolve()} ({time.perf_counter() - t0:.1f} s)")

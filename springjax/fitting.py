@@ -75,17 +75,16 @@ class FitResult:
     def table(self, targets: Mapping[str, float], index: int | None = None) -> str:
         """A plain-text table target / achieved / error (one body, or body ``index``)."""
         pick = (lambda a: np.asarray(a)) if index is None else (lambda a: np.asarray(a)[index])
-        lines = [f"{'measurement':<34} {'target':>10} {'achieved':>10} {'error':>9}"]
+        lines = [f"{'measurement':<34} {'target':>11} {'achieved':>11} {'error':>10}"]
         for name, tval in targets.items():
             canon = resolve_names(name)[0]
-            unit = MEASUREMENTS[canon].unit
-            scale, u = (100.0, "cm") if unit == "m" else (1.0, "kg")
+            is_kg = MEASUREMENTS[canon].unit == "kg"
             a = float(pick(self.achieved[canon]))
             t = float(np.asarray(tval) if index is None else np.asarray(tval)[index])
-            lines.append(
-                f"{canon:<34} {t * scale:9.2f}{u[0]} {a * scale:9.2f}{u[0]} {(a - t) * scale * 10:+8.2f}"
-                f"{'mm' if u == 'cm' else 'hg'}"
-            )
+            if is_kg:
+                lines.append(f"{canon:<34} {t:8.2f} kg {a:8.2f} kg {a - t:+7.3f} kg")
+            else:
+                lines.append(f"{canon:<34} {100 * t:8.2f} cm {100 * a:8.2f} cm {1000 * (a - t):+7.2f} mm")
         return "\n".join(lines)
 
 

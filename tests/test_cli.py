@@ -104,3 +104,20 @@ def test_train_and_reshape_commands(tmp_path):
     assert out.is_file() and "calf_circumference" in res.output
     res = runner.invoke(app, ["reshape", "--model", str(model), "--set", "calf_circumference=5", "--out", str(out)])
     assert res.exit_code == 1 and "give a unit" in res.output
+
+
+def test_fit_and_demo_commands(tmp_path):
+    from springjax.model import SpringModel
+    from springjax.population import sample_population
+
+    model = SpringModel.train(sample_population(20, seed=1), n_components=8).save(tmp_path / "m.npz")
+    out = tmp_path / "me.obj"
+    res = runner.invoke(app, ["fit", "--model", str(model), "--stature", "172cm", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "stature" in res.output and out.is_file() and out.with_suffix(".png").is_file()
+    res = runner.invoke(app, ["fit", "--model", str(model), "--stature", "172", "--out", str(out)])
+    assert res.exit_code == 1 and "needs a number with a unit" in res.output
+    res = runner.invoke(app, ["demo", "--model", str(model), "--out", str(tmp_path / "demo")])
+    assert res.exit_code == 0, res.output
+    names = {p.name for p in (tmp_path / "demo").iterdir()}
+    assert {"demo.png", "fitted_body.obj", "mean_body.obj", "fit_table.txt"} <= names
