@@ -14,6 +14,7 @@ Generated bodies are placed on the floor (lowest vertex at y = 0), like the trai
 """
 
 import dataclasses
+import functools
 import hashlib
 import io
 import json
@@ -115,10 +116,7 @@ class SpringModel(eqx.Module):
 
     def _sole_columns(self) -> np.ndarray:
         """y-coordinate columns of the vertices that can be lowest (the soles and the toes)."""
-        t = self.template
-        feet = np.flatnonzero(np.isin(t.vertex_parts, [t.part_index("foot_l"), t.part_index("foot_r")]))
-        low = feet[t.vertices[feet, 1] < 0.03]
-        return 3 * low + 1
+        return _sole_columns(self.template)
 
     def parameters_from_dict(self, values: dict[str, float], base=None) -> jax.Array:
         """A parameter vector: ``base`` (default :attr:`mean_parameters`) with ``values`` set."""
@@ -364,6 +362,14 @@ class SpringModel(eqx.Module):
             template=t,
             info=meta["info"],
         )
+
+
+@functools.cache
+def _sole_columns(t: Template) -> np.ndarray:
+    """Computed once per template: every eager ``generate`` call needs it."""
+    feet = np.flatnonzero(np.isin(t.vertex_parts, [t.part_index("foot_l"), t.part_index("foot_r")]))
+    low = feet[t.vertices[feet, 1] < 0.03]
+    return 3 * low + 1
 
 
 def load_default_model(
