@@ -26,6 +26,10 @@ from .model import load_default_model as load_default_model
 from .population import Population as Population
 from .population import SamplerSettings as SamplerSettings
 from .population import sample_population as sample_population
+from .registration import RegistrationResult as RegistrationResult
+from .registration import RegistrationSettings as RegistrationSettings
+from .registration import register as register
+from .registration import register_many as register_many
 from .scans import Scan as Scan
 from .scans import read_scan as read_scan
 from .scans import simulate_scan as simulate_scan
@@ -49,6 +53,8 @@ __all__ = [
     "FitResult",
     "PoissonSolver",
     "Population",
+    "RegistrationResult",
+    "RegistrationSettings",
     "SamplerSettings",
     "Scan",
     "SpringModel",
@@ -65,6 +71,8 @@ __all__ = [
     "measure",
     "read_scan",
     "reconstruct",
+    "register",
+    "register_many",
     "sample_population",
     "save_dataset",
     "simulate_scan",

@@ -289,6 +289,71 @@ def reshape(
         typer.echo(f"  {name:<26} {100 * float(x):+7.2f}")
 
 
+@app.command()
+def register(
+    scan: Annotated[Path, typer.Argument(help="A scan (.ply/.obj, sidecars read if present), or a folder of them.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output mesh (.obj/.ply); a folder when SCAN is one.")],
+    model_path: Annotated[
+        Path | None, typer.Option("--model", help="Model file for the coarse fit; the default model if omitted.")
+    ] = None,
+    no_model: Annotated[bool, typer.Option("--no-model", help="Free-form rounds from the template only.")] = False,
+    units: Annotated[str | None, typer.Option(help="The scan's units if not metres: mm or cm.")] = None,
+) -> None:
+    """Register the template to a raw scan (or every scan in a folder, resumably)."""
+    import json
+
+    import numpy as np
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from springjax import io
+    from springjax.model import ModelError, SpringModel, load_default_model
+    from springjax.registration import register as register_scan
+    from springjax.registration import register_many
+    from springjax.template import load_template
+
+    try:
+        t = load_template()
+        model = (
+            None if no_model else (SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say))
+        )
+    except (ModelError, ValueError, OSError) as err:
+        _fail(str(err))
+    if scan.is_dir():
+        columns = (
+            TextColumn("scans"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeRemainingColumn(),
+            TextColumn("{task.description}"),
+        )
+        with Progress(*columns) as bar:
+            task = bar.add_task("", total=None)
+
+            def show(i: int, n: int, msg: str) -> None:
+                bar.update(task, completed=i, total=n, description=msg)
+
+            try:
+                paths = register_many(t, scan, out, model=model, units=units, on_progress=show)
+            except (ValueError, OSError) as err:
+                _fail(str(err))
+        failed = [p.name for p in sorted(out.glob("*.registration.json")) if not json.loads(p.read_text())["success"]]
+        typer.echo(f"{len(paths)} meshes in {out}" + (f"; failed: {', '.join(failed)}" if failed else ""))
+        return
+    try:
+        res = register_scan(t, scan, model=model, units=units, on_progress=_say)
+        io.write_mesh(out, res.vertices, t.faces)
+    except (ValueError, OSError) as err:
+        _fail(str(err))
+    fit = res.residuals[res.data_driven] * (1000 if units is None else 1)
+    typer.echo(
+        f"wrote {out} in {res.seconds:.1f} s: {res.data_driven.mean():.0%} of the vertices on data, "
+        f"surface distance median {np.median(fit):.2f} / p95 {np.percentile(fit, 95):.2f}"
+        + (" mm" if units is None else f" {units}")
+    )
+    if not res.success:
+        _fail(res.message)
+
+
 def _parse_value(name: str, text: str) -> float:
     """'178cm' / '1780mm' / '1.78m' / '72kg' -> metres or kilograms."""
     t = text.strip().lower()

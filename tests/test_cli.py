@@ -121,3 +121,24 @@ def test_fit_and_demo_commands(tmp_path):
     assert res.exit_code == 0, res.output
     names = {p.name for p in (tmp_path / "demo").iterdir()}
     assert {"demo.png", "fitted_body.obj", "mean_body.obj", "fit_table.txt"} <= names
+
+
+def test_register_command(tmp_path):
+    from springjax.model import SpringModel
+    from springjax.population import sample_population
+    from springjax.scans import simulate_scan, write_scan
+
+    model = SpringModel.train(sample_population(20, seed=1), n_components=10).save(tmp_path / "m.npz")
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    body = np.asarray(sample_population(1, seed=99).vertices[0])
+    write_scan(scans / "a.ply", simulate_scan(body, seed=1, n_points=30_000))
+    out = tmp_path / "a.obj"
+    res = runner.invoke(app, ["register", str(scans / "a.ply"), "--model", str(model), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "of the vertices on data" in res.output and len(trimesh.load(out, process=False).vertices) == 13380
+    res = runner.invoke(app, ["register", str(scans), "--model", str(model), "--out", str(tmp_path / "many")])
+    assert res.exit_code == 0, res.output
+    assert "1 meshes" in res.output and (tmp_path / "many" / "a.registration.json").is_file()
+    res = runner.invoke(app, ["register", str(tmp_path / "none.ply"), "--no-model", "--out", str(out)])
+    assert res.exit_code == 1 and "no scan file" in res.output

@@ -1,0 +1,785 @@
+"""Non-rigid registration of the template to a raw scan (paper §III-B, C; Allen et al. 2003).
+
+:func:`register` warps the template onto a scan in three stages, all in the template's frame
+(the scan is moved there by the first stage and the result moved back):
+
+1. **Rigid alignment from markers.** Scan markers named like template landmarks give the
+   least-squares rotation and translation (Umeyama 1991; with scale when no shape model is
+   used). Without markers: centroids, height and a few rigid ICP steps.
+2. **Coarse fit of the learned shape model** (beyond the paper; when ``model`` is given).
+   The PCA of the deformation matrices collapses to vertices y(β) = β B + c
+   (:class:`~springjax.SpringModel`), so ICP rounds solve, by Gauss–Newton with optimistix,
+
+       min_{β, ω, t}  Σ_i w_i [ (n_iᵀ(x_i − c_i))² + λ_pt ‖x_i − c_i‖² ] + δ Σ_m ‖x_m − p_m‖²
+                      + λ_β ‖β / σ_β‖²,     x_i = R(ω)(y_i(β) − o) + o + t,
+
+   with c_i, n_i the closest scan surface point and normal of vertex i, p_m the markers and
+   σ_β the training population's PCA spread. This puts vertices where the population says
+   they belong, which is what keeps correspondence right where the data cannot (holes,
+   hands, sliding along the surface).
+3. **Free-form rounds** (Allen et al. 2003 with Sumner–Popović-style terms). Each vertex i
+   of the coarse body v⁰ gets an affine transform T_i = [I | 0] + D_i (3 × 4) acting on
+   ṽ_i = [v⁰_i − o; 1], x_i = v⁰_i + D_i ṽ_i, and each round minimises
+
+       E = α Σ_{(i,j) ∈ edges} ‖(D_i − D_j) G‖²_F   (E_S, smoothness; G = diag(1, 1, 1, γ))
+         + β Σ_i ‖D_i‖²_F                            (E_I, closeness to the coarse body)
+         + Σ_i w_i [ (n_iᵀ(x_i − c_i))² + λ_pt ‖x_i − c_i‖² ]   (E_C, closest point)
+         + δ Σ_m ‖x_m − p_m‖²                        (E_M, markers)
+
+   for fixed correspondences, with α relaxed round by round (stiff to loose,
+   :attr:`RegistrationSettings.stiffness`). Each round is an
+   :class:`optimistix.GaussNewton` solve whose linear solves are conjugate gradients on the
+   normal equations, matrix-free (Jacobian-vector products of the residual), with the exact
+   12 × 12 block-Jacobi preconditioner: 12 unknowns per vertex (160k) are too many for a
+   dense solve, and after stage 2 the corrections are small and smooth, so a few dozen CG
+   steps per round suffice (``cg_max_steps``). A sparse direct factorisation was not tried.
+
+**Data weights** w_i are 0 (the vertex follows E_S and E_I) when the closest scan point is
+farther than ``max_distance``, when the normals disagree by more than ``max_normal_angle``,
+when the closest scan point lies on a hole boundary (mesh boundary edges; for point clouds,
+points whose neighbours leave a wide angular gap), and on the template regions named in
+``data_free_regions`` (the hands by default, §III-C). Scan normals are used when the scan
+has them and estimated from 16 neighbours otherwise. c_i is the mean of the ``neighbours``
+nearest scan points (which averages scanner noise), n_i their mean normal.
+"""
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+from scipy.spatial import cKDTree
+
+from . import mesh
+from .io import atomic_write_bytes, write_mesh
+from .scans import Scan, read_scan
+from .template import Template
+
+__all__ = ["RegistrationResult", "RegistrationSettings", "register", "register_many"]
+
+_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+@dataclasses.dataclass(frozen=True)
+class RegistrationSettings:
+    """Weights and schedule of :func:`register` (the symbols of the module docstring).
+
+    Attributes:
+        stiffness: α of each free-form round, stiff to loose; ``()`` skips stage 3.
+        identity_weight: β, closeness of each transform to the identity.
+        translation_weight: γ, weight of the translation column in E_S.
+        point_weight: λ_pt, point-to-point relative to point-to-plane in E_C.
+        marker_weight: δ, per marker in stage 3.
+        coarse_marker_weight: δ in stage 2 (which starts from the markers alone).
+        prior_weight: λ_β, the shape-model prior in stage 2.
+        coarse_iterations: ICP iterations of stage 2 (after one fit to the markers alone).
+            Stage 2 uses data everywhere, hands included: the model is global, and the
+            robust cut-off drops what a scan lacks.
+        coarse_vertices: template vertices (drawn by area, plus the landmarks) whose
+            closest points enter stage 2: 66 unknowns need far fewer than 13,380.
+        max_distance: robust cut-off of E_C, metres (per stage-3 round it shrinks to
+            ``final_max_distance``).
+        final_max_distance: the cut-off in the last round.
+        max_normal_angle: normal compatibility, degrees.
+        neighbours: scan points averaged into each closest point.
+        data_free_regions: template regions with data weight 0.
+        cg_max_steps, cg_rtol: the conjugate-gradient solves of stage 3.
+        boundary_threshold: point-cloud hole-boundary test: the widest angular gap
+            between a point's 15 neighbours in its tangent plane, degrees.
+    """
+
+    stiffness: tuple[float, ...] = (10.0, 3.0, 1.0)
+    identity_weight: float = 1e-4
+    translation_weight: float = 1.0
+    point_weight: float = 0.05
+    marker_weight: float = 0.05
+    coarse_marker_weight: float = 1.0
+    prior_weight: float = 1e-6
+    coarse_iterations: int = 6
+    coarse_vertices: int = 6000
+    max_distance: float = 0.05
+    final_max_distance: float = 0.01
+    max_normal_angle: float = 60.0
+    neighbours: int = 6
+    data_free_regions: tuple[str, ...] = ("hands",)
+    cg_max_steps: int = 50
+    cg_rtol: float = 1e-3
+    boundary_threshold: float = 150.0
+
+    @classmethod
+    def without_model(cls, **changes) -> "RegistrationSettings":
+        """The schedule :func:`register` uses when no shape model is given: the free-form rounds
+        must then travel from the template to the body, so they start stiffer, reach farther
+        and run longer CG solves."""
+        base = {"stiffness": (100.0, 50.0, 20.0, 10.0, 5.0, 2.0, 1.0), "cg_max_steps": 400, "max_distance": 0.1}
+        return cls(**{**base, **changes})
+
+    def __post_init__(self):
+        for name in ("identity_weight", "point_weight", "marker_weight", "prior_weight", "translation_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if any(a <= 0 for a in self.stiffness):
+            raise ValueError(f"stiffness values must be > 0, got {self.stiffness}")
+        if not 0 < self.final_max_distance <= self.max_distance:
+            raise ValueError("need 0 < final_max_distance <= max_distance")
+        if self.neighbours < 1:
+            raise ValueError(f"neighbours must be >= 1, got {self.neighbours}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RegistrationResult:
+    """The outcome of :func:`register` (NumPy arrays, metres, in the scan's frame and units).
+
+    Attributes:
+        vertices: (V, 3) the registered template.
+        residuals: (V,) distance from each vertex to the scan surface near it: |nᵀ(x − c)|
+            with c, n the mean position and normal of its ``neighbours`` nearest scan points
+            (meaningful where ``data_driven``; in a hole it measures to the rim's plane).
+        data_driven: (V,) the vertex had data weight > 0 in the last round (else it followed
+            the smoothness and identity terms: holes, hands, far or incompatible points).
+        coarse_vertices: (V, 3) the body after stages 1–2.
+        rotation, translation, scale: stage 1: template frame → scan frame is
+            ``scale * x @ rotation.T + translation``.
+        success: the registration found the scan's surface for most of the body.
+        message: why ``success`` is false (empty when it is true).
+        stats: per stage and round: data fraction, mean residual, solver steps, seconds.
+        seconds: wall time.
+    """
+
+    vertices: np.ndarray
+    residuals: np.ndarray
+    data_driven: np.ndarray
+    coarse_vertices: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+    scale: float
+    success: bool
+    message: str
+    stats: list[dict]
+    seconds: float
+
+
+# ---- the scan side ------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _PreparedScan:
+    points: np.ndarray  # (P, 3) float64, template frame after stage 1
+    normals: np.ndarray  # (P, 3)
+    boundary: np.ndarray  # (P,) bool
+    tree: cKDTree
+    estimated_normals: bool
+
+
+def _check_points(points: np.ndarray, units: str | None) -> np.ndarray:
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"scan points must have shape (P, 3), got {points.shape}")
+    if len(points) < 2000:
+        raise ValueError(f"the scan has {len(points)} points; a body scan needs at least 2,000")
+    if not np.isfinite(points).all():
+        bad = int((~np.isfinite(points).all(axis=1)).sum())
+        raise ValueError(f"the scan has {bad} points with NaN or Inf coordinates; remove them first")
+    extent = float(np.ptp(points, axis=0).max())
+    if units is None:
+        if extent > 10.0:
+            raise ValueError(
+                f"the scan is {extent:.0f} units across: it looks like millimetres (or centimetres), "
+                "not metres; pass units='mm' (or 'cm') to convert it"
+            )
+        scale = 1.0
+    else:
+        if units not in _UNITS:
+            raise ValueError(f"units must be one of {sorted(_UNITS)}, got {units!r}")
+        scale = _UNITS[units]
+    points = points.astype(np.float64) * scale
+    extent *= scale
+    if not 0.5 < extent < 3.0:
+        raise ValueError(f"the scan is {extent:.2f} m across; a standing body is 0.5–3 m (wrong units?)")
+    return points
+
+
+def _estimate_normals(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    nb = points[idx]  # (P, k, 3)
+    centred = nb - nb.mean(axis=1, keepdims=True)
+    cov = np.einsum("pki,pkj->pij", centred, centred)
+    _, vecs = np.linalg.eigh(cov)
+    return vecs[:, :, 0]
+
+
+def _boundary_points(points, normals, faces, idx, threshold) -> np.ndarray:
+    """Scan points on a hole's edge: mesh boundary vertices, or (point clouds) points whose
+    neighbours, seen in the tangent plane, leave an angular gap wider than ``threshold``°."""
+    if faces is not None and len(faces):
+        flag = np.zeros(len(points), dtype=bool)
+        for loop in mesh.boundary_loops(faces):
+            flag[loop] = True
+        return flag
+    nb = points[idx[:, 1:]] - points[:, None, :]
+    helper = np.where(np.abs(normals[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    a = np.cross(normals, helper)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b = np.cross(normals, a)
+    ang = np.sort(np.arctan2(np.einsum("pkj,pj->pk", nb, b), np.einsum("pkj,pj->pk", nb, a)), axis=1)
+    gaps = np.diff(np.concatenate([ang, ang[:, :1] + 2 * np.pi], axis=1), axis=1).max(axis=1)
+    return gaps > np.deg2rad(threshold)
+
+
+def _umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple[float, np.ndarray, np.ndarray]:
+    """s, R, t minimising Σ‖s R src + t − dst‖² (Umeyama 1991)."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    u, sig, vt = np.linalg.svd(b.T @ a / len(src))
+    d = np.ones(3)
+    d[2] = np.sign(np.linalg.det(u @ vt)) or 1.0
+    r = u @ np.diag(d) @ vt
+    s = float((sig * d).sum() / (a**2).sum(axis=1).mean()) if with_scale else 1.0
+    return s, r, md - s * r @ ms
+
+
+# ---- correspondences ------------------------------------------------------------------------
+
+
+def _correspond(x, normals_x, scan: _PreparedScan, settings, eligible, max_distance):
+    """Closest scan surface point, its normal and the data weight of each vertex."""
+    k = settings.neighbours
+    dist, idx = scan.tree.query(x, k=k, workers=-1)
+    if k == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    c = scan.points[idx].mean(axis=1)
+    n = scan.normals[idx].sum(axis=1)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    cos = np.einsum("ij,ij->i", n, normals_x)
+    ok = eligible & (dist[:, 0] < max_distance) & ~scan.boundary[idx[:, 0]]
+    ok &= cos > np.cos(np.deg2rad(settings.max_normal_angle))
+    return c, n, ok.astype(np.float64), dist[:, 0]
+
+
+# ---- stage 2: the shape model ---------------------------------------------------------------
+
+
+def _rotation(omega):
+    """Rodrigues' rotation by the vector ω, by its Taylor series (exact to float32 for the
+    few degrees left after the marker alignment, and smooth at ω = 0, unlike sin θ / θ)."""
+    k = jnp.array(
+        [[0.0, -omega[2], omega[1]], [omega[2], 0.0, -omega[0]], [-omega[1], omega[0], 0.0]], dtype=omega.dtype
+    )
+    t2 = jnp.sum(omega * omega)
+    a = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
+    b = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
+    return jnp.eye(3, dtype=omega.dtype) + a * k + b * (k @ k)
+
+
+class _CoarseTerms(eqx.Module):
+    """The data of one stage-2 solve (weights are arrays, so new values do not recompile)."""
+
+    basis: jax.Array  # (k, 3n) PCA basis columns of the subset vertices
+    offset: jax.Array  # (3n,)
+    std: jax.Array  # (k,)
+    origin: jax.Array  # (3,) centre of rotation
+    closest: jax.Array  # (n, 3) c_i
+    normals: jax.Array  # (n, 3) n_i
+    weights: jax.Array  # (n,) w_i
+    marker_idx: jax.Array  # (M,) rows of the subset
+    marker_pos: jax.Array  # (M, 3)
+    point_weight: jax.Array
+    marker_weight: jax.Array
+    prior_weight: jax.Array
+
+
+def _coarse_vertices(unknowns, basis, offset, std, origin):
+    z, omega, t = unknowns
+    y = ((z * std) @ basis + offset).reshape(-1, 3)
+    return (y - origin) @ _rotation(omega).T + origin + t
+
+
+def _coarse_residuals(unknowns, a: _CoarseTerms):
+    x = _coarse_vertices(unknowns, a.basis, a.offset, a.std, a.origin)
+    d = x - a.closest
+    sw = jnp.sqrt(a.weights)
+    return (
+        sw * jnp.sum(a.normals * d, axis=1),
+        jnp.sqrt(a.point_weight) * sw[:, None] * d,
+        jnp.sqrt(a.marker_weight) * (x[a.marker_idx] - a.marker_pos),
+        jnp.sqrt(a.prior_weight) * unknowns[0],
+    )
+
+
+@eqx.filter_jit
+def _coarse_solve(unknowns, terms: _CoarseTerms, full_basis, full_offset):
+    solver = optx.GaussNewton(rtol=1e-3, atol=1e-6, linear_solver=lx.Normal(lx.Cholesky()))
+    sol = optx.least_squares(_coarse_residuals, solver, unknowns, args=terms, max_steps=3, throw=False)
+    x = _coarse_vertices(sol.value, full_basis, full_offset, terms.std, terms.origin)
+    return sol.value, x, sol.stats["num_steps"]
+
+
+def _coarse_subset(template: Template, n: int, keep: np.ndarray) -> np.ndarray:
+    """``n`` vertices drawn by area (so the dense head and hands do not dominate), plus ``keep``."""
+    if n >= template.n_vertices:
+        return np.arange(template.n_vertices)
+    area = np.zeros(template.n_vertices)
+    np.add.at(area, template.faces.ravel(), np.repeat(template.face_areas / 3.0, 3))
+    rng = np.random.default_rng(0)
+    pick = rng.choice(template.n_vertices, size=n, replace=False, p=area / area.sum())
+    return np.union1d(pick, keep)
+
+
+# ---- stage 3: free-form affine transforms ---------------------------------------------------
+
+
+class _FreeTerms(eqx.Module):
+    """The data of one stage-3 round (weights are arrays, so new values do not recompile)."""
+
+    base: jax.Array  # (V, 3) v⁰
+    vt: jax.Array  # (V, 4) ṽ = [v⁰ − o; 1]
+    e0: jax.Array  # (E,) edges
+    e1: jax.Array
+    g: jax.Array  # (4,) G's diagonal
+    stiffness: jax.Array  # α
+    identity: jax.Array  # β
+    closest: jax.Array  # (V, 3) c_i
+    normals: jax.Array  # (V, 3) n_i
+    weights: jax.Array  # (V,) w_i
+    point_weight: jax.Array
+    marker_idx: jax.Array
+    marker_pos: jax.Array
+    marker_weight: jax.Array
+
+    def vertices(self, d):
+        return self.base + jnp.einsum("vij,vj->vi", d, self.vt)
+
+
+def _free_residuals(d, a: _FreeTerms):
+    x = a.vertices(d)
+    r = x - a.closest
+    sw = jnp.sqrt(a.weights)
+    return (
+        jnp.sqrt(a.stiffness) * (d[a.e0] - d[a.e1]) * a.g,
+        jnp.sqrt(a.identity) * d,
+        sw * jnp.sum(a.normals * r, axis=1),
+        jnp.sqrt(a.point_weight) * sw[:, None] * r,
+        jnp.sqrt(a.marker_weight) * (x[a.marker_idx] - a.marker_pos),
+    )
+
+
+class _BlockJacobiNormalCG(lx.AbstractLinearSolver):
+    """Preconditioned CG on the normal equations JᵀJ δ = Jᵀr of the free-form energy.
+
+    JᵀJ is applied matrix-free through the Jacobian operator optimistix hands over (a JVP,
+    then its transpose: about 2.5 ms per product here for 160k unknowns; a hand-written
+    gather-based JᵀJ measured slower, 3.7 ms). The preconditioner is the exact inverse of
+    JᵀJ's 12 × 12 diagonal blocks, built from the energy's terms:
+
+        H_i = (α deg_i G² + β) I + (s_i I₃ + w_i n_i n_iᵀ) ⊗ ṽ_i ṽ_iᵀ,
+
+    with s_i the point-to-point and marker weight of vertex i (index 4a + b is D_ab).
+    Stops when ‖r‖ ≤ max(rtol ‖b‖, atol) or after ``max_steps``. (``lineax.CG`` stops on
+    elementwise tolerances, which this problem's many near-zero right-hand-side entries
+    never meet in float32; and its breakdown test misfires with a good preconditioner for
+    n = 160k, so the loop is written here.)
+    """
+
+    degree: jax.Array  # (V,)
+    smooth: jax.Array  # (12,) α G² per entry
+    vt: jax.Array  # (V, 4) ṽ
+    point: jax.Array  # (V,) point-to-point + marker weight per vertex
+    plane: jax.Array  # (V,) point-to-plane weight
+    normals: jax.Array  # (V, 3)
+    identity: jax.Array
+    rtol: float
+    atol: float
+    max_steps: int
+
+    def block_inverse(self) -> jax.Array:
+        """(V, 12, 12) inverses of JᵀJ's diagonal blocks H_i."""
+        outer = self.vt[:, :, None] * self.vt[:, None, :]
+        eye3 = jnp.eye(3, dtype=self.vt.dtype)
+        a = (
+            self.point[:, None, None] * eye3
+            + self.plane[:, None, None] * self.normals[:, :, None] * self.normals[:, None, :]
+        )
+        blocks = (a[:, :, None, :, None] * outer[:, None, :, None, :]).reshape(-1, 12, 12)
+        diag = self.degree[:, None] * self.smooth + self.identity
+        return jnp.linalg.inv(blocks + jax.vmap(jnp.diag)(diag))
+
+    def init(self, operator, options):
+        lin = lx.linearise(operator)
+        return lin.transpose() @ lin, lin.transpose()
+
+    def compute(self, state, vector, options):
+        normal, lin_t = state
+        b = lin_t.mv(vector)
+        inv = self.block_inverse()
+        precond = lambda r: jnp.einsum("vij,vj->vi", inv, r.reshape(-1, 12)).reshape(r.shape)  # noqa: E731
+        stop = jnp.maximum(self.rtol * jnp.linalg.norm(b), self.atol)
+
+        def cond(carry):
+            _, r, _, _, k = carry
+            return (jnp.linalg.norm(r) > stop) & (k < self.max_steps)
+
+        def body(carry):
+            y, r, p, rz, k = carry
+            ap = normal.mv(p)
+            step = rz / jnp.sum(p * ap)
+            y, r = y + step * p, r - step * ap
+            z = precond(r)
+            rz_new = jnp.sum(r * z)
+            return y, r, z + (rz_new / rz) * p, rz_new, k + 1
+
+        z0 = precond(b)
+        y, _, _, _, k = jax.lax.while_loop(cond, body, (jnp.zeros_like(b), b, z0, jnp.sum(b * z0), 0))
+        ok = jnp.isfinite(y).all()
+        result = lx.RESULTS.where(ok, lx.RESULTS.successful, lx.RESULTS.singular)
+        return y, result, {"num_steps": k, "max_steps": self.max_steps}
+
+    def transpose(self, state, options):
+        raise NotImplementedError("the registration solve is not differentiated")
+
+    def conj(self, state, options):
+        return state, options
+
+    def assume_full_rank(self):
+        return True
+
+
+@eqx.filter_jit
+def _free_solve(d, a: _FreeTerms, degree, rtol, max_steps):
+    point = a.weights * a.point_weight + jnp.zeros_like(a.weights).at[a.marker_idx].add(a.marker_weight)
+    linear = _BlockJacobiNormalCG(
+        degree,
+        a.stiffness * jnp.tile(a.g * a.g, 3),
+        a.vt,
+        point,
+        a.weights,
+        a.normals,
+        a.identity,
+        rtol=rtol,
+        atol=1e-10,
+        max_steps=max_steps,
+    )
+    solver = optx.GaussNewton(rtol=1e-3, atol=1e-7, linear_solver=linear)
+    sol = optx.least_squares(_free_residuals, solver, d, args=a, max_steps=2, throw=False)
+    return sol.value, a.vertices(sol.value), sol.stats["num_steps"]
+
+
+# ---- the driver ------------------------------------------------------------------------------
+
+
+def _as_scan(scan) -> Scan:
+    if isinstance(scan, Scan):
+        return scan
+    if isinstance(scan, str | os.PathLike):
+        return read_scan(scan)
+    points = np.asarray(scan)
+    return Scan(points=points, normals=np.zeros_like(points, dtype=np.float32), faces=None, markers={})
+
+
+def _check_markers(template: Template, markers: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    import difflib
+
+    out = {}
+    for name, pos in markers.items():
+        if name not in template.landmarks:
+            near = difflib.get_close_matches(name, list(template.landmarks), n=3)
+            hint = f"; did you mean {', '.join(near)}?" if near else f"; known: {', '.join(sorted(template.landmarks))}"
+            raise ValueError(f"unknown marker {name!r}{hint}")
+        p = np.asarray(pos, dtype=np.float64).reshape(-1)
+        if p.shape != (3,) or not np.isfinite(p).all():
+            raise ValueError(f"marker {name!r} must be 3 finite coordinates, got {pos!r}")
+        out[name] = p
+    return out
+
+
+def register(
+    template: Template,
+    scan: Scan | str | os.PathLike | np.ndarray,
+    *,
+    markers: Mapping[str, np.ndarray] | None = None,
+    model=None,
+    settings: RegistrationSettings | None = None,
+    units: str | None = None,
+    on_progress: Callable[[str], None] | None = None,
+) -> RegistrationResult:
+    """Warp ``template`` onto ``scan`` (see the module docstring for the energy and stages).
+
+    Args:
+        template: the template (:func:`springjax.load_template`).
+        scan: a :class:`~springjax.Scan`, a scan file (PLY/OBJ, with sidecars), or (P, 3) points.
+        markers: landmark name -> scan position; defaults to the scan's own markers.
+        model: a :class:`~springjax.SpringModel` for the coarse shape fit (stage 2); without
+            one the free-form rounds start from the marker-aligned template.
+        settings: :class:`RegistrationSettings` (default: ``RegistrationSettings()`` with a
+            model, :meth:`RegistrationSettings.without_model` without).
+        units: the scan's units when not metres (``"mm"``, ``"cm"``); a scan that looks like
+            millimetres is an error unless this is given.
+        on_progress: called with a short message per stage and round.
+
+    Returns:
+        A :class:`RegistrationResult` in the scan's frame (metres).
+
+    Example:
+        >>> res = register(load_template(), simulate_scan(body), model=load_default_model())
+        >>> res.success, float(np.mean(res.residuals)) < 0.002
+        (True, True)
+    """
+    t0 = time.perf_counter()
+    if settings is None:
+        settings = RegistrationSettings() if model is not None else RegistrationSettings.without_model()
+    say = on_progress or (lambda msg: None)
+    scan = _as_scan(scan)
+    unit_scale = 1.0 if units is None else _UNITS.get(units, 1.0)
+    points = _check_points(np.asarray(scan.points), units)
+    markers = _check_markers(template, scan.markers if markers is None else markers)
+    markers = {k: p * unit_scale for k, p in markers.items()}
+    for region in settings.data_free_regions:
+        if region not in template.regions:
+            raise ValueError(f"unknown template region {region!r}; known: {', '.join(sorted(template.regions))}")
+    stats: list[dict] = []
+
+    # Scan normals and hole boundaries (in the scan frame; rotation-invariant).
+    ts = time.perf_counter()
+    tree = cKDTree(points)
+    normals = np.asarray(scan.normals, dtype=np.float64)
+    norm = np.linalg.norm(normals, axis=1)
+    estimated = not (np.isfinite(norm).all() and (norm > 0.5).all())
+    knn = None
+    if estimated or scan.faces is None:
+        _, knn = tree.query(points, k=16, workers=-1)
+    if estimated:
+        normals = _estimate_normals(points, knn)
+    else:
+        normals = normals / norm[:, None]
+    boundary = _boundary_points(points, normals, scan.faces, knn, settings.boundary_threshold)
+    stats.append(
+        {
+            "stage": "scan",
+            "points": len(points),
+            "boundary_points": int(boundary.sum()),
+            "estimated_normals": bool(estimated),
+            "seconds": time.perf_counter() - ts,
+        }
+    )
+
+    # Stage 1: rigid (or similarity) alignment, template frame -> scan frame.
+    tv = template.vertices.astype(np.float64)
+    if len(markers) >= 3:
+        names = sorted(markers)
+        src = tv[[template.landmarks[k] for k in names]]
+        dst = np.stack([markers[k] for k in names])
+        s, r, tr = _umeyama(src, dst, with_scale=model is None)
+    else:
+        # No markers: match centroids and heights (the scan is taken upright, Y up).
+        s = float(np.ptp(points[:, 1]) / np.ptp(tv[:, 1])) if model is None else 1.0
+        r, tr = np.eye(3), points.mean(0) - s * tv.mean(0)
+    inv = lambda p: ((p - tr) @ r) / s  # noqa: E731 - scan frame -> template frame
+    local = _PreparedScan(inv(points), normals @ r, boundary, cKDTree(inv(points)), estimated)
+    marker_names = sorted(markers)
+    marker_idx = np.array([template.landmarks[k] for k in marker_names], dtype=np.int32)
+    marker_pos = np.stack([inv(markers[k]) for k in marker_names]) if markers else np.zeros((0, 3))
+    if estimated:  # orient estimated normals like the nearest template normal
+        _, near = cKDTree(tv).query(local.points, workers=-1)
+        flip = np.einsum("ij,ij->i", local.normals, template.vertex_normals[near]) < 0
+        local.normals[flip] *= -1
+    eligible = np.ones(template.n_vertices, dtype=bool)
+    for region in settings.data_free_regions:
+        eligible[template.regions[region]] = False
+    if not markers:  # a few rigid ICP steps on the template
+        x = tv.copy()
+        for _ in range(5):
+            c, _n, w, _ = _correspond(x, template.vertex_normals, local, settings, eligible, 0.1)
+            if w.sum() < 3:
+                break
+            _s, r1, t1 = _umeyama(x[w > 0], c[w > 0], with_scale=False)
+            x = x @ r1.T + t1
+        base = x
+    else:
+        base = tv
+    say("aligned")
+
+    # Stage 2: coarse fit of the shape model.
+    f32 = jnp.float32
+
+    def scalar(value):
+        return jnp.asarray(value, f32)
+
+    faces = template.faces
+    if model is not None:
+        ts = time.perf_counter()
+        sub = _coarse_subset(template, settings.coarse_vertices, marker_idx)
+        cols = (3 * sub[:, None] + np.arange(3)).ravel()
+        full_basis = jnp.asarray(model.pca_basis, dtype=f32)
+        full_offset = jnp.asarray(model.pca_offset, dtype=f32)
+        basis, offset = full_basis[:, cols], full_offset[cols]
+        std = jnp.asarray(model.pca_std, dtype=f32)
+        origin = jnp.asarray(tv.mean(0), dtype=f32)
+        sub_markers = jnp.asarray(np.searchsorted(sub, marker_idx).astype(np.int32))
+        # Unknowns: whitened PCA coefficients, rotation vector, translation (the PCA offset is
+        # the mean training body, standing in the template's frame).
+        unknowns = (jnp.zeros(basis.shape[0], f32), jnp.zeros(3, f32), jnp.zeros(3, f32))
+        x = np.asarray(full_offset.reshape(-1, 3), dtype=np.float64)
+        steps = 0
+        everywhere = np.ones(template.n_vertices, dtype=bool)
+        n_it = settings.coarse_iterations
+        for it in range(n_it + 1):
+            if it == 0:  # markers only: stature, limb lengths and pose before any closest point
+                c, n, w = x, mesh.vertex_normals(x, faces), np.zeros(template.n_vertices)
+            else:
+                frac = (it - 1) / max(n_it - 1, 1)
+                cut = settings.max_distance * (1 - frac) + settings.final_max_distance * frac
+                c, n, w, _ = _correspond(x, mesh.vertex_normals(x, faces), local, settings, everywhere, cut)
+            terms = _CoarseTerms(
+                basis, offset, std, origin, jnp.asarray(c[sub], f32), jnp.asarray(n[sub], f32),
+                jnp.asarray(w[sub], f32), sub_markers, jnp.asarray(marker_pos, f32), scalar(settings.point_weight),
+                scalar(settings.coarse_marker_weight), scalar(settings.prior_weight),
+            )  # fmt: skip
+            unknowns, xj, k = _coarse_solve(unknowns, terms, full_basis, full_offset)
+            x = np.asarray(xj, dtype=np.float64)
+            steps += int(k)
+        base = x
+        stats.append(
+            {
+                "stage": "coarse",
+                "iterations": settings.coarse_iterations,
+                "gauss_newton_steps": steps,
+                "data_fraction": float(w.mean()),
+                "seconds": time.perf_counter() - ts,
+            }
+        )
+        say("shape model fitted")
+
+    # Stage 3: free-form rounds.
+    e = mesh.edges(faces)
+    degree = jnp.asarray(np.bincount(e.ravel(), minlength=template.n_vertices), f32)
+    vt = np.concatenate([base - base.mean(0), np.ones((len(base), 1))], axis=1)
+    d = jnp.zeros((template.n_vertices, 3, 4), f32)
+    g = jnp.asarray([1.0, 1.0, 1.0, settings.translation_weight], f32)
+    base_j, vt_j = jnp.asarray(base, f32), jnp.asarray(vt, f32)
+    e0, e1 = jnp.asarray(e[:, 0]), jnp.asarray(e[:, 1])
+    marker_idx_j = jnp.asarray(marker_idx)
+    x = base
+    n_rounds = len(settings.stiffness)
+    w = np.zeros(template.n_vertices)
+    for k, alpha in enumerate(settings.stiffness):
+        ts = time.perf_counter()
+        frac = k / max(n_rounds - 1, 1)
+        cut = settings.max_distance * (1 - frac) + settings.final_max_distance * frac
+        c, n, w, _ = _correspond(x, mesh.vertex_normals(x, faces), local, settings, eligible, cut)
+        terms = _FreeTerms(
+            base_j, vt_j, e0, e1, g, scalar(alpha), scalar(settings.identity_weight), jnp.asarray(c, f32),
+            jnp.asarray(n, f32), jnp.asarray(w, f32), scalar(settings.point_weight), marker_idx_j,
+            jnp.asarray(marker_pos, f32), scalar(settings.marker_weight),
+        )  # fmt: skip
+        d, xj, steps = _free_solve(d, terms, degree, settings.cg_rtol, settings.cg_max_steps)
+        x = np.asarray(xj, dtype=np.float64)
+        stats.append(
+            {
+                "stage": "free",
+                "round": k,
+                "stiffness": float(alpha),
+                "cut_off": cut,
+                "data_fraction": float(w.mean()),
+                "gauss_newton_steps": int(steps),
+                "seconds": time.perf_counter() - ts,
+            }
+        )
+        say(f"free-form round {k + 1}/{n_rounds}")
+    c, n, w, _ = _correspond(x, mesh.vertex_normals(x, faces), local, settings, eligible, settings.final_max_distance)
+    residuals = s * np.abs(np.einsum("ij,ij->i", n, x - c))
+
+    # Does this look like a registered body?
+    data = w > 0
+    frac = float(data[eligible].mean())
+    med = float(np.median(residuals[eligible]))
+    message = ""
+    if frac < 0.6:
+        message = (
+            f"only {frac:.0%} of the template found scan surface within "
+            f"{settings.final_max_distance * 100:.1f} cm: is this a body scan, in metres, with markers that match?"
+        )
+    elif med > 0.005:
+        message = f"the median vertex is {med * 1000:.1f} mm from the scan: the registration did not converge"
+    to_scan = lambda p: s * p @ r.T + tr  # noqa: E731
+    return RegistrationResult(
+        vertices=to_scan(x) / unit_scale,
+        residuals=residuals / unit_scale,
+        data_driven=data,
+        coarse_vertices=to_scan(base) / unit_scale,
+        rotation=r,
+        translation=tr / unit_scale,
+        scale=s,
+        success=not message,
+        message=message,
+        stats=stats,
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def register_many(
+    template: Template,
+    scans: str | os.PathLike | Iterable[str | os.PathLike],
+    out_dir: str | os.PathLike,
+    *,
+    model=None,
+    settings: RegistrationSettings | None = None,
+    units: str | None = None,
+    suffix: str = ".obj",
+    on_progress: Callable[[int, int, str], None] | None = None,
+) -> list[Path]:
+    """Register every scan (a folder's ``*.ply``/``*.obj``, or a list of files) into ``out_dir``.
+
+    Each scan ``NAME`` gives ``out_dir/NAME{suffix}`` (the mesh) and ``NAME.registration.json``
+    (success, message, stats), both written atomically, the JSON last: a scan whose JSON
+    exists is skipped, so an interrupted run resumes where it stopped. A scan that fails to
+    load or register is recorded in its JSON (``success: false``) and the run goes on.
+
+    Returns the list of mesh paths written or found.
+    """
+    if isinstance(scans, str | os.PathLike):
+        folder = Path(scans)
+        if not folder.is_dir():
+            raise ValueError(f"{folder} is not a folder of scans")
+        paths = sorted(
+            p for p in folder.iterdir() if p.suffix.lower() in (".ply", ".obj") and not p.name.endswith(".truth.npz")
+        )
+    else:
+        paths = [Path(p) for p in scans]
+    if not paths:
+        raise ValueError("no scans to register")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for i, path in enumerate(paths):
+        mesh_path = out / (path.stem + suffix)
+        log_path = out / (path.stem + ".registration.json")
+        if log_path.is_file():
+            written.append(mesh_path)
+            if on_progress:
+                on_progress(i + 1, len(paths), f"{path.name}: done before")
+            continue
+        try:
+            res = register(template, path, model=model, settings=settings, units=units)
+        except ValueError as err:
+            record = {"scan": str(path), "success": False, "message": str(err)}
+        else:
+            write_mesh(mesh_path, res.vertices, template.faces)
+            written.append(mesh_path)
+            record = {
+                "scan": str(path),
+                "mesh": str(mesh_path),
+                "success": res.success,
+                "message": res.message,
+                "seconds": res.seconds,
+                "mean_residual_m": float(res.residuals.mean()),
+                "stats": res.stats,
+            }
+        atomic_write_bytes(log_path, json.dumps(record, indent=1).encode())
+        if on_progress:
+            on_progress(i + 1, len(paths), f"{path.name}: {'ok' if record['success'] else record['message']}")
+    return written
