@@ -26,50 +26,27 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from springjax.mapping import PARAMETER_PARTS
+from springjax.experiments import PAPER_TABLE2, TABLE2_COLUMNS, TABLE2_SHORT, adjacent_parameters, leakage_matrix
+from springjax.experiments import table2 as table2_offsets
 from springjax.model import SpringModel
 from springjax.population import sample_population
-
-LAYOUT = ["thigh_circumference", "calf_circumference", "forearm_length", "upper_arm_length",
-          "chest_breadth", "chest_thickness", "waist_breadth", "waist_thickness"]  # fmt: skip
-SHORT = ["TC", "CC", "FL", "UAL", "CC1", "CC2", "WC1", "WC2"]
-PAPER = {"global": [0.70, 5.04, -0.39, -0.10, 0.65, 0.46, -0.12, -0.10], "local": [0.04, 5.02, 0, 0, 0, 0, 0, 0.01]}
-
-
-def offsets(model, name, delta, mapping):
-    f = model.mean_parameters
-    v0, v1 = model.generate(f, mapping=mapping), model.reshape(f, {name: delta}, mapping=mapping)
-    return np.asarray(model.measure(v1) - model.measure(v0))
-
-
-def adjacent(model, a, b):
-    """Parameters a and b share a part or bound parts touch (the paper's 'adjacent parts')."""
-    t = model.template
-    pa = {t.part_index(p) for p in PARAMETER_PARTS[a]}
-    pb = {t.part_index(p) for p in PARAMETER_PARTS[b]}
-    if pa & pb:
-        return True
-    e = t.edges
-    lab = t.vertex_parts
-    touching = {(int(x), int(y)) for x, y in zip(lab[e[:, 0]], lab[e[:, 1]], strict=True) if x != y}
-    return any((x, y) in touching or (y, x) in touching for x in pa for y in pb)
 
 
 def table(model, label, report):
     names = model.parameter_names
+    offsets = table2_offsets(model)
     out = {}
     for mp in ("global", "local"):
-        d = offsets(model, "calf_circumference", 0.05, mp) * 100
-        out[mp] = {n: float(x) for n, x in zip(names, d, strict=True)}
-        lay = [out[mp][n] for n in LAYOUT]
-        rest = [n for n in names if n not in LAYOUT]
-        print(f"{label} {mp:<6} " + " ".join(f"{s}={x:+.2f}" for s, x in zip(SHORT, lay, strict=True)))
+        out[mp] = {n: 100 * x for n, x in offsets[mp].items()}
+        lay = [out[mp][n] for n in TABLE2_COLUMNS]
+        rest = [n for n in names if n not in TABLE2_COLUMNS]
+        print(f"{label} {mp:<6} " + " ".join(f"{s}={x:+.2f}" for s, x in zip(TABLE2_SHORT, lay, strict=True)))
         print(
             f"{'':>{len(label)}} {'':<6} paper  "
-            + " ".join(f"{s}={x:+.2f}" for s, x in zip(SHORT, PAPER[mp], strict=True))
+            + " ".join(f"{s}={x:+.2f}" for s, x in zip(TABLE2_SHORT, PAPER_TABLE2[mp], strict=True))
         )
         print(f"{'':>{len(label)}} {'':<6} rest   " + " ".join(f"{n[:10]}={out[mp][n]:+.2f}" for n in rest))
-        far = [abs(out[mp][n]) for n in names if not adjacent(model, "calf_circumference", n)]
+        far = [abs(out[mp][n]) for n in names if not adjacent_parameters(model, "calf_circumference", n)]
         out[mp + "_max_nonadjacent_cm"] = max(far)
         print(
             f"{'':>{len(label)}} {'':<6} edited {out[mp]['calf_circumference']:.2f} cm; max |offset| on non-adjacent "
@@ -79,15 +56,7 @@ def table(model, label, report):
 
 
 def leakage(model):
-    names = model.parameter_names
-    mats = {}
-    for mp in ("global", "local"):
-        m = np.zeros((23, 23))
-        for i, n in enumerate(names):
-            delta = float(model.std_parameters[i])
-            m[i] = offsets(model, n, delta, mp) / delta  # per unit of intended change
-        mats[mp] = m
-    return mats
+    return {mp: leakage_matrix(model, mp) for mp in ("global", "local")}
 
 
 def main():

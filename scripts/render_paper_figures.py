@@ -13,29 +13,10 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
-import numpy as np
 
+from springjax.experiments import render_edits
 from springjax.model import SpringModel, load_default_model
 from springjax.population import sample_population
-from springjax.render import render_views
-
-
-def row(ax, model, edits, mapping, views=("front",), gap=0.75):
-    t = model.template
-    f = model.mean_parameters
-    bodies = [("mean body", model.generate(f, mapping=mapping))]
-    for name in edits:
-        i = model.parameter_names.index(name)
-        bodies.append(
-            (
-                f"+{name.replace('_', ' ')}",
-                model.reshape(f, {name: 2 * float(model.std_parameters[i])}, mapping=mapping),
-            )
-        )
-    for k, (label, v) in enumerate(bodies):
-        render_views([ax], np.asarray(v), t.faces, views=views, offset_x=gap * k)
-        ax.text(gap * k, -0.1, label, ha="center", fontsize=7)
-    ax.set_ylim(-0.2, 2.0)
 
 
 def main(folder: Path = Path("docs/images")) -> None:
@@ -63,7 +44,7 @@ def main(folder: Path = Path("docs/images")) -> None:
     for name, rows in figs.items():
         fig, axes = plt.subplots(len(rows), 1, figsize=(3.2 * (len(rows[0][1]) + 1), 4.6 * len(rows)), squeeze=False)
         for ax, (model, edits, mapping, views) in zip(axes[:, 0], rows, strict=True):
-            row(ax, model, edits, mapping, views)
+            render_edits(ax, model, edits, mapping, views=views)
             ax.set_title(f"{mapping} mapping, trained on {model.info['n_bodies']} bodies", fontsize=9)
         fig.tight_layout()
         fig.savefig(folder / name, dpi=80)
