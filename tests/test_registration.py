@@ -1,6 +1,7 @@
 """Registration: the energy's pieces against independent computations, then whole scans
 (point cloud and mesh) against the simulator's ground truth, bad input, and resumable runs."""
 
+import dataclasses
 import json
 
 import jax
@@ -95,7 +96,12 @@ def test_point_cloud_hole_boundary_is_found():
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["points", "mesh"])
 def test_registration_reaches_the_truth(template, model, body, kind):
+    """Point clouds and meshes (this one non-manifold) of a body no model was trained on."""
     scan = simulate_scan(body, seed=3, kind=kind, n_points=60_000)
+    if kind == "mesh":  # make it non-manifold: a fin of two extra faces on one edge
+        f = scan.faces
+        fin = np.array([[f[0, 0], f[0, 1], f[1, 2]], [f[0, 1], f[0, 0], f[1, 2]]], dtype=f.dtype)
+        scan = dataclasses.replace(scan, faces=np.concatenate([f, fin]))
     res = register(template, scan, model=model)
     err, in_hole = _errors(res, scan)
     assert res.success and not res.message
