@@ -543,30 +543,6 @@ def register(
             raise ValueError(f"unknown template region {region!r}; known: {', '.join(sorted(template.regions))}")
     stats: list[dict] = []
 
-    # Scan normals and hole boundaries (in the scan frame; rotation-invariant).
-    ts = time.perf_counter()
-    tree = cKDTree(points)
-    normals = np.asarray(scan.normals, dtype=np.float64)
-    norm = np.linalg.norm(normals, axis=1)
-    estimated = not (np.isfinite(norm).all() and (norm > 0.5).all())
-    knn = None
-    if estimated or scan.faces is None:
-        _, knn = tree.query(points, k=16, workers=-1)
-    if estimated:
-        normals = _estimate_normals(points, knn)
-    else:
-        normals = normals / norm[:, None]
-    boundary = _boundary_points(points, normals, scan.faces, knn, settings.boundary_threshold)
-    stats.append(
-        {
-            "stage": "scan",
-            "points": len(points),
-            "boundary_points": int(boundary.sum()),
-            "estimated_normals": bool(estimated),
-            "seconds": time.perf_counter() - ts,
-        }
-    )
-
     # Stage 1: rigid (or similarity) alignment, template frame -> scan frame.
     tv = template.vertices.astype(np.float64)
     if len(markers) >= 3:
@@ -579,14 +555,37 @@ def register(
         s = float(np.ptp(points[:, 1]) / np.ptp(tv[:, 1])) if model is None else 1.0
         r, tr = np.eye(3), points.mean(0) - s * tv.mean(0)
     inv = lambda p: ((p - tr) @ r) / s  # noqa: E731 - scan frame -> template frame
-    local = _PreparedScan(inv(points), normals @ r, boundary, cKDTree(inv(points)), estimated)
+
+    # The scan in the template frame: its spatial index, normals and hole boundaries.
+    ts = time.perf_counter()
+    local_points = inv(points)
+    tree = cKDTree(local_points)
+    normals = np.asarray(scan.normals, dtype=np.float64)
+    norm = np.linalg.norm(normals, axis=1)
+    estimated = not (np.isfinite(norm).all() and (norm > 0.5).all())
+    knn = None
+    if estimated or scan.faces is None:
+        _, knn = tree.query(local_points, k=16, workers=-1)
+    if estimated:
+        normals = _estimate_normals(local_points, knn)
+        _, near = cKDTree(tv).query(local_points, workers=-1)  # orient like the nearest template normal
+        normals[np.einsum("ij,ij->i", normals, template.vertex_normals[near]) < 0] *= -1
+    else:
+        normals = (normals / norm[:, None]) @ r
+    boundary = _boundary_points(local_points, normals, scan.faces, knn, settings.boundary_threshold)
+    local = _PreparedScan(local_points, normals, boundary, tree, estimated)
+    stats.append(
+        {
+            "stage": "scan",
+            "points": len(points),
+            "boundary_points": int(boundary.sum()),
+            "estimated_normals": bool(estimated),
+            "seconds": time.perf_counter() - ts,
+        }
+    )
     marker_names = sorted(markers)
     marker_idx = np.array([template.landmarks[k] for k in marker_names], dtype=np.int32)
     marker_pos = np.stack([inv(markers[k]) for k in marker_names]) if markers else np.zeros((0, 3))
-    if estimated:  # orient estimated normals like the nearest template normal
-        _, near = cKDTree(tv).query(local.points, workers=-1)
-        flip = np.einsum("ij,ij->i", local.normals, template.vertex_normals[near]) < 0
-        local.normals[flip] *= -1
     eligible = np.ones(template.n_vertices, dtype=bool)
     for region in settings.data_free_regions:
         eligible[template.regions[region]] = False
