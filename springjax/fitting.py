@@ -235,9 +235,17 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
         m = measure(v, which, template=model.template)
         return jnp.stack([m[n] for n in which])
 
+    def values_and_gradients(v, which):
+        """Each measurement and its gradient w.r.t. the vertices, one reverse pass per
+        measurement through that measurement alone: jacrev of all of them together would
+        run every row's backward pass through every measurement (measured: the 22
+        unstated tape measures' Jacobian took seconds that way)."""
+        pairs = [jax.value_and_grad(lambda u, n=n: measure(u, [n], template=model.template)[n])(v) for n in which]
+        return jnp.stack([p[0] for p in pairs]), jnp.stack([p[1] for p in pairs])
+
     # The targets' measurements with a custom VJP: the forward pass of a linearisation
-    # computes their Jacobian once (n_targets backward passes); the backward rule is then a
-    # matrix product. optimistix builds the least-squares Jacobian from one VJP per residual
+    # computes their Jacobian once (one backward pass per target); the backward rule is then
+    # a matrix product. optimistix builds the least-squares Jacobian from one VJP per residual
     # row, and most rows are prior terms: without this, each of them would pay a full
     # backward pass through the sections (measured: 190 ms per LM step for two targets).
     @jax.custom_vjp
@@ -245,7 +253,7 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
         return measured(v, names)
 
     def _fwd(v):
-        return measured(v, names), jax.jacrev(lambda u: measured(u, names))(v)
+        return values_and_gradients(v, names)
 
     def _bwd(jac, ct):
         return (jnp.tensordot(ct, jac, axes=1),)
@@ -275,8 +283,11 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
         jac = jax.jacrev(residual)(x, (target, tol))
         h = jac.T @ jac
         if unstated:
-            pred = measured(v, unstated)
-            g = jax.jacrev(lambda y: measured(body(y)[1], unstated))(x)
+            # v is linear in x, so ∂u/∂x = (∂u/∂v)(∂v/∂x): per-measurement gradients times the
+            # (cheap, forward-mode) Jacobian of the body.
+            pred, du_dv = values_and_gradients(v, unstated)
+            dv_dx = jax.jacfwd(lambda y: body(y)[1])(x)
+            g = jnp.einsum("uvc,vcx->ux", du_dv, dv_dx)
             sd = jnp.sqrt(jnp.maximum(jnp.einsum("ui,ij,uj->u", g, jnp.linalg.pinv(h), g), 0.0))
         else:
             pred = sd = jnp.zeros((0,), dt)
