@@ -176,7 +176,6 @@ class _PreparedScan:
     normals: np.ndarray  # (P, 3)
     boundary: np.ndarray  # (P,) bool
     tree: cKDTree
-    estimated_normals: bool
 
 
 def _check_points(points: np.ndarray, units: str | None) -> np.ndarray:
@@ -573,7 +572,7 @@ def register(
     else:
         normals = (normals / norm[:, None]) @ r
     boundary = _boundary_points(local_points, normals, scan.faces, knn, settings.boundary_threshold)
-    local = _PreparedScan(local_points, normals, boundary, tree, estimated)
+    local = _PreparedScan(local_points, normals, boundary, tree)
     stats.append(
         {
             "stage": "scan",
