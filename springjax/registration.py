@@ -178,7 +178,8 @@ class _PreparedScan:
     tree: cKDTree
 
 
-def _check_points(points: np.ndarray, units: str | None) -> np.ndarray:
+def _check_points(points: np.ndarray, units: str | None) -> tuple[np.ndarray, float]:
+    """The scan's points in metres (float64), and the factor that converted them."""
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"scan points must have shape (P, 3), got {points.shape}")
     if len(points) < 2000:
@@ -202,7 +203,7 @@ def _check_points(points: np.ndarray, units: str | None) -> np.ndarray:
     extent *= scale
     if not 0.5 < extent < 3.0:
         raise ValueError(f"the scan is {extent:.2f} m across; a standing body is 0.5–3 m (wrong units?)")
-    return points
+    return points, scale
 
 
 def _estimate_normals(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -533,8 +534,7 @@ def register(
         settings = RegistrationSettings() if model is not None else RegistrationSettings.without_model()
     say = on_progress or (lambda msg: None)
     scan = _as_scan(scan)
-    unit_scale = 1.0 if units is None else _UNITS.get(units, 1.0)
-    points = _check_points(np.asarray(scan.points), units)
+    points, unit_scale = _check_points(np.asarray(scan.points), units)
     markers = _check_markers(template, scan.markers if markers is None else markers)
     markers = {k: p * unit_scale for k, p in markers.items()}
     for region in settings.data_free_regions:
