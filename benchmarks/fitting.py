@@ -7,7 +7,10 @@ population stream, never seen by the default model (trained on bodies 0..2999). 
 three target sets: (a) the full tape-measure set, (b) stature + chest + waist + hip,
 (c) stature + weight. Reported per set: MAE of the given targets (mm; kg for weight), MAE of
 the tape measurements *not* given, per-vertex error against the true body (mm, centred),
-convergence rate, time per person (batched). Baseline in the same run: the linear one-shot
+convergence rate, steps, calibration of the predicted uncertainties (unstated MAE / mean sd),
+time per person (single warm, median of --single; batched, with and without uncertainties),
+and for (a) also a looser prior on the residual directions (K = 40, scale 1). Baseline in
+the same run: the linear one-shot
 prediction of the 23 semantic parameters from the given measurements (least squares on the
 training population), generated with the global and the local mapping.
 """
@@ -52,10 +55,61 @@ def vertex_error(v, truth):
     )
 
 
+VARIANTS = {  # the default call, and (for the full set) a looser prior on the residual directions
+    "fit": {},
+    "fit_k40_scale1": {"n_residual": 40, "residual_scale": 1.0},
+}
+
+
+def fit_row(model, names, unstated, truth, test, args, kwargs):
+    n = args.n
+    fit_measurements(model, {k: truth[k][:2] for k in names}, **kwargs)  # compile (batched)
+    fit_measurements(model, {k: truth[k][0] for k in names}, **kwargs)  # compile (single)
+    fit_measurements(model, {k: truth[k][:2] for k in names}, uncertainty_for=(), **kwargs)
+    singles = []
+    for i in range(min(args.single, n)):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fit_measurements(model, {k: truth[k][i] for k in names}, **kwargs).vertices)
+        singles.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    jax.block_until_ready(fit_measurements(model, {k: truth[k] for k in names}, uncertainty_for=(), **kwargs).vertices)
+    dt_plain = (time.perf_counter() - t0) / n
+    t0 = time.perf_counter()
+    fit = fit_measurements(model, {k: truth[k] for k in names}, **kwargs)
+    jax.block_until_ready(fit.vertices)
+    dt = (time.perf_counter() - t0) / n
+    got = measure(fit.vertices, TAPE_MEASURES)
+    per_target = mae(got, truth, names)
+    err = np.stack([np.abs(np.asarray(fit.residuals[k])) * scale(k) for k in names], axis=1)  # mm, kg
+    is_kg = np.array([scale(k) == 1.0 for k in names])
+    within = np.where(is_kg, err <= 0.1, err <= 1.0)
+    body_mae_ok = (err[:, ~is_kg].mean(axis=1) <= 1.0) & np.all(err[:, is_kg] <= 0.1, axis=1)
+    geo_un = [k for k in unstated if scale(k) != 1.0]
+    un_err = [np.abs(np.asarray(fit.predicted[k]) - np.asarray(truth[k])) * 1000 for k in geo_un]
+    un_sd = [np.asarray(fit.uncertainty[k]) * 1000 for k in geo_un]
+    return {
+        "given_mae": float(np.mean(list(per_target.values()))),
+        "given_mae_per_target": per_target,
+        "share_body_mae_within": float(body_mae_ok.mean()),
+        "share_all_within": float(np.all(within, axis=1).mean()),
+        "worst_target_mm": float(err[:, ~is_kg].max()),
+        "unstated_mae": float(np.mean(list(mae(got, truth, unstated).values()))) if unstated else None,
+        "calibration": float(np.mean(un_err) / np.mean(un_sd)) if geo_un else float("nan"),
+        "vertex_mm": vertex_error(fit.vertices, test),
+        "converged": float(np.mean(np.asarray(fit.converged))),
+        "mean_steps": float(np.mean(np.asarray(fit.steps))),
+        "ms_single": 1e3 * float(np.median(singles)),
+        "ms_batched": 1e3 * dt,
+        "ms_batched_no_uncertainty": 1e3 * dt_plain,
+        "settings": kwargs,
+    }
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=500)
     ap.add_argument("--train", type=int, default=600, help="training bodies used to fit the linear baseline")
+    ap.add_argument("--single", type=int, default=20, help="bodies fitted one at a time for the single-fit time")
     ap.add_argument("--out", default="benchmarks/results/fitting.json")
     args = ap.parse_args()
     model = load_default_model()
@@ -66,7 +120,6 @@ def main():
     train_f = np.asarray(model.measure(train))
     report = {}
     for label, names in SETS.items():
-        targets = {n: truth[n] for n in names}
         unstated = [n for n in TAPE_MEASURES if n not in names]
         # baseline: f = W [m; 1], least squares on the training bodies, then generate
         x_tr = np.stack([np.asarray(train_m[n]) for n in names] + [np.ones(args.train)], axis=1)
@@ -81,44 +134,29 @@ def main():
                 "unstated_mae": float(np.mean(list(mae(got, truth, unstated).values()))) if unstated else None,
                 "vertex_mm": vertex_error(v, test),
             }
-        fit_measurements(model, {n: truth[n][:1] for n in names}, uncertainty_for=())  # compile
-        t0 = time.perf_counter()
-        fit = fit_measurements(model, targets, uncertainty_for=())
-        jax.block_until_ready(fit.vertices)
-        dt = (time.perf_counter() - t0) / args.n
-        got = measure(fit.vertices, TAPE_MEASURES)
-        per_target = mae(got, truth, names)
-        within = np.mean(
-            [
-                np.all(
-                    [
-                        abs(float(np.asarray(fit.residuals[n])[i])) * scale(n) <= (0.1 if scale(n) == 1 else 1.0)
-                        for n in names
-                    ]
-                )
-                for i in range(args.n)
-            ]
-        )
-        rows["fit"] = {
-            "given_mae": float(np.mean(list(per_target.values()))),
-            "given_mae_per_target": per_target,
-            "share_within_1mm_0.1kg": float(within),
-            "unstated_mae": float(np.mean(list(mae(got, truth, unstated).values()))) if unstated else None,
-            "vertex_mm": vertex_error(fit.vertices, test),
-            "converged": float(np.mean(np.asarray(fit.converged))),
-            "seconds_per_person_batched": dt,
-        }
+        for variant, kwargs in VARIANTS.items():
+            if variant != "fit" and label != "a_full_tape":
+                continue
+            rows[variant] = fit_row(model, names, unstated, truth, test, args, kwargs)
         report[label] = rows
         print(f"\n{label} ({len(names)} targets, {args.n} held-out bodies)")
-        print(f"  {'method':<15} {'given MAE':>10} {'unstated MAE':>13} {'vertex mm':>10}")
+        print(f"  {'method':<22} {'given MAE':>10} {'unstated MAE':>13} {'vertex mm':>10}")
         for k, r in rows.items():
             un = "—" if r["unstated_mae"] is None else f"{r['unstated_mae']:.2f}"
-            print(f"  {k:<15} {r['given_mae']:10.3f} {un:>13} {r['vertex_mm']:10.2f}")
-        print(
-            f"  fit: converged {rows['fit']['converged']:.0%}, all targets within 1 mm / 0.1 kg on "
-            f"{rows['fit']['share_within_1mm_0.1kg']:.0%} [target for (a): 95%], {dt * 1e3:.0f} ms per person batched "
-            f"[target < 20 ms]"
-        )
+            print(f"  {k:<22} {r['given_mae']:10.3f} {un:>13} {r['vertex_mm']:10.2f}")
+        for k, r in rows.items():
+            if not k.startswith("fit"):
+                continue
+            print(
+                f"  {k}: converged {r['converged']:.0%}; per-body MAE of the given targets <= 1 mm (weight <= 0.1 kg) "
+                f"on {r['share_body_mae_within']:.0%}, every target within on {r['share_all_within']:.0%} "
+                f"[target for (a): 95%]; worst target error {r['worst_target_mm']:.2f} mm; "
+                f"unstated MAE / mean predicted sd {r['calibration']:.2f} (0.80 for a calibrated Gaussian); "
+                f"ms per person: single warm {r['ms_single']:.1f} [target < 100], batched {r['ms_batched']:.1f} "
+                f"[target < 20], batched without uncertainties {r['ms_batched_no_uncertainty']:.1f}; "
+                f"mean steps {r['mean_steps']:.1f}"
+            )
+        report[label] = rows
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1))

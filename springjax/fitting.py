@@ -12,30 +12,38 @@ and x minimises the sum of squares of the residual vector
 
 i.e. the targets weighted by their tolerances τ (1 mm, 0.1 kg for weight, by default) and a
 Mahalanobis prior that keeps the unstated measurements plausible (w = ``prior_weight``; σ_b =
-``residual_scale`` × the PCA coefficients' training sd). Solved by
-:class:`optimistix.LevenbergMarquardt` with the Jacobian by reverse mode (few targets, many
-unknowns). The uncertainty of an unstated measurement u is the Gauss–Newton estimate
+``residual_scale`` × the PCA coefficients' training sd). Solved by Levenberg–Marquardt
+(:class:`FitLevenbergMarquardt`: optimistix's, started nearly undamped) with the Jacobian by
+reverse mode (few targets, many unknowns).
+
+v(x) is affine in x (the mappings and the Poisson decoder collapse to one matrix, see
+:mod:`springjax.model`), so each measurement is evaluated on just the vertices it reads
+(:func:`springjax.measurements.restricted_evaluator`: its section's edges, its landmarks), and
+weight, which reads the whole surface, as the cubic form V(x) = Σ T_pqr x̃_p x̃_q x̃_r. The
+returned achieved values are :func:`springjax.measure` of the returned body.
+
+The uncertainty of an unstated measurement u is the Gauss–Newton estimate
 σ_u = √(g_uᵀ (JᵀJ)⁻¹ g_u), with J = ∂r/∂x and g_u = ∂u/∂x at the solution: the spread of u
 over the bodies that fit the targets about as well, under the prior.
 """
 
+import collections
 import dataclasses
 from collections.abc import Mapping
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from .measurements import MEASUREMENTS, TAPE_MEASURES, measure, resolve_names
+from .measurements import DEFAULT_DENSITY, MEASUREMENTS, TAPE_MEASURES, measure, resolve_names, restricted_evaluator
 from .model import SpringModel
 
-__all__ = ["FitResult", "fit_measurements"]
+__all__ = ["FitLevenbergMarquardt", "FitResult", "fit_measurements"]
 
 _LIMITS = {"m": (0.02, 2.6), "kg": (15.0, 350.0)}
-# One default solver object: the compiled fit is cached per solver, so a fresh default per
-# call would recompile every time.
-DEFAULT_SOLVER = optx.LevenbergMarquardt(rtol=1e-5, atol=1e-6)  # float32 resolves ~1e-7 relative
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,7 +152,7 @@ def fit_measurements(
         n_residual: K, PCA residual directions used beyond the semantic parameters (0: none).
         residual_scale: prior scale of those directions, as a fraction of their training sd.
         mapping: ``"local"`` or ``"global"``.
-        solver: an optimistix least-squares solver (LevenbergMarquardt(rtol=1e-5, atol=1e-6) by default).
+        solver: an optimistix least-squares solver (default: :class:`FitLevenbergMarquardt`).
         max_steps: solver step limit.
         uncertainty_for: unstated measurements to predict with uncertainties (default: the
             tape-measure set, less the targets).
@@ -172,7 +180,7 @@ def fit_measurements(
     if uncertainty_for is None:
         uncertainty_for = tuple(n for n in TAPE_MEASURES if n not in names)
     unstated = tuple(n for n in resolve_names(list(uncertainty_for)) if n not in names)
-    core = _fit_core(
+    cores = _fit_core(
         model,
         names,
         unstated,
@@ -186,7 +194,7 @@ def fit_measurements(
     tol_vec = jnp.asarray([tol[n] for n in names], jnp.float32)
     lead = target_vec.shape[:-1]
     flat = target_vec.reshape(-1, len(names))
-    out = jax.vmap(lambda t: core(t, tol_vec))(flat)
+    out = _run_batched(cores, flat, tol_vec)
     out = jax.tree_util.tree_map(lambda a: a.reshape(*lead, *a.shape[1:]), out)
     verts, params, b, achieved, ok, steps, pred, sd, dist = out
     ach = {n: achieved[..., i] for i, n in enumerate(names)}
@@ -207,67 +215,193 @@ def fit_measurements(
     )
 
 
-_CORES: dict = {}
+class _TrustRegion(optx.ClassicalTrustRegion):
+    """optimistix's classical trust region, starting from a larger step (weaker damping).
+
+    optimistix's Levenberg–Marquardt damps with λ = 1/step size and starts at step size 1.
+    Here λ = 1 equals the prior's curvature (the prior rows are √w·z with w = 1), so every
+    early step went only half-way in the prior-dominated directions (measured: 7 steps to
+    settle where a Gauss–Newton step settles in 2). The fitting problem is close to linear
+    (girths and lengths change smoothly with the shape), so it starts nearly undamped; a
+    step that fails the trust-region test still shrinks it as usual.
+    """
+
+    initial_step_size: float = 100.0
+
+    def init(self, y, f_info_struct):
+        state = super().init(y, f_info_struct)
+        return eqx.tree_at(lambda s: s.step_size, state, jnp.asarray(self.initial_step_size))
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
+        # At the minimum, a float32 loss changes by rounding only (~1e-7 relative), and half of
+        # those "increases" failed the ratio test: each rejection shrank the step and the solve
+        # idled for 10-15 steps before stopping (measured). A step that leaves the loss the
+        # same to rounding is accepted, so the convergence test gets to see it.
+        step_size, accept, result, new_state = super().step(first_step, y, y_eval, f_info, f_eval_info, state)
+        f, f_eval = f_info.as_min(), f_eval_info.as_min()
+        same = jnp.abs(f_eval - f) <= 64 * jnp.finfo(f.dtype).eps * jnp.abs(f)
+        return step_size, accept | same, result, new_state
+
+
+def _quiet(**_):
+    return None
+
+
+class FitLevenbergMarquardt(optx.AbstractGaussNewton):
+    """Levenberg–Marquardt for :func:`fit_measurements`: optimistix's damped Newton descent
+    and classical trust region, with the trust region starting nearly undamped (see
+    ``_TrustRegion``).
+
+    Tolerances: the solve stops when an accepted step changes every unknown by less than
+    ``atol + rtol·|x|`` and every residual by less than ``atol + rtol·|r|`` (optimistix's
+    Cauchy test). The target residuals are in units of their tolerance (1 mm), so the default
+    1e-3 stops at micrometre changes; in float32 the girths carry about a micrometre of
+    rounding (a sum of 720 support values), so tighter tolerances only buy rejected steps
+    (measured: 30 steps at 1e-5 for what 1e-3 reaches in 10, to the same 0.1 µm).
+    """
+
+    rtol: float = 1e-3
+    atol: float = 1e-3
+    norm: object = optx.max_norm
+    descent: optx.DampedNewtonDescent = optx.DampedNewtonDescent(linear_solver=lx.QR())
+    search: optx.ClassicalTrustRegion = _TrustRegion()
+    verbose: object = _quiet
+
+
+# One default solver object: the compiled fit is cached per solver, so a fresh default per
+# call would recompile every time.
+DEFAULT_SOLVER = FitLevenbergMarquardt()
+_CORES: collections.OrderedDict = collections.OrderedDict()
+_CHUNK = 16  # people per compiled batch
+_MAX_CORES = 16  # compiled fits kept (each holds its model and a few MB of arrays)
+
+
+def _run_batched(cores, flat: jax.Array, tol: jax.Array):
+    """``core`` over the rows of ``flat``, in compiled chunks of :data:`_CHUNK` people.
+
+    Within a chunk the people are solved one after another (``lax.map``) on a CPU, and
+    vmapped on an accelerator. A vmapped solve steps until its slowest person has converged:
+    on 2 CPU cores that cost more than it saved (measured on stature + chest + waist + hip,
+    32 people: vmapped 79 ms per person, one after another 36 ms; most converge in 4-7 steps,
+    a few take 15-20). The last partial chunk goes person by person, so any number of people
+    compiles two solves (one person, one chunk).
+    """
+    core, chunk = cores
+    n = flat.shape[0]
+    full = n - n % _CHUNK
+    parts = [chunk(flat[i : i + _CHUNK], tol) for i in range(0, full, _CHUNK)]
+    parts += [jax.tree_util.tree_map(lambda a: a[None], core(flat[i], tol)) for i in range(full, n)]
+    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
+
+
+def _volume_form(rows: np.ndarray, offset: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The enclosed volume of v(x) = offset + x @ rows as a cubic form in x̃ = [x, 1].
+
+    V = (1/6) Σ_f a_f · (b_f × c_f) (divergence theorem), each corner affine in x̃, so
+    V(x) = Σ_pqr T_pqr x̃_p x̃_q x̃_r with T_pqr = (1/6) Σ_f ε_ijk A_f[p,i] B_f[q,j] C_f[r,k].
+    Built once in float64 (faces in chunks, about a second for 26k faces and 44 unknowns);
+    evaluating it is then (P+1)³ multiply-adds instead of the whole mesh.
+    """
+    n = rows.shape[0] + 1
+    m = np.concatenate([rows, offset[None]], axis=0).reshape(n, -1, 3).astype(np.float64)
+    t = np.zeros((n, n, n))
+    for lo in range(0, len(faces), 1024):
+        f = faces[lo : lo + 1024]
+        a, b, c = m[:, f[:, 0]], m[:, f[:, 1]], m[:, f[:, 2]]  # (n, Fc, 3)
+        cross = np.stack(
+            [
+                np.einsum("qf,rf->qrf", b[..., j], c[..., k]) - np.einsum("qf,rf->qrf", b[..., k], c[..., j])
+                for j, k in ((1, 2), (2, 0), (0, 1))
+            ],
+            axis=-1,
+        )  # (n, n, Fc, 3): (b_q × c_r)
+        t += np.tensordot(a, cross, axes=([1, 2], [2, 3]))
+    return t / 6.0
 
 
 def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_scale, solver, max_steps):
-    key = (id(model), names, unstated, mapping, k_res, prior_weight, residual_scale, id(solver), max_steps)
-    if key in _CORES:
-        return _CORES[key][1]
     # The solve runs in JAX's default float dtype (float64 when x64 is enabled): optimistix
     # builds parts of its operators in that dtype, and the residuals must match them.
     dt = jnp.zeros(()).dtype
+    key = (id(model), names, unstated, mapping, k_res, prior_weight, residual_scale, id(solver), max_steps, dt)
+    if key in _CORES:
+        _CORES.move_to_end(key)
+        return _CORES[key][1:]
     n_par = len(model.mean_parameters)
-    chol = jnp.linalg.cholesky(model.cov_parameters.astype(dt) + 1e-10 * jnp.eye(n_par, dtype=dt))
-    fbar = model.mean_parameters.astype(dt)
-    basis_res = model.pca_basis[:k_res].astype(dt)
-    sigma_b = model.pca_std[:k_res].astype(dt) * residual_scale
+    n_vert = model.template.n_vertices
+    cov = np.asarray(model.cov_parameters, np.float64)
+    chol = np.linalg.cholesky(cov + 1e-10 * np.eye(n_par))
+    basis, offset = (np.asarray(a, np.float64) for a in model._maps(mapping))
+    fbar = np.asarray(model.mean_parameters, np.float64)
+    # The body is affine in the unknowns: v(x) = offset0 + x @ rows, with the whitened
+    # parameters' rows Lᵀ B and the residual PCA directions' rows (up to the floor shift,
+    # which no measurement sees: heights are differences, horizontal planes follow landmarks).
+    # The residual directions are whitened too (b = σ_b·b̂, rows σ_b·B_pca): every unknown is
+    # O(1), so one damping and one step tolerance suit all of them (their σ_b span 1-12).
+    sigma_b = np.asarray(model.pca_std[:k_res], np.float64) * residual_scale
+    rows = np.concatenate([chol.T @ basis, sigma_b[:, None] * np.asarray(model.pca_basis[:k_res], np.float64)])
+    offset0 = fbar @ basis + offset
+    soles = np.asarray(model._sole_columns()) // 3
     sqrt_w = jnp.sqrt(jnp.asarray(prior_weight, dt))
+    rows_j = jnp.asarray(rows, dt)
+    offset_j = jnp.asarray(offset0, dt)
 
-    def body(x):
-        f = fbar + chol @ x[:n_par]
-        v = model.generate(f, mapping=mapping).astype(dt)
-        if k_res:
-            v = v + (x[n_par:] @ basis_res).reshape(-1, 3)
-        return f, v
+    # Each measurement reads a few hundred to a few thousand vertices (its section's edges,
+    # its landmarks): generate and differentiate only those. Weight reads the whole surface,
+    # so it is a cubic form in x instead.
+    evaluators = {}
+    for n in dict.fromkeys(names + unstated):
+        if n == "weight":
+            form = jnp.asarray(_volume_form(rows, offset0, np.asarray(model.template.faces)), dt)
+            evaluators[n] = ("form", form)
+            continue
+        index, one = restricted_evaluator([n], model.template, soles)
+        sub = rows.reshape(len(rows), n_vert, 3)[:, index]
+        evaluators[n] = ("sub", (jnp.asarray(sub, dt), jnp.asarray(offset0.reshape(n_vert, 3)[index], dt), one))
 
-    def measured(v, which):
-        m = measure(v, which, template=model.template)
-        return jnp.stack([m[n] for n in which])
+    def value_and_gradient(x, name):
+        """A measurement of the body v(x) and its gradient w.r.t. x (one reverse pass)."""
+        kind, data = evaluators[name]
+        if kind == "form":
 
-    def values_and_gradients(v, which):
-        """Each measurement and its gradient w.r.t. the vertices, one reverse pass per
-        measurement through that measurement alone: jacrev of all of them together would
-        run every row's backward pass through every measurement (measured: the 22
-        unstated tape measures' Jacobian took seconds that way)."""
-        pairs = [jax.value_and_grad(lambda u, n=n: measure(u, [n], template=model.template)[n])(v) for n in which]
+            def weight_of(y):
+                yt = jnp.concatenate([y, jnp.ones((1,), dt)])
+                return DEFAULT_DENSITY * jnp.einsum("pqr,p,q,r->", data, yt, yt, yt)
+
+            return jax.value_and_grad(weight_of)(x)
+        sub, base, one = data
+        v_sub = base + jnp.tensordot(x, sub, axes=1)
+        val, g = jax.value_and_grad(lambda u: one(u, jnp.asarray(DEFAULT_DENSITY, dt))[0])(v_sub)
+        return val, jnp.tensordot(sub, g, axes=([1, 2], [0, 1]))
+
+    def values_and_gradients(x, which):
+        pairs = [value_and_gradient(x, n) for n in which]
         return jnp.stack([p[0] for p in pairs]), jnp.stack([p[1] for p in pairs])
 
-    # The targets' measurements with a custom VJP: the forward pass of a linearisation
-    # computes their Jacobian once (one backward pass per target); the backward rule is then
-    # a matrix product. optimistix builds the least-squares Jacobian from one VJP per residual
-    # row, and most rows are prior terms: without this, each of them would pay a full
-    # backward pass through the sections (measured: 190 ms per LM step for two targets).
+    # The targets with a custom VJP: the forward pass of a linearisation computes their
+    # Jacobian once (one backward pass per target, through that measurement alone); the
+    # backward rule is then a matrix product. optimistix builds the least-squares Jacobian
+    # from one VJP per residual row, and most rows are prior terms.
     @jax.custom_vjp
-    def measured_targets(v):
-        return measured(v, names)
+    def measured_targets(x):
+        return values_and_gradients(x, names)[0]
 
-    def _fwd(v):
-        return values_and_gradients(v, names)
+    def _fwd(x):
+        return values_and_gradients(x, names)
 
     def _bwd(jac, ct):
-        return (jnp.tensordot(ct, jac, axes=1),)
+        return (ct @ jac,)
 
     measured_targets.defvjp(_fwd, _bwd)
 
     def residual(x, args):
         target, tol = args
-        _, v = body(x)
-        r_t = (measured_targets(v) - target) / tol
-        prior = [x[:n_par] * sqrt_w]
-        if k_res:
-            prior.append(x[n_par:] / sigma_b * sqrt_w)
-        return jnp.concatenate([r_t, *prior])
+        r_t = (measured_targets(x) - target) / tol
+        return jnp.concatenate([r_t, x * sqrt_w])
+
+    def full_body(x):
+        v = (offset_j + x @ rows_j).reshape(n_vert, 3)
+        return v.at[:, 1].add(-jnp.min(v[soles, 1]))  # standing on y = 0, as generate()
 
     @jax.jit
     def core(target, tol):
@@ -277,21 +411,31 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
             residual, solver, x0, args=(target, tol), max_steps=max_steps, throw=False, options={"jac": "bwd"}
         )
         x = sol.value
-        f, v = body(x)
-        achieved = measured(v, names)
+        v = full_body(x)
+        f = jnp.asarray(fbar, dt) + jnp.asarray(chol, dt) @ x[:n_par]
+        # The reported values are the public measure() of the returned body.
+        got = measure(v, names, template=model.template)
+        achieved = jnp.stack([got[n] for n in names])
         ok = sol.result == optx.RESULTS.successful
-        jac = jax.jacrev(residual)(x, (target, tol))
-        h = jac.T @ jac
         if unstated:
-            # v is linear in x, so ∂u/∂x = (∂u/∂v)(∂v/∂x): per-measurement gradients times the
-            # (cheap, forward-mode) Jacobian of the body.
-            pred, du_dv = values_and_gradients(v, unstated)
-            dv_dx = jax.jacfwd(lambda y: body(y)[1])(x)
-            g = jnp.einsum("uvc,vcx->ux", du_dv, dv_dx)
-            sd = jnp.sqrt(jnp.maximum(jnp.einsum("ui,ij,uj->u", g, jnp.linalg.pinv(h), g), 0.0))
+            # σ_u² = g_uᵀ (JᵀJ)⁻¹ g_u = ‖R⁻ᵀ g_u‖² with J = QR. JᵀJ ⪰ w·I (the prior rows), so
+            # it is invertible, but in float32 its condition (~1e5: targets weigh 1/τ = 1000/m)
+            # made a pseudo-inverse drop the prior's eigenvalues as noise and report
+            # uncertainties 100x too small; R has the square root of that condition.
+            jac = jax.jacrev(residual)(x, (target, tol))
+            pred, g = values_and_gradients(x, unstated)
+            r = jnp.linalg.qr(jac, mode="r")
+            sd = jnp.linalg.norm(jax.scipy.linalg.solve_triangular(r, g.T, trans="T", lower=False), axis=0)
         else:
             pred = sd = jnp.zeros((0,), dt)
-        return v, f, x[n_par:], achieved, ok, sol.stats["num_steps"], pred, sd, jnp.linalg.norm(x[:n_par])
+        b = x[n_par:] * jnp.asarray(sigma_b, dt)
+        return v, f, b, achieved, ok, sol.stats["num_steps"], pred, sd, jnp.linalg.norm(x[:n_par])
 
-    _CORES[key] = (model, core)  # keep the model alive while its id is a key
-    return core
+    sequential = jax.default_backend() == "cpu"
+    batched = jax.jit(
+        lambda t, tol: jax.lax.map(lambda ti: core(ti, tol), t, batch_size=None if sequential else _CHUNK)
+    )
+    _CORES[key] = (model, core, batched)  # keep the model alive while its id is a key
+    while len(_CORES) > _MAX_CORES:
+        _CORES.popitem(last=False)
+    return core, batched

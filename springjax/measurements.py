@@ -54,6 +54,7 @@ __all__ = [
     "measure",
     "measurement_names",
     "resolve_names",
+    "restricted_evaluator",
     "section_extents",
 ]
 
@@ -593,11 +594,12 @@ def _planes(lm: list, m: Measurement, xp) -> list[tuple]:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class _Compiled:
-    """Index arrays of every measurement on one template (built once)."""
+    """Index arrays of every measurement on one template (built once), or on a vertex subset."""
 
     landmark_index: dict[str, int]
     section_edges: dict[tuple, np.ndarray]
     faces: np.ndarray
+    floor_index: np.ndarray | None = None  # vertices that can be lowest; None: all of them
 
 
 @cache
@@ -626,17 +628,22 @@ def _section(v, m: Measurement, c: _Compiled):
     """(perimeter, breadth, depth) of a section measurement; the largest girth for sweeps."""
     lm = [v[c.landmark_index[n]] for n in m.landmarks]
     edges = c.section_edges[_section_key(m)]
-    outs = [section_extents(v, edges, o, n, r) for o, n, r in _planes(lm, m, jnp)]
-    if len(outs) == 1:
-        return outs[0]
-    per = jnp.stack([o[0] for o in outs])
+    planes = _planes(lm, m, jnp)
+    if len(planes) == 1:
+        return section_extents(v, edges, *planes[0])
+    # The derivative of the largest girth is that of the winning plane: find it without
+    # derivatives, then section that plane again with them. Same value, and a gradient pass
+    # through one plane instead of all of them (measured: 9 planes of the maximum hip).
+    still = jax.lax.stop_gradient((v, planes))
+    per = jnp.stack([section_extents(still[0], edges, *p)[0] for p in still[1]])
     best = jnp.argmax(per)
-    return per[best], jnp.stack([o[1] for o in outs])[best], jnp.stack([o[2] for o in outs])[best]
+    origin, normal, reference = (jnp.stack([p[i] for p in planes])[best] for i in range(3))
+    return section_extents(v, edges, origin, normal, reference)
 
 
 def _evaluate_one(v, m: Measurement, c: _Compiled, density, sections: dict):
     lm = {n: v[c.landmark_index[n]] for n in m.landmarks}
-    floor = jnp.min(v[:, 1])
+    floor = jnp.min(v[:, 1] if c.floor_index is None else v[c.floor_index, 1])
     if m.kind == "weight":
         f = c.faces
         a, b, cc = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
@@ -664,14 +671,70 @@ def _evaluate_one(v, m: Measurement, c: _Compiled, density, sections: dict):
     return sum(jnp.linalg.norm(pts[i + 1] - pts[i]) for i in range(len(pts) - 1))
 
 
-@cache
-def _measure_fn(names: tuple[str, ...], template: Template):
-    c = _compiled(template)
+def _evaluator(names: tuple[str, ...], c: _Compiled):
+    """``one(v, density)`` → (len(names),) measurements of one body, on the vertices ``c`` indexes."""
     ms = [MEASUREMENTS[n] for n in names]
 
     def one(v, density):
         sections: dict = {}
         return jnp.stack([_evaluate_one(v, m, c, density, sections) for m in ms])
+
+    return one
+
+
+def restricted_evaluator(
+    names: Sequence[str], template: Template, floor_vertices: np.ndarray
+) -> tuple[np.ndarray, object]:
+    """The vertices a set of measurements reads, and an evaluator on just those.
+
+    A girth reads only the edges near its plane and the landmarks that place it; a length
+    reads its landmarks. Inside an optimisation that generates the body as a linear function
+    of a few unknowns, generating and differentiating only these vertices is much cheaper than
+    the whole mesh (:func:`springjax.fit_measurements` does this).
+
+    Args:
+        names: measurement names or aliases.
+        template: the template the bodies correspond to.
+        floor_vertices: template vertex indices among which the lowest vertex lies (the
+            floor of the heights; :func:`measure` takes the lowest of all vertices).
+
+    Returns:
+        ``(index, one)``: sorted vertex indices (all of them if ``weight`` is asked), and
+        ``one(v_sub, density)`` → (len(names),) array for ``v_sub = vertices[index]``.
+
+    Example:
+        >>> index, one = restricted_evaluator(["stature"], template, soles)
+        >>> one(vertices[index], 1000.0)  # same as measure(vertices, "stature"), floor on the soles
+    """
+    canon = resolve_names(list(names))
+    c = _compiled(template)
+    ms = [MEASUREMENTS[n] for n in canon]
+    floor_vertices = np.asarray(floor_vertices, dtype=np.int64)
+    if any(m.kind == "weight" for m in ms):
+        index = np.arange(template.n_vertices)
+    else:
+        need = [floor_vertices] if any(m.kind == "height" for m in ms) else []
+        need += [np.asarray([c.landmark_index[n] for n in m.landmarks], dtype=np.int64) for m in ms]
+        need += [c.section_edges[_section_key(m)].ravel().astype(np.int64) for m in ms if m.plane is not None]
+        index = np.unique(np.concatenate(need))
+    position = np.full(template.n_vertices, -1, dtype=np.int64)
+    position[index] = np.arange(len(index))
+    sub = _Compiled(
+        landmark_index={n: int(position[i]) for n, i in c.landmark_index.items() if position[i] >= 0},
+        section_edges={
+            _section_key(m): position[c.section_edges[_section_key(m)]].astype(np.int32)
+            for m in ms
+            if m.plane is not None
+        },
+        faces=position[c.faces] if len(index) == template.n_vertices else np.zeros((0, 3), np.int64),
+        floor_index=position[floor_vertices] if np.all(position[floor_vertices] >= 0) else None,
+    )
+    return index, _evaluator(canon, sub)
+
+
+@cache
+def _measure_fn(names: tuple[str, ...], template: Template):
+    one = _evaluator(names, _compiled(template))
 
     def batched(flat, density):
         # Bodies go through in small groups (lax.map) so memory stays bounded for any batch.

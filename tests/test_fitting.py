@@ -1,5 +1,6 @@
 """fit_measurements: reaches reachable targets, reports unreachable ones, rejects bad input early."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -63,3 +64,62 @@ def test_batched_fit(model):
     fit = fit_measurements(model, {"stature": jnp.array([1.6, 1.8])}, uncertainty_for=())
     assert fit.vertices.shape == (2, 13380, 3)
     np.testing.assert_allclose(np.asarray(fit.achieved["stature"]), [1.6, 1.8], atol=1e-3)
+
+
+def test_restricted_evaluation_equals_measure(model):
+    # The fit evaluates each measurement on the few vertices it reads (and weight as a cubic
+    # form); both must give what measure() gives on the whole body.
+    from springjax.fitting import _volume_form
+    from springjax.measurements import TAPE_MEASURES, restricted_evaluator
+
+    body = np.asarray(sample_population(1, seed=78).vertices[0], np.float64)
+    soles = np.asarray(model._sole_columns()) // 3
+    full = measure(body, TAPE_MEASURES)
+    for name in TAPE_MEASURES:
+        index, one = restricted_evaluator([name], model.template, soles)
+        if name != "weight":
+            assert len(index) < model.template.n_vertices / 2, name
+        got = float(one(jnp.asarray(body[index]), jnp.asarray(1000.0))[0])
+        assert got == pytest.approx(float(full[name]), abs=1e-9), name
+    rows = np.asarray(model.local_basis, np.float64)
+    offset = np.asarray(model.local_offset, np.float64)
+    form = _volume_form(rows, offset, np.asarray(model.template.faces))
+    for f in (np.asarray(model.mean_parameters), np.asarray(model.mean_parameters) * 1.1):
+        xt = np.append(f, 1.0)
+        v = (offset + f @ rows).reshape(-1, 3)
+        weight = float(measure(v, "weight")["weight"])
+        assert 1000.0 * np.einsum("pqr,p,q,r->", form, xt, xt, xt) == pytest.approx(weight, rel=1e-10)
+
+
+def test_default_solver_settles_in_few_steps_and_float32_uncertainty_matches(model):
+    body = sample_population(1, seed=79).vertices[0]
+    targets = {"stature": float(measure(body, "stature")["stature"])}
+    fit64 = fit_measurements(model, targets, uncertainty_for=("chest", "inseam"))
+    # A near-linear target: a few steps, not the 25-30 of an undamped start at step size 1.
+    assert int(fit64.steps) <= 12
+    with jax.enable_x64(False):
+        fit32 = fit_measurements(model, targets, uncertainty_for=("chest", "inseam"))
+    assert fit32.uncertainty["chest_circumference"].dtype == jnp.float32
+    for name in ("chest_circumference", "inseam"):
+        # float32 must not lose the prior's share of the uncertainty (a pseudo-inverse did).
+        assert float(fit32.uncertainty[name]) == pytest.approx(float(fit64.uncertainty[name]), rel=0.05), name
+        assert float(fit64.uncertainty[name]) > 1e-3, name  # the population spread, not the 1 mm tolerance
+
+
+def test_vmapped_fit_equals_one_by_one(model):
+    # fit_measurements solves a batch person by person on a CPU and vmapped on an accelerator;
+    # both must give the same fits.
+    from springjax.fitting import DEFAULT_SOLVER, _fit_core
+
+    names = ("stature", "weight")
+    core, _ = _fit_core(model, names, ("inseam",), "local", 10, 1.0, 0.3, DEFAULT_SOLVER, 60)
+    truth = measure(sample_population(3, seed=80).vertices, names)
+    targets = jnp.stack([truth[n] for n in names], axis=1)
+    tol = jnp.asarray([1e-3, 0.1])
+    vmapped = jax.vmap(core, in_axes=(0, None))(targets, tol)
+    for i in range(3):
+        single = core(targets[i], tol)
+        for a, b in zip(vmapped, single, strict=True):
+            np.testing.assert_allclose(np.asarray(a[i]), np.asarray(b), rtol=1e-6, atol=1e-9)
+    fit = fit_measurements(model, {n: truth[n] for n in names}, n_residual=10, uncertainty_for=("inseam",))
+    np.testing.assert_allclose(np.asarray(fit.vertices), np.asarray(vmapped[0]), atol=1e-9)
