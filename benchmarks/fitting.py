@@ -9,7 +9,7 @@ three target sets: (a) the full tape-measure set, (b) stature + chest + waist + 
 the tape measurements *not* given, per-vertex error against the true body (mm, centred),
 convergence rate, steps, calibration of the predicted uncertainties (unstated MAE / mean sd),
 time per person (single warm, median of --single; batched, with and without uncertainties),
-and for (a) also a looser prior on the residual directions (K = 40, scale 1). Baseline in
+and for (a) also a tighter prior on fewer residual directions (K = 20, scale 0.3). Baseline in
 the same run: the linear one-shot
 prediction of the 23 semantic parameters from the given measurements (least squares on the
 training population), generated with the global and the local mapping.
@@ -23,7 +23,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from springjax.fitting import fit_measurements
+from springjax.fitting import _CHUNK, fit_measurements
 from springjax.measurements import MEASUREMENTS, TAPE_MEASURES, measure
 from springjax.model import load_default_model
 from springjax.population import sample_population
@@ -55,22 +55,24 @@ def vertex_error(v, truth):
     )
 
 
-VARIANTS = {  # the default call, and (for the full set) a looser prior on the residual directions
+VARIANTS = {  # the default call (K = 40, scale 1), and for the full set the former default
     "fit": {},
-    "fit_k40_scale1": {"n_residual": 40, "residual_scale": 1.0},
+    "fit_k20_scale0.3": {"n_residual": 20, "residual_scale": 0.3},
 }
 
 
 def fit_row(model, names, unstated, truth, test, args, kwargs):
     n = args.n
-    fit_measurements(model, {k: truth[k][:2] for k in names}, **kwargs)  # compile (batched)
-    fit_measurements(model, {k: truth[k][0] for k in names}, **kwargs)  # compile (single)
-    fit_measurements(model, {k: truth[k][:2] for k in names}, uncertainty_for=(), **kwargs)
-    singles = []
+    # Compile first: one person, and one chunk of people (batches run in compiled chunks).
+    for call in ({}, {"uncertainty_for": ()}):
+        fit_measurements(model, {k: truth[k][0] for k in names}, **call, **kwargs)
+        jax.block_until_ready(fit_measurements(model, {k: truth[k][:_CHUNK] for k in names}, **call, **kwargs).vertices)
+    singles, singles_plain = [], []
     for i in range(min(args.single, n)):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fit_measurements(model, {k: truth[k][i] for k in names}, **kwargs).vertices)
-        singles.append(time.perf_counter() - t0)
+        for call, into in (({}, singles), ({"uncertainty_for": ()}, singles_plain)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fit_measurements(model, {k: truth[k][i] for k in names}, **call, **kwargs).vertices)
+            into.append(time.perf_counter() - t0)
     t0 = time.perf_counter()
     jax.block_until_ready(fit_measurements(model, {k: truth[k] for k in names}, uncertainty_for=(), **kwargs).vertices)
     dt_plain = (time.perf_counter() - t0) / n
@@ -99,6 +101,7 @@ def fit_row(model, names, unstated, truth, test, args, kwargs):
         "converged": float(np.mean(np.asarray(fit.converged))),
         "mean_steps": float(np.mean(np.asarray(fit.steps))),
         "ms_single": 1e3 * float(np.median(singles)),
+        "ms_single_no_uncertainty": 1e3 * float(np.median(singles_plain)),
         "ms_batched": 1e3 * dt,
         "ms_batched_no_uncertainty": 1e3 * dt_plain,
         "settings": kwargs,
@@ -152,8 +155,9 @@ def main():
                 f"on {r['share_body_mae_within']:.0%}, every target within on {r['share_all_within']:.0%} "
                 f"[target for (a): 95%]; worst target error {r['worst_target_mm']:.2f} mm; "
                 f"unstated MAE / mean predicted sd {r['calibration']:.2f} (0.80 for a calibrated Gaussian); "
-                f"ms per person: single warm {r['ms_single']:.1f} [target < 100], batched {r['ms_batched']:.1f} "
-                f"[target < 20], batched without uncertainties {r['ms_batched_no_uncertainty']:.1f}; "
+                f"ms per person [targets: single < 100, batched < 20]: single warm {r['ms_single']:.1f} "
+                f"({r['ms_single_no_uncertainty']:.1f} without uncertainties), batched {r['ms_batched']:.1f} "
+                f"({r['ms_batched_no_uncertainty']:.1f} without); "
                 f"mean steps {r['mean_steps']:.1f}"
             )
         report[label] = rows

@@ -134,8 +134,8 @@ def fit_measurements(
     *,
     tolerances: Mapping[str, float] | None = None,
     prior_weight: float = 1.0,
-    n_residual: int = 20,
-    residual_scale: float = 0.3,
+    n_residual: int = 40,
+    residual_scale: float = 1.0,
     mapping: str = "local",
     solver: optx.AbstractLeastSquaresSolver | None = None,
     max_steps: int = 60,
@@ -151,6 +151,12 @@ def fit_measurements(
         prior_weight: w, the weight of the population prior.
         n_residual: K, PCA residual directions used beyond the semantic parameters (0: none).
         residual_scale: prior scale of those directions, as a fraction of their training sd.
+            The defaults (40, 1.0) were chosen on 100 held-out bodies: with the full tape set
+            as targets, every target within tolerance on 98% of them (K = 20, scale 0.3: 15%),
+            per-vertex error 8.5 mm (12.0); the unstated predictions of sparse targets are the
+            same, but their uncertainties are about 1.35x too wide (mean |error| / σ = 0.59
+            where a calibrated Gaussian gives 0.80; scale 0.3 gives 0.80): the prior counts
+            the variance the semantic parameters share with the PCA directions twice.
         mapping: ``"local"`` or ``"global"``.
         solver: an optimistix least-squares solver (default: :class:`FitLevenbergMarquardt`).
         max_steps: solver step limit.
@@ -294,29 +300,41 @@ def _run_batched(cores, flat: jax.Array, tol: jax.Array):
     return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
 
 
-def _volume_form(rows: np.ndarray, offset: np.ndarray, faces: np.ndarray) -> np.ndarray:
+@jax.jit
+def _volume_form(rows: jax.Array, offset: jax.Array, faces: jax.Array) -> jax.Array:
     """The enclosed volume of v(x) = offset + x @ rows as a cubic form in x̃ = [x, 1].
 
     V = (1/6) Σ_f a_f · (b_f × c_f) (divergence theorem), each corner affine in x̃, so
     V(x) = Σ_pqr T_pqr x̃_p x̃_q x̃_r with T_pqr = (1/6) Σ_f ε_ijk A_f[p,i] B_f[q,j] C_f[r,k].
-    Built once in float64 (faces in chunks, about a second for 26k faces and 44 unknowns);
-    evaluating it is then (P+1)³ multiply-adds instead of the whole mesh.
+    Built once per model and set of unknowns, 512 faces at a time (about 0.7 s for 26k faces
+    and 64 unknowns; NumPy float64 took 6.5 s); evaluating it is then (P+1)³ multiply-adds
+    instead of generating and differentiating the whole mesh (2.5 ms a step, measured).
+
+    Args:
+        rows: (P, 3V); offset: (3V,); faces: (F, 3) with F a multiple of 512 (pad with
+            [0, 0, 0]: a degenerate face adds a·(a×a) = 0).
     """
     n = rows.shape[0] + 1
-    m = np.concatenate([rows, offset[None]], axis=0).reshape(n, -1, 3).astype(np.float64)
-    t = np.zeros((n, n, n))
-    for lo in range(0, len(faces), 1024):
-        f = faces[lo : lo + 1024]
-        a, b, c = m[:, f[:, 0]], m[:, f[:, 1]], m[:, f[:, 2]]  # (n, Fc, 3)
-        cross = np.stack(
+    m = jnp.concatenate([rows, offset[None]]).reshape(n, -1, 3)
+
+    def chunk(acc, f):
+        a, b, c = m[:, f[:, 0]], m[:, f[:, 1]], m[:, f[:, 2]]  # (n, 512, 3)
+        cross = jnp.stack(
             [
-                np.einsum("qf,rf->qrf", b[..., j], c[..., k]) - np.einsum("qf,rf->qrf", b[..., k], c[..., j])
+                b[..., j][:, None] * c[..., k][None] - b[..., k][:, None] * c[..., j][None]
                 for j, k in ((1, 2), (2, 0), (0, 1))
             ],
             axis=-1,
-        )  # (n, n, Fc, 3): (b_q × c_r)
-        t += np.tensordot(a, cross, axes=([1, 2], [2, 3]))
-    return t / 6.0
+        )  # (n, n, 512, 3): b_q × c_r
+        return acc + jnp.einsum("pfa,qrfa->pqr", a, cross), None
+
+    form, _ = jax.lax.scan(chunk, jnp.zeros((n, n, n), rows.dtype), faces.reshape(-1, 512, 3))
+    return form / 6.0
+
+
+def _padded_faces(faces: np.ndarray) -> jax.Array:
+    pad = -len(faces) % 512
+    return jnp.asarray(np.concatenate([faces, np.zeros((pad, 3), faces.dtype)]))
 
 
 def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_scale, solver, max_steps):
@@ -352,8 +370,7 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
     evaluators = {}
     for n in dict.fromkeys(names + unstated):
         if n == "weight":
-            form = jnp.asarray(_volume_form(rows, offset0, np.asarray(model.template.faces)), dt)
-            evaluators[n] = ("form", form)
+            evaluators[n] = ("form", _volume_form(rows_j, offset_j, _padded_faces(np.asarray(model.template.faces))))
             continue
         index, one = restricted_evaluator([n], model.template, soles)
         sub = rows.reshape(len(rows), n_vert, 3)[:, index]

@@ -69,7 +69,7 @@ def test_batched_fit(model):
 def test_restricted_evaluation_equals_measure(model):
     # The fit evaluates each measurement on the few vertices it reads (and weight as a cubic
     # form); both must give what measure() gives on the whole body.
-    from springjax.fitting import _volume_form
+    from springjax.fitting import _padded_faces, _volume_form
     from springjax.measurements import TAPE_MEASURES, restricted_evaluator
 
     body = np.asarray(sample_population(1, seed=78).vertices[0], np.float64)
@@ -83,7 +83,7 @@ def test_restricted_evaluation_equals_measure(model):
         assert got == pytest.approx(float(full[name]), abs=1e-9), name
     rows = np.asarray(model.local_basis, np.float64)
     offset = np.asarray(model.local_offset, np.float64)
-    form = _volume_form(rows, offset, np.asarray(model.template.faces))
+    form = np.asarray(_volume_form(jnp.asarray(rows), jnp.asarray(offset), _padded_faces(model.template.faces)))
     for f in (np.asarray(model.mean_parameters), np.asarray(model.mean_parameters) * 1.1):
         xt = np.append(f, 1.0)
         v = (offset + f @ rows).reshape(-1, 3)
@@ -121,5 +121,7 @@ def test_vmapped_fit_equals_one_by_one(model):
         single = core(targets[i], tol)
         for a, b in zip(vmapped, single, strict=True):
             np.testing.assert_allclose(np.asarray(a[i]), np.asarray(b), rtol=1e-6, atol=1e-9)
-    fit = fit_measurements(model, {n: truth[n] for n in names}, n_residual=10, uncertainty_for=("inseam",))
+    fit = fit_measurements(
+        model, {n: truth[n] for n in names}, n_residual=10, residual_scale=0.3, uncertainty_for=("inseam",)
+    )
     np.testing.assert_allclose(np.asarray(fit.vertices), np.asarray(vmapped[0]), atol=1e-9)
