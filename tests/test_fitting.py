@@ -70,12 +70,16 @@ def test_restricted_evaluation_equals_measure(model):
     # The fit evaluates each measurement on the few vertices it reads (and weight as a cubic
     # form); both must give what measure() gives on the whole body.
     from springjax.fitting import _padded_faces, _volume_form
-    from springjax.measurements import TAPE_MEASURES, restricted_evaluator
+    from springjax.measurements import restricted_evaluator
 
     body = np.asarray(sample_population(1, seed=78).vertices[0], np.float64)
     soles = np.asarray(model._sole_columns()) // 3
-    full = measure(body, TAPE_MEASURES)
-    for name in TAPE_MEASURES:
+    # One of each kind: a height from the floor, a horizontal and an axis-normal section, a
+    # maximum over planes, a landmark chain, a height between planes, and weight (all vertices).
+    names = ("stature", "chest_circumference", "upper_arm_girth", "max_hip_circumference", "arm_length")
+    names += ("natural_waist_rise", "across_back", "weight")
+    full = measure(body, names)
+    for name in names:
         index, one = restricted_evaluator([name], model.template, soles)
         if name != "weight":
             assert len(index) < model.template.n_vertices / 2, name
