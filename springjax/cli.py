@@ -15,6 +15,24 @@ app = typer.Typer(
 )
 
 
+@app.callback()
+def _setup() -> None:
+    """Keep XLA's compiled programs between runs, in the springjax cache (``jax/``).
+
+    A fit compiles its solve on first use (15-35 s on 2 cores); every later ``springjax fit``
+    or ``demo`` in a new process then loads it from disk instead. ``JAX_COMPILATION_CACHE_DIR``
+    set by the user takes precedence.
+    """
+    import os
+
+    import jax
+
+    from springjax import assets
+
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        jax.config.update("jax_compilation_cache_dir", str(assets.cache_dir() / "jax"))
+
+
 def _fail(message: str) -> None:
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(code=1)
@@ -497,12 +515,17 @@ def demo(
     io.write_mesh(out / "mean_body.obj", np.asarray(mean_body), faces)
     targets = {"stature": 1.78, "chest_circumference": 1.00, "natural_waist_circumference": 0.86,
                "max_hip_circumference": 1.02}  # fmt: skip
-    fitted = fit_measurements(model, targets)
+    unstated = ("weight", "inseam", "arm_length")  # a few predictions, not all (each compiles)
+    fitted = fit_measurements(model, targets, uncertainty_for=unstated)
     io.write_mesh(out / "fitted_body.obj", np.asarray(fitted.vertices), faces)
     bodies.append(fitted.vertices)
     titles.append("fitted to 4 measurements")
     _render_png(out / "demo.png", bodies, faces, titles)
-    table = fitted.table(targets)
+    table = fitted.table(targets) + "\npredicted, not given:"
+    for name in unstated:
+        value, sd = float(fitted.predicted[name]), float(fitted.uncertainty[name])
+        shown = f"{value:.1f} ± {sd:.1f} kg" if name == "weight" else f"{100 * value:.1f} ± {100 * sd:.1f} cm"
+        table += f"\n  {name:<32} {shown}"
     (out / "fit_table.txt").write_text(table + "\n")
     (out / "table2_calf_plus_5cm_cm.json").write_text(json.dumps(rows, indent=1))
     typer.echo("\n+5 cm calf circumference on the mean body (change in cm):")
