@@ -36,7 +36,7 @@ goes to the winning plane).
 
 import dataclasses
 import difflib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from functools import cache
 
 import jax
@@ -684,7 +684,7 @@ def _evaluator(names: tuple[str, ...], c: _Compiled):
 
 def restricted_evaluator(
     names: Sequence[str], template: Template, floor_vertices: np.ndarray
-) -> tuple[np.ndarray, object]:
+) -> tuple[np.ndarray, Callable[[jax.Array, jax.Array], jax.Array]]:
     """The vertices a set of measurements reads, and an evaluator on just those.
 
     A girth reads only the edges near its plane and the landmarks that place it; a length
