@@ -63,23 +63,29 @@ VARIANTS = {  # the default call (K = 40, scale 1), and for the full set the for
 
 def fit_row(model, names, unstated, truth, test, args, kwargs):
     n = args.n
+    # With nothing left unstated (the full set) both calls are the same: time it once.
+    calls = ({}, {"uncertainty_for": ()}) if unstated else ({},)
     # Compile first: one person, and one chunk of people (batches run in compiled chunks).
-    for call in ({}, {"uncertainty_for": ()}):
+    for call in calls:
         fit_measurements(model, {k: truth[k][0] for k in names}, **call, **kwargs)
         jax.block_until_ready(fit_measurements(model, {k: truth[k][:_CHUNK] for k in names}, **call, **kwargs).vertices)
     singles, singles_plain = [], []
     for i in range(min(args.single, n)):
-        for call, into in (({}, singles), ({"uncertainty_for": ()}, singles_plain)):
+        for call, into in zip(calls, (singles, singles_plain), strict=False):
             t0 = time.perf_counter()
             jax.block_until_ready(fit_measurements(model, {k: truth[k][i] for k in names}, **call, **kwargs).vertices)
             into.append(time.perf_counter() - t0)
-    t0 = time.perf_counter()
-    jax.block_until_ready(fit_measurements(model, {k: truth[k] for k in names}, uncertainty_for=(), **kwargs).vertices)
-    dt_plain = (time.perf_counter() - t0) / n
+    if unstated:
+        t0 = time.perf_counter()
+        plain = fit_measurements(model, {k: truth[k] for k in names}, uncertainty_for=(), **kwargs)
+        jax.block_until_ready(plain.vertices)
+        dt_plain = (time.perf_counter() - t0) / n
     t0 = time.perf_counter()
     fit = fit_measurements(model, {k: truth[k] for k in names}, **kwargs)
     jax.block_until_ready(fit.vertices)
     dt = (time.perf_counter() - t0) / n
+    if not unstated:
+        singles_plain, dt_plain = singles, dt
     got = measure(fit.vertices, TAPE_MEASURES)
     per_target = mae(got, truth, names)
     err = np.stack([np.abs(np.asarray(fit.residuals[k])) * scale(k) for k in names], axis=1)  # mm, kg
