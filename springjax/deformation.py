@@ -24,7 +24,8 @@ triangular solves. L is singular along translations: vertex 0 is eliminated (y�
 solution is then shifted so its vertex centroid is the template's (or a given ``centroid``).
 
 The factored solve runs on the host (CHOLMOD when scikit-sparse is installed, else SciPy's
-SuperLU) through :func:`jax.pure_callback`, wrapped in :func:`jax.lax.custom_linear_solve`
+SuperLU) through an XLA host callback (the one :func:`jax.pure_callback` uses, without its
+operand copies; see ``_host_call``), wrapped in :func:`jax.lax.custom_linear_solve`
 with ``symmetric=True``: its JVP is another solve of the tangent right-hand side and its
 transpose (for reverse mode) is the same solve, because L is symmetric. So ``solver(S)``
 works under ``jit``, ``vmap``, ``grad`` and ``jvp``, on CPU and (through the host) on GPU.
@@ -40,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 from jax.experimental import sparse as jsparse
+from jax.interpreters import batching, mlir
 from jaxtyping import Array, Float, Int
 
 from ._typing import AnyArray
@@ -170,7 +172,7 @@ class _HostFactor:
             )
             self._solve = self._factor.solve
 
-    def __call__(self, rhs):  # host arrays from pure_callback
+    def __call__(self, rhs):  # host arrays from the host callback
         """Solve for ``rhs`` of shape (…, n, 3) (any leading batch dimensions)."""
         rhs = np.asarray(rhs)
         lead = rhs.shape[:-2]
@@ -202,7 +204,7 @@ def _corner_coefficients(template: Template) -> np.ndarray:
 
 
 class _HostPoisson:
-    """The whole decode on the host for the primal: rhs by one SciPy CSR product, then the solve.
+    """The primal decode's host part: rhs by one SciPy CSR product, then the prefactored solve.
 
     ``R`` maps the flattened matrices S[k, i, j] (index 9k + 3i + j) straight to the reduced
     right-hand side in column-major (i, v) order, R[(i, v), (k, i, j)] = c[k, m(v), j], so
@@ -225,24 +227,94 @@ class _HostPoisson:
         self.n = n
         self.n_faces = n_f
 
-    def __call__(self, matrices, centroid):  # host arrays from pure_callback
+    def __call__(self, matrices, centroid):  # host arrays from the host callback
+        """Vertices (…, V, 3) in the dtype of ``matrices`` (…, F, 3, 3), centroid at ``centroid`` (…, 3)."""
         m = np.asarray(matrices)
         lead = m.shape[:-3]
         flat = m.reshape(-1, 9 * self.n_faces)
-        batch = flat.shape[0]
-        shift = np.broadcast_to(np.asarray(centroid, dtype=np.float64), (*lead, 3)).reshape(batch, 3)
-        # One CSR mat-vec per body; (3n,) in (i, v) order is a free Fortran (n, 3) view.
-        rhs = np.empty((self.n, 3 * batch), order="F")
+        batch, n = flat.shape[0], self.n
+        if batch == 1:  # (3n,) in (i, v) order is a free Fortran (n, 3) view
+            rhs = (self.rhs_matrix @ flat[0].astype(np.float64, copy=False)).reshape(3, n).T
+        else:  # C-order (B, 3, n) is Fortran (n, 3B): body k's columns are 3k … 3k + 2
+            rhs = np.empty((batch, 3, n))
+            for k in range(batch):
+                rhs[k] = (self.rhs_matrix @ flat[k].astype(np.float64, copy=False)).reshape(3, n)
+            rhs = rhs.reshape(3 * batch, n).T
+        x = np.asarray(self.factor._solve(rhs)).T.reshape(batch, 3, n)  # a view when the factor gives Fortran
+        # y₀ = 0 eliminated, then the centroid moved to the target: offset = target − Σx / V.
+        offset = np.broadcast_to(np.asarray(centroid, dtype=np.float64), (*lead, 3)).reshape(batch, 3)
+        offset = offset - x.sum(axis=-1) / (n + 1)
+        # Vertex-major output written one coordinate at a time: a strided write of a contiguous
+        # row is 5× faster here than NumPy's transposing copy of the (3, n) block.
+        y = np.empty((batch, 3 * (n + 1)), dtype=m.dtype)
+        y[:, :3] = offset
         for k in range(batch):
-            rhs[:, 3 * k : 3 * k + 3] = (self.rhs_matrix @ flat[k].astype(np.float64, copy=False)).reshape(3, self.n).T
-        x = np.asarray(self.factor._solve(rhs))
-        y = np.empty((batch, self.n + 1, 3), dtype=m.dtype)
-        for k in range(batch):
-            xk = x[:, 3 * k : 3 * k + 3]
-            offset = shift[k] - xk.sum(axis=0) / (self.n + 1)  # y₀ = 0, then centroid -> target
-            y[k, 0] = offset
-            np.add(xk, offset, out=y[k, 1:], casting="unsafe")
-        return y.reshape(*lead, self.n + 1, 3)
+            for i in range(3):
+                np.add(x[k, i], offset[k, i], out=y[k, 3 + i :: 3], casting="unsafe")
+        return y.reshape(*lead, n + 1, 3)
+
+
+# ---- host calls --------------------------------------------------------------------------------
+# jax.pure_callback first wraps its NumPy operands back into JAX arrays (device_put, then the
+# callback converts them again): for the (F, 3, 3) matrices that costs ~0.3 ms per call, about
+# a fifth of the whole solve. The primitive below emits the same XLA host callback
+# (``mlir.emit_python_callback``, what pure_callback lowers to) but hands the callback the NumPy
+# buffers directly; measured 1.05× the bare host call inside ``jit``, against 1.25–1.55× through
+# pure_callback. Falls back to pure_callback on a JAX without that hook.
+
+try:
+    from jax.extend.core import Primitive
+
+    _emit = mlir.emit_python_callback
+except (ImportError, AttributeError):  # pragma: no cover - older/newer JAX
+    _host_p = None
+else:
+    _host_p = Primitive("springjax_host_call")
+
+    def _host_abstract(*args, fn, core_ndims, out_core):
+        lead = args[0].shape[: args[0].ndim - core_ndims[0]]
+        return jax.core.ShapedArray((*lead, *out_core), args[0].dtype)
+
+    def _host_impl(*args, fn, core_ndims, out_core):
+        return jnp.asarray(fn(*(np.asarray(a) for a in args)))
+
+    def _host_lowering(ctx, *args, fn, core_ndims, out_core):
+        def call(*arrays):
+            return (fn(*arrays),)
+
+        out, _, _ = _emit(
+            ctx, call, None, list(args), ctx.avals_in, ctx.avals_out, has_side_effect=False, returns_token=False
+        )
+        return out
+
+    def _host_batch(args, dims, *, fn, core_ndims, out_core):
+        # Every operand gets the batch axis in front (unbatched ones broadcast): ``fn`` takes
+        # any leading dimensions, so the whole batch is one host call.
+        size = next(a.shape[d] for a, d in zip(args, dims, strict=True) if d is not None)
+        moved = [
+            jnp.broadcast_to(a, (size, *a.shape)) if d is None else jnp.moveaxis(a, d, 0)
+            for a, d in zip(args, dims, strict=True)
+        ]
+        return _host_p.bind(*moved, fn=fn, core_ndims=core_ndims, out_core=out_core), 0
+
+    _host_p.def_impl(_host_impl)
+    _host_p.def_abstract_eval(_host_abstract)
+    mlir.register_lowering(_host_p, _host_lowering)
+    batching.primitive_batchers[_host_p] = _host_batch
+
+
+def _host_call(fn, args: tuple, core_ndims: tuple[int, ...], out_core: tuple[int, ...]):
+    """``fn(*numpy args)`` on the host, as a JAX operation (no derivative rule of its own).
+
+    ``fn`` must accept any leading batch dimensions, shared by all ``args`` (``core_ndims[i]``
+    trailing dimensions of each are its own), and return an array of shape
+    (lead…, *out_core) in the dtype of ``args[0]``.
+    """
+    if _host_p is None:  # pragma: no cover
+        lead = args[0].shape[: args[0].ndim - core_ndims[0]]
+        out = jax.ShapeDtypeStruct((*lead, *out_core), args[0].dtype)
+        return jax.pure_callback(fn, out, *args, vmap_method="expand_dims")
+    return _host_p.bind(*args, fn=fn, core_ndims=tuple(core_ndims), out_core=tuple(out_core))
 
 
 class PoissonSolver(eqx.Module):
@@ -354,7 +426,7 @@ class PoissonSolver(eqx.Module):
             factor = self.factor
 
             def solve(_matvec, b):
-                return jax.pure_callback(factor, jax.ShapeDtypeStruct(b.shape, b.dtype), b, vmap_method="expand_dims")
+                return _host_call(factor, (b,), core_ndims=(2,), out_core=b.shape[-2:])
 
         else:
             tol = self.cg_tol
@@ -391,7 +463,8 @@ class PoissonSolver(eqx.Module):
         Returns:
             Vertices in the dtype of ``matrices`` (the direct solve itself runs in float64).
         """
-        matrices = jnp.asarray(matrices)
+        if not isinstance(matrices, (np.ndarray, jax.Array)):
+            matrices = jnp.asarray(matrices)
         if matrices.ndim < 3 or matrices.shape[-3:] != (self.n_faces, 3, 3):
             raise ValueError(
                 f"matrices must have shape (..., {self.n_faces}, 3, 3) for this template, got {matrices.shape}"
@@ -399,14 +472,18 @@ class PoissonSolver(eqx.Module):
         if not jnp.issubdtype(matrices.dtype, jnp.floating):
             raise ValueError(f"matrices must be floating point, got {matrices.dtype}")
         if self.host is not None and _is_concrete(matrices) and (centroid is None or _is_concrete(centroid)):
-            # Eager call: go straight to the host, skipping JAX dispatch and the callback.
-            target = np.broadcast_to(
-                np.asarray(self.centroid if centroid is None else centroid), (*matrices.shape[:-3], 3)
-            )
+            # Eager call: straight to the host (a NumPy input is not copied into JAX first, and
+            # there is no callback).
+            target = np.asarray(self.centroid if centroid is None else centroid)
+            if not np.isfinite(target).all():
+                raise ValueError("centroid contains NaN or Inf values")
             y = self.host(np.asarray(matrices), target)
-            if not np.isfinite(y).all():
-                raise ValueError("matrices (or centroid) contain NaN or Inf values")
+            # Any NaN/Inf in y makes its first vertex (the translation offset, from the sum of all
+            # the others) non-finite too: a cheap check next to a full scan.
+            if not np.isfinite(y[..., 0, :]).all():
+                raise ValueError("matrices contain NaN or Inf values")
             return jnp.asarray(y)
+        matrices = jnp.asarray(matrices)
         target = self.centroid if centroid is None else jnp.asarray(centroid)
         target = jnp.broadcast_to(target.astype(matrices.dtype), (*matrices.shape[:-3], 3))
         if self.host is None:
@@ -424,8 +501,7 @@ class PoissonSolver(eqx.Module):
 
 @jax.custom_jvp
 def _direct_decode(solver: PoissonSolver, matrices, target):
-    out = jax.ShapeDtypeStruct((*matrices.shape[:-3], solver.n_vertices, 3), matrices.dtype)
-    return jax.pure_callback(solver.host, out, matrices, target, vmap_method="expand_dims")
+    return _host_call(solver.host, (matrices, target), core_ndims=(3, 1), out_core=(solver.n_vertices, 3))
 
 
 @_direct_decode.defjvp
@@ -474,7 +550,7 @@ def collapse_linear(
 
 
 def evaluate_collapsed(
-    basis_t: Float[AnyArray, "P V3"], offset: Float[AnyArray, " V3"], params: Float[AnyArray, "..."]
+    basis_t: Float[AnyArray, "P V3"], offset: Float[AnyArray, " _"], params: Float[AnyArray, "..."]
 ) -> Float[Array, "*batch V 3"]:
     """Vertices (…, V, 3) = (params @ Bᵀ + c) of a collapsed linear model (:func:`collapse_linear`).
 
@@ -487,6 +563,8 @@ def evaluate_collapsed(
     offset = jnp.asarray(offset)
     if params.shape[-1:] != basis_t.shape[:1]:
         raise ValueError(f"params must end in {basis_t.shape[0]} parameters, got shape {params.shape}")
+    if offset.shape != basis_t.shape[1:]:
+        raise ValueError(f"offset must have shape {basis_t.shape[1:]}, got {offset.shape}")
     if params.ndim == 1:
         out = params @ basis_t + offset
     else:

@@ -98,6 +98,14 @@ def test_jit(template, solver, body):
     np.testing.assert_allclose(jax.jit(lambda m: solver(m))(s), solver(s), atol=1e-12)
     enc = jax.jit(lambda v: d.deformation_matrices(template, v))
     np.testing.assert_allclose(enc(jnp.asarray(body)), s, atol=1e-12)
+    # The solve goes through springjax's host-call primitive, not pure_callback's slower path
+    # (a JAX upgrade that removed its hook would silently fall back: this catches it).
+    assert "springjax_host_call" in str(jax.make_jaxpr(lambda m: solver(m))(s))
+    # Under vmap with an unbatched centroid (broadcast by the batching rule) and in float32.
+    two = jnp.stack([s, s]).astype(jnp.float32)
+    yv = jax.jit(jax.vmap(lambda m: solver(m, centroid=jnp.ones(3, jnp.float32))))(two)
+    assert yv.dtype == jnp.float32
+    np.testing.assert_allclose(yv[1], solver(s, centroid=jnp.ones(3)), atol=1e-4)
 
 
 def test_gradients_match_finite_differences(template, solver, body):
@@ -143,6 +151,8 @@ def test_collapse_linear_equals_solver(template, solver, body):
     assert g.shape == (4,)
     with pytest.raises(ValueError, match="must end in 4 parameters"):
         d.evaluate_collapsed(bt, c, f[:, :3])
+    with pytest.raises(ValueError, match="offset must have shape"):
+        d.evaluate_collapsed(bt, c[:-3], f)
 
 
 def test_reconstruct_one_shot(template, body):
