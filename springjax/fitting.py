@@ -337,6 +337,28 @@ def _padded_faces(faces: np.ndarray) -> jax.Array:
     return jnp.asarray(np.concatenate([faces, np.zeros((pad, 3), faces.dtype)]))
 
 
+_FORMS: collections.OrderedDict = collections.OrderedDict()
+_MAX_FORMS = 4  # each is (P+1)³ floats: 1.1 MB for 64 unknowns
+
+
+def _cached_form(model, settings: tuple, rows: jax.Array, offset: jax.Array) -> jax.Array:
+    """The weight form of ``model`` for its unknowns, kept across target sets.
+
+    The form depends on the model, the mapping, the residual directions and the dtype, not on
+    which measurements are targets, so trying another target set (or another set of predicted
+    measures) that involves weight reuses it instead of rebuilding it (0.7-1 s each time).
+    """
+    key = (id(model), *settings)
+    if key in _FORMS:
+        _FORMS.move_to_end(key)
+        return _FORMS[key][1]
+    form = _volume_form(rows, offset, _padded_faces(np.asarray(model.template.faces)))
+    _FORMS[key] = (model, form)  # the model is kept alive while its id is a key
+    while len(_FORMS) > _MAX_FORMS:
+        _FORMS.popitem(last=False)
+    return form
+
+
 def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_scale, solver, max_steps):
     # The solve runs in JAX's default float dtype (float64 when x64 is enabled): optimistix
     # builds parts of its operators in that dtype, and the residuals must match them.
@@ -370,7 +392,7 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
     evaluators = {}
     for n in dict.fromkeys(names + unstated):
         if n == "weight":
-            evaluators[n] = ("form", _volume_form(rows_j, offset_j, _padded_faces(np.asarray(model.template.faces))))
+            evaluators[n] = ("form", _cached_form(model, (mapping, k_res, residual_scale, dt), rows_j, offset_j))
             continue
         index, one = restricted_evaluator([n], model.template, soles)
         sub = rows.reshape(len(rows), n_vert, 3)[:, index]

@@ -129,3 +129,16 @@ def test_vmapped_fit_equals_one_by_one(model):
         model, {n: truth[n] for n in names}, n_residual=10, residual_scale=0.3, uncertainty_for=("inseam",)
     )
     np.testing.assert_allclose(np.asarray(fit.vertices), np.asarray(vmapped[0]), atol=1e-9)
+
+
+def test_weight_form_is_shared_across_target_sets(model):
+    # The cubic weight form depends on the model and the unknowns, not on the targets: a new
+    # target set involving weight reuses it (building it takes most of a second).
+    from springjax import fitting
+
+    fit_measurements(model, {"weight": 70.0}, n_residual=5, uncertainty_for=())
+    (key,) = [k for k in fitting._FORMS if k[0] == id(model) and k[2] == 5]
+    form = fitting._FORMS[key][1]
+    fit = fit_measurements(model, {"stature": 1.7, "weight": 70.0}, n_residual=5, uncertainty_for=())
+    assert fitting._FORMS[key][1] is form
+    assert float(fit.achieved["weight"]) == pytest.approx(70.0, abs=0.1)
