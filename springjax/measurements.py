@@ -538,22 +538,52 @@ def section_extents(
     # hull edges joining mirrored points (across the bust, say), where the support function
     # has a kink; sampling beside them keeps the discrete integral differentiable.
     theta = (jnp.arange(n_directions, dtype=vertices.dtype) + 0.5) * (2 * jnp.pi / n_directions)
-    u = jnp.concatenate(
-        [
-            jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1),
-            jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], dtype=vertices.dtype),
-        ]
-    ).astype(q.dtype)
-    # Elementwise (not q @ u.T) so XLA fuses it into the max: no (E, K) array is stored.
-    proj = jnp.where(crosses[:, None], q[:, :1] * u[:, 0] + q[:, 1:] * u[:, 1], -jnp.inf)
-    h = jnp.max(proj, axis=0)
+    u = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1).astype(q.dtype)
+    # The axis directions (breadth, depth) do meet such kinks: at a tie between mirrored points
+    # the derivative of the max is their average (what a central difference measures), which
+    # plain autodiff of the max gives; 4 directions cost little.
+    u_axes = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], dtype=q.dtype)
     valid = jnp.sum(crosses) >= 2
-    h = jnp.where(valid, h, 0.0)
-    perimeter = jnp.sum(h[:n_directions]) * (2 * jnp.pi / n_directions)
-    axes = h[n_directions:]
+    h = jnp.where(valid, _support(q, crosses, u), 0.0)
+    perimeter = jnp.sum(h) * (2 * jnp.pi / n_directions)
+    axes = jnp.where(valid, jnp.max(_projections(q, crosses, u_axes), axis=1), 0.0)
     overflow = n_cross > max_crossings
     nan = jnp.asarray(jnp.nan, dtype=perimeter.dtype)
     return tuple(jnp.where(overflow, nan, x) for x in (perimeter, axes[0] + axes[2], axes[1] + axes[3]))
+
+
+def _projections(q, crosses, u):
+    # (K, E): directions × crossing points, reduced along the minor axis, which XLA vectorises
+    # (the (E, K) column reduction took 1.7× as long). Elementwise, not u @ q.T, so it fuses
+    # into the max and no (K, E) array is stored.
+    return jnp.where(crosses[None, :], u[:, :1] * q[:, 0] + u[:, 1:] * q[:, 1], -jnp.inf)
+
+
+@jax.custom_jvp
+def _support(q, crosses, u):
+    """Support function h_k = max over crossing points i of q_i · u_k, for each direction u_k."""
+    return jnp.max(_projections(q, crosses, u), axis=1)
+
+
+@_support.defjvp
+def _support_jvp(primals, tangents):
+    # h_k = q[i_k] · u_k with i_k the point attaining the maximum, so dh_k = dq[i_k] · u_k
+    # (+ q[i_k] · du_k): a gather, which reverse mode transposes to a scatter of 724 rows.
+    # Autodiff of the max instead compared every (direction, point) pair again in the
+    # backward pass: measured 2.2× slower for the value and gradient together. i_k is the
+    # largest index attaining the maximum, found with a second max (XLA's argmax, a variadic
+    # reduction, was 6× a max here). Used for the half-step directions only, where an exact
+    # tie between two points is not met on a body (one of them is then a valid subgradient).
+    q, crosses, u = primals
+    dq, _, du = tangents
+    p = _projections(q, crosses, u)
+    h = jnp.max(p, axis=1)
+    slot = jnp.arange(q.shape[0], dtype=jnp.int32)
+    i = jnp.maximum(jnp.max(jnp.where(p == h[:, None], slot, -1), axis=1), 0)  # -1: NaN input
+    dh = jnp.sum(dq[i] * u, axis=1)
+    if not isinstance(du, jax.custom_derivatives.SymbolicZero):
+        dh = dh + jnp.sum(q[i] * du, axis=1)
+    return h, dh
 
 
 # Candidate edges of a section are those of its parts within this distance of the plane(s)
