@@ -260,14 +260,17 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
 
     Tolerances: the solve stops when an accepted step changes every unknown by less than
     ``atol + rtol·|x|`` and every residual by less than ``atol + rtol·|r|`` (optimistix's
-    Cauchy test). The target residuals are in units of their tolerance (1 mm), so the default
-    1e-3 stops at micrometre changes; in float32 the girths carry about a micrometre of
-    rounding (a sum of 720 support values), so tighter tolerances only buy rejected steps
-    (measured: 30 steps at 1e-5 for what 1e-3 reaches in 10, to the same 0.1 µm).
+    Cauchy test). The target residuals are in units of their tolerance (1 mm) and the
+    unknowns in prior standard deviations, so the default 1e-2 stops once a step changes the
+    targets by under 10 µm. Measured on 48 held-out bodies fitted to the full tape set: 7.0
+    steps on average at 1e-2, 8.8 at 3e-3, 12.5 at 1e-3, with the same share of bodies within
+    tolerance and the bodies within 0.05 mm on average (0.4 mm at most) of the 1e-3 fits. In
+    float32 the girths carry about a micrometre of rounding (a sum of 720 support values), so
+    much tighter tolerances only buy rejected steps (30 steps at 1e-5 for what 1e-3 reaches in 10).
     """
 
-    rtol: float = 1e-3
-    atol: float = 1e-3
+    rtol: float = 1e-2
+    atol: float = 1e-2
     norm: object = optx.max_norm
     descent: optx.DampedNewtonDescent = optx.DampedNewtonDescent(linear_solver=lx.QR())
     search: optx.ClassicalTrustRegion = _TrustRegion()
