@@ -743,7 +743,9 @@ def restricted_evaluator(
     if any(m.kind == "weight" for m in ms):
         index = np.arange(template.n_vertices)
     else:
-        need = [floor_vertices] if any(m.kind == "height" for m in ms) else []
+        # Only a height above the floor reads the floor vertices (not a height between landmarks).
+        from_floor = [m.kind == "height" and len(m.landmarks) == 1 for m in ms]
+        need = [floor_vertices] if any(from_floor) else []
         need += [np.asarray([c.landmark_index[n] for n in m.landmarks], dtype=np.int64) for m in ms]
         need += [c.section_edges[_section_key(m)].ravel().astype(np.int64) for m in ms if m.plane is not None]
         index = np.unique(np.concatenate(need))
