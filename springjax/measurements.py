@@ -580,10 +580,7 @@ def _support_jvp(primals, tangents):
     h = jnp.max(p, axis=1)
     slot = jnp.arange(q.shape[0], dtype=jnp.int32)
     i = jnp.maximum(jnp.max(jnp.where(p == h[:, None], slot, -1), axis=1), 0)  # -1: NaN input
-    dh = jnp.sum(dq[i] * u, axis=1)
-    if not isinstance(du, jax.custom_derivatives.SymbolicZero):
-        dh = dh + jnp.sum(q[i] * du, axis=1)
-    return h, dh
+    return h, jnp.sum(dq[i] * u + q[i] * du, axis=1)
 
 
 # Candidate edges of a section are those of its parts within this distance of the plane(s)
