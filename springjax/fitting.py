@@ -280,9 +280,35 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
 # One default solver object: the compiled fit is cached per solver, so a fresh default per
 # call would recompile every time.
 DEFAULT_SOLVER = FitLevenbergMarquardt()
-_CORES: collections.OrderedDict = collections.OrderedDict()
 _CHUNK = 16  # people per compiled batch
-_MAX_CORES = 16  # compiled fits kept (each holds its model and a few MB of arrays)
+
+
+class _ModelCache:
+    """A small LRU of things built for a model, keyed by tuples starting with ``id(model)``.
+
+    Each entry keeps its model alive, so the id in its key cannot be reused by another model.
+    """
+
+    def __init__(self, maxsize: int):
+        self.maxsize = maxsize
+        self.entries: collections.OrderedDict = collections.OrderedDict()
+
+    def get(self, key):
+        """The cached value, or ``None``."""
+        if key not in self.entries:
+            return None
+        self.entries.move_to_end(key)
+        return self.entries[key][1]
+
+    def put(self, key, model, value):
+        self.entries[key] = (model, value)
+        while len(self.entries) > self.maxsize:
+            self.entries.popitem(last=False)
+        return value
+
+
+_CORES = _ModelCache(16)  # compiled fits (each holds its model and a few MB of arrays)
+_FORMS = _ModelCache(4)  # weight forms: (P+1)³ floats, 1.1 MB for 64 unknowns
 
 
 def _run_batched(cores, flat: jax.Array, tol: jax.Array):
@@ -340,10 +366,6 @@ def _padded_faces(faces: np.ndarray) -> jax.Array:
     return jnp.asarray(np.concatenate([faces, np.zeros((pad, 3), faces.dtype)]))
 
 
-_FORMS: collections.OrderedDict = collections.OrderedDict()
-_MAX_FORMS = 4  # each is (P+1)³ floats: 1.1 MB for 64 unknowns
-
-
 def _cached_form(model, settings: tuple, rows: jax.Array, offset: jax.Array) -> jax.Array:
     """The weight form of ``model`` for its unknowns, kept across target sets.
 
@@ -352,13 +374,9 @@ def _cached_form(model, settings: tuple, rows: jax.Array, offset: jax.Array) -> 
     measures) that involves weight reuses it instead of rebuilding it (0.7-1 s each time).
     """
     key = (id(model), *settings)
-    if key in _FORMS:
-        _FORMS.move_to_end(key)
-        return _FORMS[key][1]
-    form = _volume_form(rows, offset, _padded_faces(np.asarray(model.template.faces)))
-    _FORMS[key] = (model, form)  # the model is kept alive while its id is a key
-    while len(_FORMS) > _MAX_FORMS:
-        _FORMS.popitem(last=False)
+    form = _FORMS.get(key)
+    if form is None:
+        form = _FORMS.put(key, model, _volume_form(rows, offset, _padded_faces(np.asarray(model.template.faces))))
     return form
 
 
@@ -367,9 +385,9 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
     # builds parts of its operators in that dtype, and the residuals must match them.
     dt = jnp.zeros(()).dtype
     key = (id(model), names, unstated, mapping, k_res, prior_weight, residual_scale, id(solver), max_steps, dt)
-    if key in _CORES:
-        _CORES.move_to_end(key)
-        return _CORES[key][1:]
+    cached = _CORES.get(key)
+    if cached is not None:
+        return cached
     n_par = len(model.mean_parameters)
     n_vert = model.template.n_vertices
     cov = np.asarray(model.cov_parameters, np.float64)
@@ -477,7 +495,4 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
     batched = jax.jit(
         lambda t, tol: jax.lax.map(lambda ti: core(ti, tol), t, batch_size=None if sequential else _CHUNK)
     )
-    _CORES[key] = (model, core, batched)  # keep the model alive while its id is a key
-    while len(_CORES) > _MAX_CORES:
-        _CORES.popitem(last=False)
-    return core, batched
+    return _CORES.put(key, model, (core, batched))

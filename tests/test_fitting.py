@@ -137,8 +137,8 @@ def test_weight_form_is_shared_across_target_sets(model):
     from springjax import fitting
 
     fit_measurements(model, {"weight": 70.0}, n_residual=5, uncertainty_for=())
-    (key,) = [k for k in fitting._FORMS if k[0] == id(model) and k[2] == 5]
-    form = fitting._FORMS[key][1]
+    (key,) = [k for k in fitting._FORMS.entries if k[0] == id(model) and k[2] == 5]
+    form = fitting._FORMS.get(key)
     fit = fit_measurements(model, {"stature": 1.7, "weight": 70.0}, n_residual=5, uncertainty_for=())
-    assert fitting._FORMS[key][1] is form
+    assert fitting._FORMS.get(key) is form
     assert float(fit.achieved["weight"]) == pytest.approx(70.0, abs=0.1)
