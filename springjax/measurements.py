@@ -15,16 +15,20 @@ Kinds:
   measurement's parts (one thigh, the upper torso, …). The section points are the crossings
   of the plane with the parts' edges, x_e = a + t (b − a), t = d_a / (d_a − d_b), where
   d = (x − p₀)·n is the signed distance to the plane; only edges whose ends lie on opposite
-  sides count (an end on the plane counts). The hull perimeter follows from Cauchy's formula,
+  sides count (an end on the plane counts). The hull's vertices are found as the points of
+  largest ⟨x_e − p₀, u_k⟩ for K directions u_k = cos θ_k e₁ + sin θ_k e₂ at half steps; as u_k
+  turns they follow the hull in order, and the perimeter is the length of that closed chain,
 
-      P = ∫₀^{2π} h(θ) dθ,    h(θ) = max_e ⟨x_e − p₀, cos θ e₁ + sin θ e₂⟩,
+      P = Σ_k ‖x_{i(k+1)} − x_{i(k)}‖,    i(k) = argmax_e ⟨x_e − p₀, u_k⟩,
 
-  evaluated with K equally spaced directions at half steps (K = 720; the rectangle rule is
-  exact to O(1/K²) on a hull; see ``benchmarks/measurements.py`` for the measured error).
+  with K = 180: a hull vertex whose exterior angle is under 2° can be stepped over, which
+  shortens P by micrometres (0.02 mm at most against an exact hull over 100 population
+  bodies, ``benchmarks/measurements.py``).
   The edge set is fixed, the plane moves with the body, so the measure follows the shape instead of a fixed vertex loop;
   gradients flow through the crossing points that span the hull;
 * **breadth / depth** — the hull's extent across / along the body: h(0) + h(π) and
-  h(π/2) + h(3π/2) of the same section (the paper's "breadth" and "thickness");
+  h(π/2) + h(3π/2) of the same section, with h(θ) the largest ⟨x_e − p₀, u(θ)⟩ (the paper's
+  "breadth" and "thickness");
 * **volume / weight** — the enclosed volume by the divergence theorem, V = Σ_f (a·(b×c))/6;
   weight = density × V with the density a setting (default 1000 kg/m³, water: whole-body
   densities are 985–1060 kg/m³, so this errs by at most ~6%).
@@ -36,6 +40,7 @@ goes to the winning plane).
 
 import dataclasses
 import difflib
+import functools
 from collections.abc import Callable, Sequence
 from functools import cache
 
@@ -58,7 +63,8 @@ __all__ = [
     "section_extents",
 ]
 
-N_DIRECTIONS = 720
+N_DIRECTIONS = 180
+MAX_CROSSINGS = 256  # crossing edges a section handles (most: 166, chest, over 400 bodies)
 # Horizontal planes sit this far above their landmark height. A plane through a landmark also
 # passes through its mirror vertex on a symmetric body, and the section of a polyhedral
 # surface is not differentiable where a vertex lies on the plane (the crossed edges change);
@@ -495,9 +501,10 @@ def section_extents(
     normal: jax.Array,
     reference: jax.Array,
     n_directions: int = N_DIRECTIONS,
-    max_crossings: int = 256,
+    max_crossings: int = MAX_CROSSINGS,
+    expected_crossings: int | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Hull perimeter, breadth and depth of the section of ``edges`` by a plane (Cauchy's formula).
+    """Hull perimeter, breadth and depth of the section of ``edges`` by a plane.
 
     Args:
         vertices: (V, 3) positions.
@@ -505,51 +512,67 @@ def section_extents(
         origin: (3,) a point of the plane; normal: (3,) its normal (any length).
         reference: (3,) direction of the in-plane axis e₁ (breadth is measured along e₁, depth
             along e₂ = n × e₁); projected onto the plane and normalised.
+        n_directions: K, the directions that find the hull's vertices (see ``_hull_perimeter``).
+        max_crossings: the most crossing edges handled; more give NaN.
+        expected_crossings: if given, a smaller number of crossing slots tried first (the
+            cost is K × slots); a section with more crossings falls back to ``max_crossings``
+            (under ``vmap`` both are computed). The result is the same either way.
 
     Returns:
         ``(perimeter, breadth, depth)`` of the convex hull of the crossing points (metres).
         With fewer than two crossings the result is 0; with more than ``max_crossings``
         crossing edges it is NaN (see the comment in the code).
     """
+    if expected_crossings is None or expected_crossings >= min(max_crossings, len(edges)):
+        out, n_cross = _extents(vertices, edges, origin, normal, reference, n_directions, max_crossings)
+    else:
+        n_cross = _crossings(vertices, edges, origin, normal)[-1]
+        out, _ = jax.lax.cond(
+            n_cross <= expected_crossings,
+            lambda: _extents(vertices, edges, origin, normal, reference, n_directions, expected_crossings),
+            lambda: _extents(vertices, edges, origin, normal, reference, n_directions, max_crossings),
+        )
+    # More crossings than slots would lose hull points, so the result turns NaN instead.
+    nan = jnp.asarray(jnp.nan, dtype=out[0].dtype)
+    return tuple(jnp.where(n_cross > max_crossings, nan, x) for x in out)
+
+
+def _crossings(vertices, edges, origin, normal):
+    """The candidate edges' ends, their signed distances to the plane, which cross it, and how many."""
     n = normal / jnp.linalg.norm(normal)
-    e1 = reference - jnp.dot(reference, n) * n
-    e1 = e1 / jnp.linalg.norm(e1)
-    e2 = jnp.cross(n, e1)
     a, b = vertices[edges[:, 0]], vertices[edges[:, 1]]
     da, db = (a - origin) @ n, (b - origin) @ n
     # Half-open sides: an end exactly on the plane counts as a crossing. Planes placed at a
     # landmark's height pass through that landmark's vertex, which is often the extreme point
     # of the section (the buttock point for the hip depth); a strict test would drop it.
     crosses = (da > 0) != (db > 0)
-    if len(edges) > max_crossings:
-        # Only crossing edges matter, ~50-170 of the 400-12,000 candidates (measured over
-        # 200 population bodies): keep max_crossings of them before scanning the directions.
-        # More crossings than that would lose hull points, so the result turns NaN instead.
-        n_cross = jnp.sum(crosses)
-        _, keep = jax.lax.top_k(crosses.astype(vertices.dtype), max_crossings)
+    return a, b, da, db, crosses, jnp.sum(crosses)
+
+
+def _extents(vertices, edges, origin, normal, reference, n_directions, slots):
+    """:func:`section_extents` with ``slots`` crossing slots (more crossings lose points), and the crossing count."""
+    a, b, da, db, crosses, n_cross = _crossings(vertices, edges, origin, normal)
+    n = normal / jnp.linalg.norm(normal)
+    e1 = reference - jnp.dot(reference, n) * n
+    e1 = e1 / jnp.linalg.norm(e1)
+    e2 = jnp.cross(n, e1)
+    if len(edges) > slots:
+        # Only crossing edges matter, ~40-170 of the 400-12,000 candidates (measured over 400
+        # population bodies): keep `slots` of them before scanning the directions.
+        _, keep = jax.lax.top_k(crosses.astype(vertices.dtype), slots)
         a, b, da, db, crosses = a[keep], b[keep], da[keep], db[keep], crosses[keep]
-    else:
-        n_cross = jnp.sum(crosses)
     denom = jnp.where(crosses, da - db, 1.0)
     t = jnp.where(crosses, da / denom, 0.5)
     p = a + t[:, None] * (b - a) - origin
-    q = jnp.stack([p @ e1, p @ e2], axis=1)  # (E, 2)
-    # Directions at half steps: on a mirror-symmetric body the axis directions are normal to
-    # hull edges joining mirrored points (across the bust, say), where the support function
-    # has a kink; sampling beside them keeps the discrete integral differentiable.
-    theta = (jnp.arange(n_directions, dtype=vertices.dtype) + 0.5) * (2 * jnp.pi / n_directions)
-    u = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1).astype(q.dtype)
-    # The axis directions (breadth, depth) do meet such kinks: at a tie between mirrored points
-    # the derivative of the max is their average (what a central difference measures), which
-    # plain autodiff of the max gives; 4 directions cost little.
+    q = jnp.stack([p @ e1, p @ e2], axis=1)  # (slots, 2)
+    valid = n_cross >= 2
+    perimeter = jnp.where(valid, _hull_perimeter(q, crosses, n_directions), 0.0)
+    # Breadth and depth: the support function in the 4 axis directions. Mirrored points tie
+    # there; the derivative of the max is then their average (what a central difference
+    # measures), which autodiff of the max gives.
     u_axes = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], dtype=q.dtype)
-    valid = jnp.sum(crosses) >= 2
-    h = jnp.where(valid, _support(q, crosses, u), 0.0)
-    perimeter = jnp.sum(h) * (2 * jnp.pi / n_directions)
     axes = jnp.where(valid, jnp.max(_projections(q, crosses, u_axes), axis=1), 0.0)
-    overflow = n_cross > max_crossings
-    nan = jnp.asarray(jnp.nan, dtype=perimeter.dtype)
-    return tuple(jnp.where(overflow, nan, x) for x in (perimeter, axes[0] + axes[2], axes[1] + axes[3]))
+    return (perimeter, axes[0] + axes[2], axes[1] + axes[3]), n_cross
 
 
 def _projections(q, crosses, u):
@@ -559,28 +582,34 @@ def _projections(q, crosses, u):
     return jnp.where(crosses[None, :], u[:, :1] * q[:, 0] + u[:, 1:] * q[:, 1], -jnp.inf)
 
 
-@jax.custom_jvp
-def _support(q, crosses, u):
-    """Support function h_k = max over crossing points i of q_i · u_k, for each direction u_k."""
-    return jnp.max(_projections(q, crosses, u), axis=1)
+def _hull_perimeter(q, crosses, n_directions):
+    """Perimeter of the convex hull of the crossing points ``q[crosses]``, by walking its vertices.
 
-
-@_support.defjvp
-def _support_jvp(primals, tangents):
-    # h_k = q[i_k] · u_k with i_k the point attaining the maximum, so dh_k = dq[i_k] · u_k
-    # (+ q[i_k] · du_k): a gather, which reverse mode transposes to a scatter of 724 rows.
-    # Autodiff of the max instead compared every (direction, point) pair again in the
-    # backward pass: measured 2.2× slower for the value and gradient together. i_k is the
-    # largest index attaining the maximum, found with a second max (XLA's argmax, a variadic
-    # reduction, was 6× a max here). Used for the half-step directions only, where an exact
-    # tie between two points is not met on a body (one of them is then a valid subgradient).
-    q, crosses, u = primals
-    dq, _, du = tangents
-    p = _projections(q, crosses, u)
+    The point of largest q·u_k, for K directions u_k around the circle (at half steps), is a
+    hull vertex, and as u_k turns these vertices follow the hull in order. The perimeter is the
+    length of that closed chain, Σ_k ‖q[i_{k+1}] − q[i_k]‖ (repeats add 0). A hull vertex whose
+    exterior angle α is under the step 2π/K can be stepped over; the chord then replaces two
+    edges of lengths a, b, shorter by about ab·α²/(2(a + b)): 3 µm for 1-cm edges at K = 180.
+    The indices carry no derivative: the gradient is that of the chain's edge lengths, the
+    exact derivative of the hull perimeter wherever the hull's vertex set is locally fixed.
+    (Cauchy's formula P = ∫ h(θ) dθ with the same K samples errs by O(P/K²), 0.05 mm on a
+    1-m girth at K = 180, and needed four times the directions for the same accuracy.)
+    """
+    theta = (jnp.arange(n_directions, dtype=q.dtype) + 0.5) * (2 * jnp.pi / n_directions)
+    u = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1)
+    p = _projections(jax.lax.stop_gradient(q), crosses, u)
     h = jnp.max(p, axis=1)
+    # The largest index attaining the maximum, found with a second max (XLA's argmax, a
+    # variadic reduction, was 6× a max here); -1 only for NaN input.
     slot = jnp.arange(q.shape[0], dtype=jnp.int32)
-    i = jnp.maximum(jnp.max(jnp.where(p == h[:, None], slot, -1), axis=1), 0)  # -1: NaN input
-    return h, jnp.sum(dq[i] * u + q[i] * du, axis=1)
+    i = jnp.maximum(jnp.max(jnp.where(p == h[:, None], slot, -1), axis=1), 0)
+    chain = q[i]
+    d = jnp.roll(chain, -1, axis=0) - chain
+    sq = jnp.sum(d * d, axis=1)
+    # Repeated vertices (and distinct crossing points at one position, where the plane meets a
+    # vertex) give zero-length steps: their norm has no derivative, so they are masked out.
+    moving = sq > 0
+    return jnp.sum(jnp.where(moving, jnp.sqrt(jnp.where(moving, sq, 1.0)), 0.0))
 
 
 # Candidate edges of a section are those of its parts within this distance of the plane(s)
@@ -627,16 +656,23 @@ class _Compiled:
     section_edges: dict[tuple, np.ndarray]
     faces: np.ndarray
     floor_index: np.ndarray | None = None  # vertices that can be lowest; None: all of them
+    # Crossing slots to try first per section: twice the template's crossings, rounded up to 32
+    # (over 400 population bodies a section crossed at most 1.64x the template's edges). Only
+    # the restricted evaluators try them (fits run one body at a time); measure() does not, as
+    # under vmap both tries would run.
+    section_slots: dict[tuple, int] = dataclasses.field(default_factory=dict)
+    try_fewer_slots: bool = False
 
 
 @cache
 def _compiled(template: Template) -> _Compiled:
     v = np.asarray(template.vertices, dtype=np.float64)
-    edges = {}
+    edges, slots = {}, {}
     for m in MEASUREMENTS.values():
         key = _section_key(m)
         if m.plane is None or key in edges:
             continue
+        most = 0
         sel = np.isin(template.face_parts, [template.part_index(p) for p in m.parts])
         f = template.faces[sel]
         e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
@@ -647,25 +683,41 @@ def _compiled(template: Template) -> _Compiled:
             d = (v - origin) @ (normal / np.linalg.norm(normal))
             da, db = d[e[:, 0]], d[e[:, 1]]
             keep |= (np.minimum(np.abs(da), np.abs(db)) < SECTION_BAND) | ((da > 0) != (db > 0))
+            most = max(most, int(((da > 0) != (db > 0)).sum()))
         edges[key] = e[keep].astype(np.int32)
-    return _Compiled(dict(template.landmarks), edges, np.asarray(template.faces))
+        slots[key] = -(-2 * most // 32) * 32
+    return _Compiled(dict(template.landmarks), edges, np.asarray(template.faces), section_slots=slots)
 
 
 def _section(v, m: Measurement, c: _Compiled):
     """(perimeter, breadth, depth) of a section measurement; the largest girth for sweeps."""
     lm = [v[c.landmark_index[n]] for n in m.landmarks]
     edges = c.section_edges[_section_key(m)]
+    slots = c.section_slots[_section_key(m)] if c.try_fewer_slots else MAX_CROSSINGS
+    extents = functools.partial(section_extents, expected_crossings=slots)
     planes = _planes(lm, m, jnp)
     if len(planes) == 1:
-        return section_extents(v, edges, *planes[0])
+        return extents(v, edges, *planes[0])
     # The derivative of the largest girth is that of the winning plane: find it without
     # derivatives, then section that plane again with them. Same value, and a gradient pass
     # through one plane instead of all of them (measured: 9 planes of the maximum hip).
-    still = jax.lax.stop_gradient((v, planes))
-    per = jnp.stack([section_extents(still[0], edges, *p)[0] for p in still[1]])
-    best = jnp.argmax(per)
-    origin, normal, reference = (jnp.stack([p[i] for p in planes])[best] for i in range(3))
-    return section_extents(v, edges, origin, normal, reference)
+    # The planes are sectioned together (vmapped): one set of array operations instead of one
+    # per plane, and one test of whether they all fit the first slot count.
+    stacked = [jnp.stack([p[i] for p in planes]) for i in range(3)]
+    still_v, (origins, normals, refs) = jax.lax.stop_gradient((v, stacked))
+
+    def perimeters(slots):
+        return jax.vmap(lambda o, n, r: _extents(still_v, edges, o, n, r, N_DIRECTIONS, slots)[0][0])(
+            origins, normals, refs
+        )
+
+    counts = jax.vmap(lambda o, n: _crossings(still_v, edges, o, n)[-1])(origins, normals)
+    if slots < min(MAX_CROSSINGS, len(edges)):
+        per = jax.lax.cond(jnp.all(counts <= slots), lambda: perimeters(slots), lambda: perimeters(MAX_CROSSINGS))
+    else:
+        per = perimeters(MAX_CROSSINGS)
+    best = jnp.argmax(jnp.where(counts > MAX_CROSSINGS, jnp.inf, per))  # an overflow wins: NaN
+    return extents(v, edges, *(x[best] for x in stacked))
 
 
 def _evaluate_one(v, m: Measurement, c: _Compiled, density, sections: dict):
@@ -757,6 +809,8 @@ def restricted_evaluator(
         },
         faces=position[c.faces] if len(index) == template.n_vertices else np.zeros((0, 3), np.int64),
         floor_index=position[floor_vertices] if np.all(position[floor_vertices] >= 0) else None,
+        section_slots=c.section_slots,
+        try_fewer_slots=True,
     )
     return index, _evaluator(canon, sub)
 

@@ -44,6 +44,23 @@ def test_too_many_crossings_is_nan_not_a_wrong_girth():
     assert _cut(v, e, max_crossings=1024)[0] == pytest.approx(2 * np.pi * 0.1, abs=TOL_ANALYTIC)
 
 
+def test_fewer_first_slots_fall_back_to_the_same_result():
+    # A section with more crossings than the slots tried first is redone with all of them:
+    # same perimeter, breadth, depth and gradient (200 crossings, 64 slots tried first).
+    th = np.linspace(0, 2 * np.pi, 100, endpoint=False)
+    v, e = _tube(np.stack([0.1 * np.cos(th), 0.12 * np.sin(th)], 1), np.linspace(0, 1, 6))
+    up, x, origin = jnp.array([0.0, 1.0, 0.0]), jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 0.37, 0.0])
+
+    def girth(v, first):
+        return M.section_extents(v, e, origin, up, x, max_crossings=256, expected_crossings=first)
+
+    full, few = girth(v, None), girth(v, 64)
+    assert [float(a) for a in few] == [float(a) for a in full]
+    g_full, g_few = (jax.grad(lambda u, f=f: girth(u, f)[0])(v) for f in (None, 64))
+    np.testing.assert_allclose(np.asarray(g_few), np.asarray(g_full), rtol=1e-12, atol=1e-15)  # summation order
+    assert float(girth(v, 250)[0]) == float(full[0])  # enough slots: the first try is kept
+
+
 def test_cylinder():
     r, k = 0.15, 200  # 200 segments: the polygon is 0.04 mm shorter than the circle
     th = np.linspace(0, 2 * np.pi, k, endpoint=False)
