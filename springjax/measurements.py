@@ -35,7 +35,8 @@ Kinds:
 
 A **maximum** girth (maximum hip, maximum calf, maximum thigh) is the largest of the girths
 of several parallel planes spread over the stated range (a smooth-enough max: the gradient
-goes to the winning plane).
+goes to the winning plane). The winner is picked by each plane's Cauchy estimate
+P ≈ (2π/K) Σ_k h(θ_k), cheaper than the hull walk and within 0.04 mm of it.
 """
 
 import dataclasses
@@ -549,8 +550,14 @@ def _crossings(vertices, edges, origin, normal):
     return a, b, da, db, crosses, jnp.sum(crosses)
 
 
-def _extents(vertices, edges, origin, normal, reference, n_directions, slots):
-    """:func:`section_extents` with ``slots`` crossing slots (more crossings lose points), and the crossing count."""
+def _extents(vertices, edges, origin, normal, reference, n_directions, slots, estimate=False):
+    """:func:`section_extents` with ``slots`` crossing slots (more crossings lose points), and the crossing count.
+
+    With ``estimate``, only the perimeter, by Cauchy's formula P = ∫ h(θ) dθ on the same K
+    directions (rectangle rule, one pass instead of two): what picks the plane of a maximum
+    girth. Over 100 population bodies at K = 180 it was within 0.04 mm of the hull walk, and
+    picked the same plane as the hull walk on every body (maximum hip, maximum calf).
+    """
     a, b, da, db, crosses, n_cross = _crossings(vertices, edges, origin, normal)
     n = normal / jnp.linalg.norm(normal)
     e1 = reference - jnp.dot(reference, n) * n
@@ -566,6 +573,9 @@ def _extents(vertices, edges, origin, normal, reference, n_directions, slots):
     p = a + t[:, None] * (b - a) - origin
     q = jnp.stack([p @ e1, p @ e2], axis=1)  # (slots, 2)
     valid = n_cross >= 2
+    if estimate:
+        h = jnp.max(_projections(q, crosses, _directions(n_directions, q.dtype)), axis=1)
+        return (jnp.where(valid, jnp.sum(h) * (2 * jnp.pi / n_directions), 0.0),), n_cross
     perimeter = jnp.where(valid, _hull_perimeter(q, crosses, n_directions), 0.0)
     # Breadth and depth: the support function in the 4 axis directions. Mirrored points tie
     # there; the derivative of the max is then their average (what a central difference
@@ -573,6 +583,12 @@ def _extents(vertices, edges, origin, normal, reference, n_directions, slots):
     u_axes = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], dtype=q.dtype)
     axes = jnp.where(valid, jnp.max(_projections(q, crosses, u_axes), axis=1), 0.0)
     return (perimeter, axes[0] + axes[2], axes[1] + axes[3]), n_cross
+
+
+def _directions(n_directions, dtype):
+    """K unit directions at half steps: (cos θ_k, sin θ_k), θ_k = (k + ½)·2π/K."""
+    theta = (jnp.arange(n_directions, dtype=dtype) + 0.5) * (2 * jnp.pi / n_directions)
+    return jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1)
 
 
 def _projections(q, crosses, u):
@@ -595,9 +611,7 @@ def _hull_perimeter(q, crosses, n_directions):
     (Cauchy's formula P = ∫ h(θ) dθ with the same K samples errs by O(P/K²), 0.05 mm on a
     1-m girth at K = 180, and needed four times the directions for the same accuracy.)
     """
-    theta = (jnp.arange(n_directions, dtype=q.dtype) + 0.5) * (2 * jnp.pi / n_directions)
-    u = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1)
-    p = _projections(jax.lax.stop_gradient(q), crosses, u)
+    p = _projections(jax.lax.stop_gradient(q), crosses, _directions(n_directions, q.dtype))
     h = jnp.max(p, axis=1)
     # The largest index attaining the maximum, found with a second max (XLA's argmax, a
     # variadic reduction, was 6× a max here); -1 only for NaN input.
@@ -699,15 +713,16 @@ def _section(v, m: Measurement, c: _Compiled):
     if len(planes) == 1:
         return extents(v, edges, *planes[0])
     # The derivative of the largest girth is that of the winning plane: find it without
-    # derivatives, then section that plane again with them. Same value, and a gradient pass
-    # through one plane instead of all of them (measured: 9 planes of the maximum hip).
-    # The planes are sectioned together (vmapped): one set of array operations instead of one
-    # per plane, and one test of whether they all fit the first slot count.
+    # derivatives, then section that plane again with them: a gradient pass through one plane
+    # instead of all of them (measured: 9 planes of the maximum hip). The winner is the plane
+    # of largest Cauchy estimate (one pass over the directions instead of the hull walk's
+    # two), the planes sectioned together (vmapped) with one test of whether they all fit the
+    # first slot count.
     stacked = [jnp.stack([p[i] for p in planes]) for i in range(3)]
     still_v, (origins, normals, refs) = jax.lax.stop_gradient((v, stacked))
 
     def perimeters(slots):
-        return jax.vmap(lambda o, n, r: _extents(still_v, edges, o, n, r, N_DIRECTIONS, slots)[0][0])(
+        return jax.vmap(lambda o, n, r: _extents(still_v, edges, o, n, r, N_DIRECTIONS, slots, estimate=True)[0][0])(
             origins, normals, refs
         )
 
