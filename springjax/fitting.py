@@ -20,7 +20,9 @@ v(x) is affine in x (the mappings and the Poisson decoder collapse to one matrix
 :mod:`springjax.model`), so each measurement is evaluated on just the vertices it reads
 (:func:`springjax.measurements.restricted_evaluator`: its section's edges, its landmarks), and
 weight, which reads the whole surface, as the cubic form V(x) = Σ T_pqr x̃_p x̃_q x̃_r. The
-returned achieved values are :func:`springjax.measure` of the returned body.
+returned achieved values are those the solver measured at its last accepted point: they
+equal :func:`springjax.measure` of the returned body to rounding (0.01 mm at most in float32,
+measured on 48 held-out bodies; the same functions, on the vertices they read).
 
 The uncertainty of an unstated measurement u is the Gauss–Newton estimate
 σ_u = √(g_uᵀ (JᵀJ)⁻¹ g_u), with J = ∂r/∂x and g_u = ∂u/∂x at the solution: the spread of u
@@ -38,7 +40,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from .measurements import DEFAULT_DENSITY, MEASUREMENTS, TAPE_MEASURES, measure, resolve_names, restricted_evaluator
+from .measurements import DEFAULT_DENSITY, MEASUREMENTS, TAPE_MEASURES, resolve_names, restricted_evaluator
 from .model import SpringModel
 
 __all__ = ["FitLevenbergMarquardt", "FitResult", "fit_measurements"]
@@ -137,7 +139,7 @@ def fit_measurements(
     n_residual: int = 40,
     residual_scale: float = 1.0,
     mapping: str = "local",
-    solver: optx.AbstractLeastSquaresSolver | None = None,
+    solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
     max_steps: int = 60,
     uncertainty_for: tuple[str, ...] | None = None,
 ) -> FitResult:
@@ -158,7 +160,7 @@ def fit_measurements(
             where a calibrated Gaussian gives 0.80; scale 0.3 gives 0.80): the prior counts
             the variance the semantic parameters share with the PCA directions twice.
         mapping: ``"local"`` or ``"global"``.
-        solver: an optimistix least-squares solver (default: :class:`FitLevenbergMarquardt`).
+        solver: an optimistix least-squares solver or minimiser (default: :class:`FitLevenbergMarquardt`).
         max_steps: solver step limit.
         uncertainty_for: unstated measurements to predict with uncertainties (default: the
             tape-measure set, less the targets).
@@ -265,7 +267,7 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
     targets by under 10 µm. Measured on 48 held-out bodies fitted to the full tape set: 7.0
     steps on average at 1e-2, 8.8 at 3e-3, 12.5 at 1e-3, with the same share of bodies within
     tolerance and the bodies within 0.05 mm on average (0.4 mm at most) of the 1e-3 fits. In
-    float32 the girths carry about a micrometre of rounding (a sum of 720 support values), so
+    float32 the girths carry about a micrometre of rounding (a sum of 180 chain edges), so
     much tighter tolerances only buy rejected steps (30 steps at 1e-5 for what 1e-3 reaches in 10).
     """
 
@@ -380,6 +382,19 @@ def _cached_form(model, settings: tuple, rows: jax.Array, offset: jax.Array) -> 
     return form
 
 
+def _last_jacobian(sol) -> jax.Array | None:
+    """The residual Jacobian at ``sol.value``, if the solver kept it (Gauss–Newton family, ``jac="bwd"``).
+
+    optimistix's Gauss–Newton solvers keep the function information of their last accepted
+    point (``state.f_info``), where ``jac="bwd"`` materialises the Jacobian; reusing it saves
+    a second linearisation of the targets after the solve.
+    """
+    jac = getattr(getattr(sol.state, "f_info", None), "jac", None)
+    if isinstance(jac, lx.PyTreeLinearOperator):
+        return jac.as_matrix()
+    return None
+
+
 def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_scale, solver, max_steps):
     # The solve runs in JAX's default float dtype (float64 when x64 is enabled): optimistix
     # builds parts of its operators in that dtype, and the residuals must match them.
@@ -438,16 +453,21 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
         pairs = [value_and_gradient(x, n) for n in which]
         return jnp.stack([p[0] for p in pairs]), jnp.stack([p[1] for p in pairs])
 
+    # optimistix traces the residual several times (shapes, the first step, the loop body):
+    # jitted, the measurements are traced once and their jaxpr reused (tracing them was most
+    # of a warm `springjax demo`'s fit).
+    targets_vg = jax.jit(lambda x: values_and_gradients(x, names))
+
     # The targets with a custom VJP: the forward pass of a linearisation computes their
     # Jacobian once (one backward pass per target, through that measurement alone); the
     # backward rule is then a matrix product. optimistix builds the least-squares Jacobian
     # from one VJP per residual row, and most rows are prior terms.
     @jax.custom_vjp
     def measured_targets(x):
-        return values_and_gradients(x, names)[0]
+        return targets_vg(x)[0]  # only traced for shapes: the solver always differentiates
 
     def _fwd(x):
-        return values_and_gradients(x, names)
+        return targets_vg(x)
 
     def _bwd(jac, ct):
         return (ct @ jac,)
@@ -456,8 +476,10 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
 
     def residual(x, args):
         target, tol = args
-        r_t = (measured_targets(x) - target) / tol
-        return jnp.concatenate([r_t, x * sqrt_w])
+        values = measured_targets(x)
+        # The measured values ride along as aux: the solution carries them at its x, so the
+        # result needs no second evaluation.
+        return jnp.concatenate([(values - target) / tol, x * sqrt_w]), values
 
     def full_body(x):
         v = (offset_j + x @ rows_j).reshape(n_vert, 3)
@@ -468,21 +490,30 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
         x0 = jnp.zeros(n_par + k_res, dt)
         target, tol = target.astype(dt), tol.astype(dt)
         sol = optx.least_squares(
-            residual, solver, x0, args=(target, tol), max_steps=max_steps, throw=False, options={"jac": "bwd"}
+            residual,
+            solver,
+            x0,
+            args=(target, tol),
+            has_aux=True,
+            max_steps=max_steps,
+            throw=False,
+            options={"jac": "bwd"},
         )
         x = sol.value
         v = full_body(x)
         f = jnp.asarray(fbar, dt) + jnp.asarray(chol, dt) @ x[:n_par]
-        # The reported values are the public measure() of the returned body.
-        got = measure(v, names, template=model.template)
-        achieved = jnp.stack([got[n] for n in names])
+        # The values the solve measured at x: measure() of the returned body, to rounding
+        # (the same functions on the vertices they read; tests/test_fitting.py checks both).
+        achieved = sol.aux
         ok = sol.result == optx.RESULTS.successful
         if unstated:
             # σ_u² = g_uᵀ (JᵀJ)⁻¹ g_u = ‖R⁻ᵀ g_u‖² with J = QR. JᵀJ ⪰ w·I (the prior rows), so
             # it is invertible, but in float32 its condition (~1e5: targets weigh 1/τ = 1000/m)
             # made a pseudo-inverse drop the prior's eigenvalues as noise and report
             # uncertainties 100x too small; R has the square root of that condition.
-            jac = jax.jacrev(residual)(x, (target, tol))
+            jac = _last_jacobian(sol)
+            if jac is None:  # a solver that keeps no Jacobian of its last step
+                jac = jax.jacrev(lambda y: residual(y, (target, tol))[0])(x)
             pred, g = values_and_gradients(x, unstated)
             r = jnp.linalg.qr(jac, mode="r")
             sd = jnp.linalg.norm(jax.scipy.linalg.solve_triangular(r, g.T, trans="T", lower=False), axis=0)

@@ -110,6 +110,23 @@ def test_default_solver_settles_in_few_steps_and_float32_uncertainty_matches(mod
         assert float(fit64.uncertainty[name]) > 1e-3, name  # the population spread, not the 1 mm tolerance
 
 
+def test_uncertainty_from_the_solvers_last_jacobian_equals_a_fresh_one(model):
+    # The default solver's last Jacobian is reused for the uncertainties; a solver that keeps
+    # none (a minimiser) makes the fit linearise again. Both must give the same answer.
+    import optimistix as optx
+
+    body = sample_population(1, seed=81).vertices[0]
+    targets = {n: float(v) for n, v in measure(body, ["stature", "chest_circumference"]).items()}
+    kept = fit_measurements(model, targets, uncertainty_for=("inseam", "weight"))
+    fresh = fit_measurements(
+        model, targets, uncertainty_for=("inseam", "weight"), solver=optx.BFGS(rtol=1e-10, atol=1e-10), max_steps=400
+    )
+    assert bool(kept.converged) and bool(fresh.converged)
+    np.testing.assert_allclose(np.asarray(fresh.vertices), np.asarray(kept.vertices), atol=1e-4)  # LM stops at 10 µm
+    for name in ("inseam", "weight"):
+        assert float(fresh.uncertainty[name]) == pytest.approx(float(kept.uncertainty[name]), rel=1e-3), name
+
+
 def test_vmapped_fit_equals_one_by_one(model):
     # fit_measurements solves a batch person by person on a CPU and vmapped on an accelerator;
     # both must give the same fits.
