@@ -434,16 +434,20 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
         sub = rows.reshape(len(rows), n_vert, 3)[:, index]
         evaluators[n] = ("sub", (jnp.asarray(sub, dt), jnp.asarray(offset0.reshape(n_vert, 3)[index], dt), one))
 
+    def value_of(x, name):
+        """A measurement of the body v(x)."""
+        kind, data = evaluators[name]
+        if kind == "form":
+            yt = jnp.concatenate([x, jnp.ones((1,), dt)])
+            return DEFAULT_DENSITY * jnp.einsum("pqr,p,q,r->", data, yt, yt, yt)
+        sub, base, one = data
+        return one(base + jnp.tensordot(x, sub, axes=1), jnp.asarray(DEFAULT_DENSITY, dt))[0]
+
     def value_and_gradient(x, name):
         """A measurement of the body v(x) and its gradient w.r.t. x (one reverse pass)."""
         kind, data = evaluators[name]
         if kind == "form":
-
-            def weight_of(y):
-                yt = jnp.concatenate([y, jnp.ones((1,), dt)])
-                return DEFAULT_DENSITY * jnp.einsum("pqr,p,q,r->", data, yt, yt, yt)
-
-            return jax.value_and_grad(weight_of)(x)
+            return jax.value_and_grad(value_of)(x, name)
         sub, base, one = data
         v_sub = base + jnp.tensordot(x, sub, axes=1)
         val, g = jax.value_and_grad(lambda u: one(u, jnp.asarray(DEFAULT_DENSITY, dt))[0])(v_sub)
@@ -453,18 +457,24 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
         pairs = [value_and_gradient(x, n) for n in which]
         return jnp.stack([p[0] for p in pairs]), jnp.stack([p[1] for p in pairs])
 
-    # optimistix traces the residual several times (shapes, the first step, the loop body):
-    # jitted, the measurements are traced once and their jaxpr reused (tracing them was most
-    # of a warm `springjax demo`'s fit).
+    # optimistix traces the residual several times (closure conversion, shapes, the loop
+    # body): jitted, the traces made in one context share one jaxpr of the measurements
+    # (tracing them was most of a warm `springjax demo`'s fit).
     targets_vg = jax.jit(lambda x: values_and_gradients(x, names))
+
+    @jax.jit
+    def targets_only(x):
+        return jnp.stack([value_of(x, n) for n in names])
 
     # The targets with a custom VJP: the forward pass of a linearisation computes their
     # Jacobian once (one backward pass per target, through that measurement alone); the
     # backward rule is then a matrix product. optimistix builds the least-squares Jacobian
     # from one VJP per residual row, and most rows are prior terms.
+    # The primal is traced once more than the forward rule (optimistix's closure conversion
+    # traces the residual outside the solve's context), so it is the cheaper values-only trace.
     @jax.custom_vjp
     def measured_targets(x):
-        return targets_vg(x)[0]  # only traced for shapes: the solver always differentiates
+        return targets_only(x)
 
     def _fwd(x):
         return targets_vg(x)
