@@ -524,14 +524,17 @@ def section_extents(
         With fewer than two crossings the result is 0; with more than ``max_crossings``
         crossing edges it is NaN (see the comment in the code).
     """
+    crossing = _crossings(vertices, edges, origin, normal)
+    n_cross = crossing[-1]
+
+    def extents(slots):
+        return _extents(crossing, len(edges), origin, normal, reference, n_directions, slots)
+
     if expected_crossings is None or expected_crossings >= min(max_crossings, len(edges)):
-        out, n_cross = _extents(vertices, edges, origin, normal, reference, n_directions, max_crossings)
+        out = extents(max_crossings)
     else:
-        n_cross = _crossings(vertices, edges, origin, normal)[-1]
-        out, _ = jax.lax.cond(
-            n_cross <= expected_crossings,
-            lambda: _extents(vertices, edges, origin, normal, reference, n_directions, expected_crossings),
-            lambda: _extents(vertices, edges, origin, normal, reference, n_directions, max_crossings),
+        out = jax.lax.cond(
+            n_cross <= expected_crossings, lambda: extents(expected_crossings), lambda: extents(max_crossings)
         )
     # More crossings than slots would lose hull points, so the result turns NaN instead.
     nan = jnp.asarray(jnp.nan, dtype=out[0].dtype)
@@ -550,23 +553,24 @@ def _crossings(vertices, edges, origin, normal):
     return a, b, da, db, crosses, jnp.sum(crosses)
 
 
-def _extents(vertices, edges, origin, normal, reference, n_directions, slots, estimate=False):
-    """:func:`section_extents` with ``slots`` crossing slots (more crossings lose points), and the crossing count.
+def _extents(crossing, n_edges, origin, normal, reference, n_directions, slots, estimate=False):
+    """:func:`section_extents` of the ``crossing`` of ``n_edges`` candidates (:func:`_crossings`),
+    with ``slots`` crossing slots (more crossings lose points).
 
     With ``estimate``, only the perimeter, by Cauchy's formula P = ∫ h(θ) dθ on the same K
     directions (rectangle rule, one pass instead of two): what picks the plane of a maximum
     girth. Over 100 population bodies at K = 180 it was within 0.04 mm of the hull walk, and
     picked the same plane as the hull walk on every body (maximum hip, maximum calf).
     """
-    a, b, da, db, crosses, n_cross = _crossings(vertices, edges, origin, normal)
+    a, b, da, db, crosses, n_cross = crossing
     n = normal / jnp.linalg.norm(normal)
     e1 = reference - jnp.dot(reference, n) * n
     e1 = e1 / jnp.linalg.norm(e1)
     e2 = jnp.cross(n, e1)
-    if len(edges) > slots:
+    if n_edges > slots:
         # Only crossing edges matter, ~40-170 of the 400-12,000 candidates (measured over 400
         # population bodies): keep `slots` of them before scanning the directions.
-        _, keep = jax.lax.top_k(crosses.astype(vertices.dtype), slots)
+        _, keep = jax.lax.top_k(crosses.astype(a.dtype), slots)
         a, b, da, db, crosses = a[keep], b[keep], da[keep], db[keep], crosses[keep]
     denom = jnp.where(crosses, da - db, 1.0)
     t = jnp.where(crosses, da / denom, 0.5)
@@ -575,14 +579,14 @@ def _extents(vertices, edges, origin, normal, reference, n_directions, slots, es
     valid = n_cross >= 2
     if estimate:
         h = jnp.max(_projections(q, crosses, _directions(n_directions, q.dtype)), axis=1)
-        return (jnp.where(valid, jnp.sum(h) * (2 * jnp.pi / n_directions), 0.0),), n_cross
+        return (jnp.where(valid, jnp.sum(h) * (2 * jnp.pi / n_directions), 0.0),)
     perimeter = jnp.where(valid, _hull_perimeter(q, crosses, n_directions), 0.0)
     # Breadth and depth: the support function in the 4 axis directions. Mirrored points tie
     # there; the derivative of the max is then their average (what a central difference
     # measures), which autodiff of the max gives.
     u_axes = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], dtype=q.dtype)
     axes = jnp.where(valid, jnp.max(_projections(q, crosses, u_axes), axis=1), 0.0)
-    return (perimeter, axes[0] + axes[2], axes[1] + axes[3]), n_cross
+    return perimeter, axes[0] + axes[2], axes[1] + axes[3]
 
 
 def _directions(n_directions, dtype):
@@ -608,8 +612,8 @@ def _hull_perimeter(q, crosses, n_directions):
     edges of lengths a, b, shorter by about ab·α²/(2(a + b)): 3 µm for 1-cm edges at K = 180.
     The indices carry no derivative: the gradient is that of the chain's edge lengths, the
     exact derivative of the hull perimeter wherever the hull's vertex set is locally fixed.
-    (Cauchy's formula P = ∫ h(θ) dθ with the same K samples errs by O(P/K²), 0.05 mm on a
-    1-m girth at K = 180, and needed four times the directions for the same accuracy.)
+    (Cauchy's formula P = ∫ h(θ) dθ with the same K samples errs by O(P/K²), up to 0.04 mm on
+    population girths at K = 180, and needed four times the directions for the same accuracy.)
     """
     p = _projections(jax.lax.stop_gradient(q), crosses, _directions(n_directions, q.dtype))
     h = jnp.max(p, axis=1)
@@ -721,12 +725,14 @@ def _section(v, m: Measurement, c: _Compiled):
     stacked = [jnp.stack([p[i] for p in planes]) for i in range(3)]
     still_v, (origins, normals, refs) = jax.lax.stop_gradient((v, stacked))
 
+    crossing = jax.vmap(lambda o, n: _crossings(still_v, edges, o, n))(origins, normals)
+    counts = crossing[-1]
+
     def perimeters(slots):
-        return jax.vmap(lambda o, n, r: _extents(still_v, edges, o, n, r, N_DIRECTIONS, slots, estimate=True)[0][0])(
-            origins, normals, refs
+        return jax.vmap(lambda c, o, n, r: _extents(c, len(edges), o, n, r, N_DIRECTIONS, slots, estimate=True)[0])(
+            crossing, origins, normals, refs
         )
 
-    counts = jax.vmap(lambda o, n: _crossings(still_v, edges, o, n)[-1])(origins, normals)
     if slots < min(MAX_CROSSINGS, len(edges)):
         per = jax.lax.cond(jnp.all(counts <= slots), lambda: perimeters(slots), lambda: perimeters(MAX_CROSSINGS))
     else:
