@@ -528,14 +528,16 @@ def section_extents(
     n_cross = crossing[-1]
 
     def extents(slots):
-        return _extents(crossing, len(edges), origin, normal, reference, n_directions, slots)
+        q, crosses, valid = _section_points(crossing, len(edges), origin, normal, reference, slots)
+        perimeter = jnp.where(valid, _hull_perimeter(q, crosses, n_directions), 0.0)
+        # Breadth and depth: the support function in the 4 axis directions. Mirrored points
+        # tie there; the derivative of the max is then their average (what a central
+        # difference measures), which autodiff of the max gives.
+        u_axes = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], dtype=q.dtype)
+        axes = jnp.where(valid, jnp.max(_projections(q, crosses, u_axes), axis=1), 0.0)
+        return perimeter, axes[0] + axes[2], axes[1] + axes[3]
 
-    if expected_crossings is None or expected_crossings >= min(max_crossings, len(edges)):
-        out = extents(max_crossings)
-    else:
-        out = jax.lax.cond(
-            n_cross <= expected_crossings, lambda: extents(expected_crossings), lambda: extents(max_crossings)
-        )
+    out = _fewer_slots_first(extents, n_cross, expected_crossings, max_crossings, len(edges))
     # More crossings than slots would lose hull points, so the result turns NaN instead.
     nan = jnp.asarray(jnp.nan, dtype=out[0].dtype)
     return tuple(jnp.where(n_cross > max_crossings, nan, x) for x in out)
@@ -553,14 +555,23 @@ def _crossings(vertices, edges, origin, normal):
     return a, b, da, db, crosses, jnp.sum(crosses)
 
 
-def _extents(crossing, n_edges, origin, normal, reference, n_directions, slots, estimate=False):
-    """:func:`section_extents` of the ``crossing`` of ``n_edges`` candidates (:func:`_crossings`),
-    with ``slots`` crossing slots (more crossings lose points).
+def _fewer_slots_first(compute, counts, slots, max_slots, n_edges):
+    """``compute(slots)`` where every crossing count fits ``slots``, else ``compute(max_slots)``.
 
-    With ``estimate``, only the perimeter, by Cauchy's formula P = ∫ h(θ) dθ on the same K
-    directions (rectangle rule, one pass instead of two): what picks the plane of a maximum
-    girth. Over 100 population bodies at K = 180 it was within 0.04 mm of the hull walk, and
-    picked the same plane as the hull walk on every body (maximum hip, maximum calf).
+    A ``lax.cond`` (under ``vmap`` both branches run); just ``compute(max_slots)`` where
+    ``slots`` is ``None`` or would not be fewer.
+    """
+    if slots is None or slots >= min(max_slots, n_edges):
+        return compute(max_slots)
+    return jax.lax.cond(jnp.all(counts <= slots), lambda: compute(slots), lambda: compute(max_slots))
+
+
+def _section_points(crossing, n_edges, origin, normal, reference, slots):
+    """In-plane points of the ``crossing`` of ``n_edges`` candidates (:func:`_crossings`).
+
+    Returns ``(q, crosses, valid)``: (slots, 2) coordinates along e₁, e₂ (``slots`` of the
+    crossing edges: more crossings lose points), which slots hold a crossing, and whether
+    there are at least two.
     """
     a, b, da, db, crosses, n_cross = crossing
     n = normal / jnp.linalg.norm(normal)
@@ -575,18 +586,20 @@ def _extents(crossing, n_edges, origin, normal, reference, n_directions, slots, 
     denom = jnp.where(crosses, da - db, 1.0)
     t = jnp.where(crosses, da / denom, 0.5)
     p = a + t[:, None] * (b - a) - origin
-    q = jnp.stack([p @ e1, p @ e2], axis=1)  # (slots, 2)
-    valid = n_cross >= 2
-    if estimate:
-        h = jnp.max(_projections(q, crosses, _directions(n_directions, q.dtype)), axis=1)
-        return (jnp.where(valid, jnp.sum(h) * (2 * jnp.pi / n_directions), 0.0),)
-    perimeter = jnp.where(valid, _hull_perimeter(q, crosses, n_directions), 0.0)
-    # Breadth and depth: the support function in the 4 axis directions. Mirrored points tie
-    # there; the derivative of the max is then their average (what a central difference
-    # measures), which autodiff of the max gives.
-    u_axes = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], dtype=q.dtype)
-    axes = jnp.where(valid, jnp.max(_projections(q, crosses, u_axes), axis=1), 0.0)
-    return perimeter, axes[0] + axes[2], axes[1] + axes[3]
+    return jnp.stack([p @ e1, p @ e2], axis=1), crosses, n_cross >= 2
+
+
+def _cauchy_perimeter(crossing, n_edges, origin, normal, reference, n_directions, slots):
+    """The section's perimeter by Cauchy's formula P = ∫ h(θ) dθ on K directions (rectangle rule).
+
+    One pass over the (directions × slots) projections instead of the hull walk's two: what
+    picks the plane of a maximum girth. Over 100 population bodies at K = 180 it was within
+    0.04 mm of the hull walk, and picked the same plane as the hull walk on every body
+    (maximum hip, maximum calf).
+    """
+    q, crosses, valid = _section_points(crossing, n_edges, origin, normal, reference, slots)
+    h = jnp.max(_projections(q, crosses, _directions(n_directions, q.dtype)), axis=1)
+    return jnp.where(valid, jnp.sum(h) * (2 * jnp.pi / n_directions), 0.0)
 
 
 def _directions(n_directions, dtype):
@@ -729,14 +742,11 @@ def _section(v, m: Measurement, c: _Compiled):
     counts = crossing[-1]
 
     def perimeters(slots):
-        return jax.vmap(lambda c, o, n, r: _extents(c, len(edges), o, n, r, N_DIRECTIONS, slots, estimate=True)[0])(
+        return jax.vmap(lambda c, o, n, r: _cauchy_perimeter(c, len(edges), o, n, r, N_DIRECTIONS, slots))(
             crossing, origins, normals, refs
         )
 
-    if slots < min(MAX_CROSSINGS, len(edges)):
-        per = jax.lax.cond(jnp.all(counts <= slots), lambda: perimeters(slots), lambda: perimeters(MAX_CROSSINGS))
-    else:
-        per = perimeters(MAX_CROSSINGS)
+    per = _fewer_slots_first(perimeters, counts, slots, MAX_CROSSINGS, len(edges))
     best = jnp.argmax(jnp.where(counts > MAX_CROSSINGS, jnp.inf, per))  # an overflow wins: NaN
     return extents(v, edges, *(x[best] for x in stacked))
 
