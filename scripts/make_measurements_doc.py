@@ -16,6 +16,8 @@ def main(out: Path = Path("docs/measurements.md")) -> None:
         "Sided measurements are taken on the body's left. Sections are horizontal planes or planes",
         "normal to a limb axis; circumferences are convex-hull perimeters (what a tape reads).",
         "The paper's 'check circumference' (Table I, 21) is read as the neck circumference.",
+        "Where marked, only the section's longest piece counts if it is a closed loop (a tape round one",
+        "segment; other pieces of the part's surface in the plane are not under it).",
         "Weight = enclosed volume x 1000 kg/m³ (configurable).",
         "",
         "| # | name | kind | parts | definition | aliases | template value |",
@@ -24,9 +26,10 @@ def main(out: Path = Path("docs/measurements.md")) -> None:
     for name, m in MEASUREMENTS.items():
         idx = SEMANTIC_PARAMETERS.index(name) + 1 if name in SEMANTIC_PARAMETERS else ""
         v = float(vals[name])
+        piece = "; longest closed piece" if m.pieces == "largest" else ""
         shown = f"{v:.1f} kg" if m.unit == "kg" else f"{100 * v:.1f} cm"
         lines.append(
-            f"| {idx} | {name} | {m.kind} | {', '.join(m.parts) or 'whole body'} | {m.definition} | "
+            f"| {idx} | {name} | {m.kind} | {', '.join(m.parts) or 'whole body'} | {m.definition}{piece} | "
             f"{', '.join(m.aliases)} | {shown} |"
         )
     out.write_text("\n".join(lines) + "\n")

@@ -12,12 +12,15 @@ Kinds:
 * **circumference** — what a tape reads: the perimeter of the *convex hull* of the body's
   cross-section by a plane placed by landmarks on the current body (horizontal planes
   :data:`PLANE_OFFSET` = 0.5 mm above the landmark height, see there), restricted to the
-  measurement's parts (one thigh, the upper torso, …). The section points are the crossings
-  of the plane with the parts' edges, x_e = a + t (b − a), t = d_a / (d_a − d_b), where
-  d = (x − p₀)·n is the signed distance to the plane; only edges whose ends lie on opposite
-  sides count (an end on the plane counts). The hull's vertices are found as the points of
-  largest ⟨x_e − p₀, u_k⟩ for K directions u_k = cos θ_k e₁ + sin θ_k e₂ at half steps; as u_k
-  turns they follow the hull in order, and the perimeter is the length of that closed chain,
+  measurement's parts (one thigh, the upper torso, …); for the upper arm and the underbust,
+  only the section's longest piece if it is a closed loop (:attr:`Measurement.pieces`: the
+  part's surface can have other pieces in the plane that a tape does not go round). The
+  section points are the crossings of the plane with the parts' edges,
+  x_e = a + t (b − a), t = d_a / (d_a − d_b), where d = (x − p₀)·n is the signed distance to
+  the plane; only edges whose ends lie on opposite sides count (an end on the plane counts).
+  The hull's vertices are found as the points of largest ⟨x_e − p₀, u_k⟩ for K directions
+  u_k = cos θ_k e₁ + sin θ_k e₂ at half steps; as u_k turns they follow the hull in order,
+  and the perimeter is the length of that closed chain,
 
       P = Σ_k ‖x_{i(k+1)} − x_{i(k)}‖,    i(k) = argmax_e ⟨x_e − p₀, u_k⟩,
 
@@ -57,6 +60,7 @@ __all__ = [
     "SEMANTIC_PARAMETERS",
     "TAPE_MEASURES",
     "Measurement",
+    "edge_neighbours",
     "measure",
     "measurement_names",
     "resolve_names",
@@ -92,6 +96,14 @@ class Measurement:
         sweep: for maximum girths: (from, to, count) offsets of extra planes, as fractions of
             the same landmark interval (horizontal) or of the axis.
         aliases: other names users know it by.
+        pieces: for sections, which pieces of the cut count: ``"all"`` (the default), every
+            piece, as a tape spans everything of the parts in its plane (the bust, both legs
+            below the crotch); ``"largest"``, the longest piece if it is a closed loop (else all
+            of them), as a tape goes round one segment where the part's surface has other
+            pieces in the plane that are not under it. Over 200 population bodies the
+            plane normal to the upper arm also clipped the armpit's edge of the arm's part on
+            8.5% of bodies (adding 25 mm on average, 38 mm at most), and the underbust plane
+            cut hanging breasts as separate loops on 0.5% (109 mm).
     """
 
     name: str
@@ -103,10 +115,15 @@ class Measurement:
     plane: tuple[str, float] | None = None
     sweep: tuple[float, float, int] | None = None
     aliases: tuple[str, ...] = ()
+    pieces: str = "all"
 
 
-def _m(name, kind, parts, definition, landmarks=(), plane=None, sweep=None, aliases=(), unit="m"):
-    return Measurement(name, kind, unit, tuple(parts), definition, tuple(landmarks), plane, sweep, tuple(aliases))
+def _m(name, kind, parts, definition, landmarks=(), plane=None, sweep=None, aliases=(), unit="m", pieces="all"):
+    if pieces not in ("largest", "all"):
+        raise ValueError(f"{name}: pieces must be 'largest' or 'all', not {pieces!r}")
+    return Measurement(
+        name, kind, unit, tuple(parts), definition, tuple(landmarks), plane, sweep, tuple(aliases), pieces
+    )
 
 
 L, R = "_l", "_r"
@@ -145,6 +162,7 @@ _SEMANTIC = [
         "normal to the upper arm, half-way acromion-radiale",
         ["acromion_l", "radiale_l"],
         ("axis", 0.5),
+        pieces="largest",
         aliases=("biceps_circumference",),
     ),
     _m(
@@ -303,6 +321,7 @@ _TAPE = [
         "horizontal, 35% of the way bust point to navel",
         ["nipple_l", "omphalion"],
         ("horizontal", 0.35),
+        pieces="largest",
         aliases=("underbust",),
     ),
     _m(
@@ -386,6 +405,7 @@ _TAPE = [
         "normal to the upper arm, half-way acromion-radiale",
         ["acromion_l", "radiale_l"],
         ("axis", 0.5),
+        pieces="largest",
         aliases=("upper_arm", "arm_circumference"),
     ),
     _m(
@@ -504,6 +524,7 @@ def section_extents(
     n_directions: int = N_DIRECTIONS,
     max_crossings: int = MAX_CROSSINGS,
     expected_crossings: int | None = None,
+    neighbours: np.ndarray | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Hull perimeter, breadth and depth of the section of ``edges`` by a plane.
 
@@ -518,6 +539,8 @@ def section_extents(
         expected_crossings: if given, a smaller number of crossing slots tried first (the
             cost is K × slots); a section with more crossings falls back to ``max_crossings``
             (under ``vmap`` both are computed). The result is the same either way.
+        neighbours: if given (:func:`edge_neighbours` of ``edges`` and the faces they come
+            from), only the longest connected piece of the section counts; otherwise all of it.
 
     Returns:
         ``(perimeter, breadth, depth)`` of the convex hull of the crossing points (metres).
@@ -528,7 +551,7 @@ def section_extents(
     n_cross = crossing[-1]
 
     def extents(slots):
-        q, crosses, valid = _section_points(crossing, len(edges), origin, normal, reference, slots)
+        q, crosses, valid = _section_points(crossing, len(edges), origin, normal, reference, slots, neighbours)
         perimeter = jnp.where(valid, _hull_perimeter(q, crosses, n_directions), 0.0)
         # Breadth and depth: the support function in the 4 axis directions. Mirrored points
         # tie there; the derivative of the max is then their average (what a central
@@ -566,11 +589,12 @@ def _fewer_slots_first(compute, counts, slots, max_slots, n_edges):
     return jax.lax.cond(jnp.all(counts <= slots), lambda: compute(slots), lambda: compute(max_slots))
 
 
-def _section_points(crossing, n_edges, origin, normal, reference, slots):
+def _section_points(crossing, n_edges, origin, normal, reference, slots, neighbours=None):
     """In-plane points of the ``crossing`` of ``n_edges`` candidates (:func:`_crossings`).
 
     Returns ``(q, crosses, valid)``: (slots, 2) coordinates along e₁, e₂ (``slots`` of the
-    crossing edges: more crossings lose points), which slots hold a crossing, and whether
+    crossing edges: more crossings lose points), which slots hold a crossing that counts
+    (with ``neighbours``, those of the longest piece: :func:`_longest_piece`), and whether
     there are at least two.
     """
     a, b, da, db, crosses, n_cross = crossing
@@ -578,6 +602,7 @@ def _section_points(crossing, n_edges, origin, normal, reference, slots):
     e1 = reference - jnp.dot(reference, n) * n
     e1 = e1 / jnp.linalg.norm(e1)
     e2 = jnp.cross(n, e1)
+    keep = jnp.arange(n_edges, dtype=jnp.int32)
     if n_edges > slots:
         # Only crossing edges matter, ~40-170 of the 400-12,000 candidates (measured over 400
         # population bodies): keep `slots` of them before scanning the directions.
@@ -586,10 +611,61 @@ def _section_points(crossing, n_edges, origin, normal, reference, slots):
     denom = jnp.where(crosses, da - db, 1.0)
     t = jnp.where(crosses, da / denom, 0.5)
     p = a + t[:, None] * (b - a) - origin
-    return jnp.stack([p @ e1, p @ e2], axis=1), crosses, n_cross >= 2
+    q = jnp.stack([p @ e1, p @ e2], axis=1)
+    if neighbours is not None:
+        crosses = _longest_piece(q, crosses, keep, neighbours)
+        n_cross = jnp.sum(crosses)
+    return q, crosses, n_cross >= 2
 
 
-def _cauchy_perimeter(crossing, n_edges, origin, normal, reference, n_directions, slots):
+def _longest_piece(q, crosses, keep, neighbours):
+    """Which of the crossing slots belong to the section's longest connected piece.
+
+    A plane crosses 0 or 2 edges of a triangle (ends on the plane count on one side), so
+    each crossing edge has one crossing partner in each of its (at most two) faces, and the
+    section is a set of closed loops and open chains (cut by a part's boundary). The pieces
+    are labelled by pointer doubling over the directed chain steps: after r rounds each step
+    knows the smallest slot within 2^r steps ahead, so ⌈log₂ slots⌉ rounds label every piece
+    by its smallest slot. The longest piece (sum of its chords) is kept if it is a closed
+    loop; if it is open (a part boundary cuts it), every piece is. The choice carries no
+    derivative.
+
+    Args:
+        q: (S, 2) crossing points; crosses: (S,) which slots hold one; keep: (S,) each slot's
+            candidate edge; neighbours: (E, 4) from :func:`edge_neighbours`.
+    """
+    n_slots, n_edges = q.shape[0], neighbours.shape[0]
+    slot = jnp.arange(n_slots, dtype=jnp.int32)
+    # Candidate edge -> its slot (-1: not a crossing); index n_edges stands for "none".
+    slot_of = jnp.full((n_edges + 1,), -1, jnp.int32).at[jnp.where(crosses, keep, n_edges)].set(slot)
+    slot_of = slot_of.at[n_edges].set(-1)
+    nb = jnp.asarray(neighbours)[keep]
+    nb_slot = slot_of[jnp.where(nb >= 0, nb, n_edges)]
+    # The crossing partner through each face: exactly one of the face's two other edges.
+    partner = jnp.where(crosses[:, None], jnp.maximum(nb_slot[:, 0::2], nb_slot[:, 1::2]), -1)  # (S, 2)
+    # Directed steps d = 2i + port: from slot i through that face to its partner j, then on
+    # through j's other face. A chain's end (no partner) steps to itself.
+    src = jnp.repeat(slot, 2)
+    dst = partner.reshape(-1)
+    j = jnp.maximum(dst, 0)
+    on = 2 * j + jnp.where(partner[j, 0] == src, 1, 0)
+    nxt = jnp.where(dst >= 0, on, jnp.arange(2 * n_slots, dtype=jnp.int32))
+    low = jnp.where(dst >= 0, jnp.minimum(src, j), src)
+    for _ in range(max(1, int(np.ceil(np.log2(n_slots))))):
+        low = jnp.minimum(low, low[nxt])
+        nxt = nxt[nxt]
+    label = jnp.min(low.reshape(n_slots, 2), axis=1)
+    qs = jax.lax.stop_gradient(q)
+    chord = jnp.sqrt(jnp.sum((qs[:, None, :] - qs[jnp.maximum(partner, 0)]) ** 2, axis=-1))
+    length = jnp.where(crosses, 0.5 * jnp.sum(jnp.where(partner >= 0, chord, 0.0), axis=1), 0.0)
+    best = jnp.argmax(jax.ops.segment_sum(length, label, num_segments=n_slots)).astype(label.dtype)
+    # An open piece (a chain with an end) means a part boundary cuts the section: the ring of
+    # a segment can be broken by a few faces of the neighbouring part, so then every piece counts.
+    open_end = crosses & jnp.any(partner < 0, axis=1) & (label == best)
+    return jnp.where(jnp.any(open_end), crosses, crosses & (label == best))
+
+
+def _cauchy_perimeter(crossing, n_edges, origin, normal, reference, n_directions, slots, neighbours=None):
     """The section's perimeter by Cauchy's formula P = ∫ h(θ) dθ on K directions (rectangle rule).
 
     One pass over the (directions × slots) projections instead of the hull walk's two: what
@@ -597,7 +673,7 @@ def _cauchy_perimeter(crossing, n_edges, origin, normal, reference, n_directions
     0.04 mm of the hull walk, and picked the same plane as the hull walk on every body
     (maximum hip, maximum calf).
     """
-    q, crosses, valid = _section_points(crossing, n_edges, origin, normal, reference, slots)
+    q, crosses, valid = _section_points(crossing, n_edges, origin, normal, reference, slots, neighbours)
     h = jnp.max(_projections(q, crosses, _directions(n_directions, q.dtype)), axis=1)
     return jnp.where(valid, jnp.sum(h) * (2 * jnp.pi / n_directions), 0.0)
 
@@ -651,7 +727,49 @@ SECTION_BAND = 0.12
 
 
 def _section_key(m: Measurement) -> tuple:
-    return (m.parts, m.landmarks, m.plane, m.sweep)
+    return (m.parts, m.landmarks, m.plane, m.sweep, m.pieces)
+
+
+def edge_neighbours(edges: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """For each edge, the other two edges of each of its faces, as indices into ``edges``.
+
+    What :func:`section_extents` needs to tell the pieces of a section apart.
+
+    Args:
+        edges: (E, 2) vertex indices (either order); faces: (F, 3) the faces they come from.
+
+    Returns:
+        (E, 4) int32: ``[j₀, k₀, j₁, k₁]``, the other edges of the edge's first and second face
+        (−1 where the edge has no such face or the other edge is not in ``edges``; an edge of
+        more than two faces keeps two).
+
+    Example:
+        >>> edge_neighbours(np.array([[0, 1], [1, 2], [0, 2]]), np.array([[0, 1, 2]]))[0]
+        array([ 1,  2, -1, -1], dtype=int32)
+    """
+    e = np.sort(np.asarray(edges, dtype=np.int64), axis=1)
+    f = np.asarray(faces, dtype=np.int64)
+    nv = int(max(e.max(initial=0), f.max(initial=0))) + 1
+    code = e[:, 0] * nv + e[:, 1]
+    order = np.argsort(code, kind="stable")
+    sorted_code = code[order]
+    fe = np.sort(np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1), axis=2)
+    fcode = fe[..., 0] * nv + fe[..., 1]  # (F, 3)
+    pos = np.clip(np.searchsorted(sorted_code, fcode), 0, max(len(code) - 1, 0))
+    idx = np.where(sorted_code[pos] == fcode, order[pos], -1) if len(code) else np.full(fcode.shape, -1)
+    # One row per (face, corner edge) in ``edges``: the edge and the face's other two.
+    own = idx.reshape(-1)
+    others = np.stack([idx[:, [1, 2]], idx[:, [2, 0]], idx[:, [0, 1]]], axis=1).reshape(-1, 2)
+    hit = own >= 0
+    own, others = own[hit], others[hit]
+    by = np.argsort(own, kind="stable")
+    own, others = own[by], others[by]
+    rank = np.arange(len(own)) - np.searchsorted(own, own)  # the how-many-th face of its edge
+    two = rank < 2
+    out = np.full((len(e), 4), -1, dtype=np.int32)
+    out[own[two], 2 * rank[two]] = others[two, 0]
+    out[own[two], 2 * rank[two] + 1] = others[two, 1]
+    return out
 
 
 def _planes(lm: list, m: Measurement, xp) -> list[tuple]:
@@ -693,12 +811,14 @@ class _Compiled:
     # under vmap both tries would run.
     section_slots: dict[tuple, int] = dataclasses.field(default_factory=dict)
     try_fewer_slots: bool = False
+    # Per section, edge_neighbours() of its candidate edges where only the longest piece counts.
+    section_neighbours: dict[tuple, np.ndarray | None] = dataclasses.field(default_factory=dict)
 
 
 @cache
 def _compiled(template: Template) -> _Compiled:
     v = np.asarray(template.vertices, dtype=np.float64)
-    edges, slots = {}, {}
+    edges, slots, neighbours = {}, {}, {}
     for m in MEASUREMENTS.values():
         key = _section_key(m)
         if m.plane is None or key in edges:
@@ -717,7 +837,14 @@ def _compiled(template: Template) -> _Compiled:
             most = max(most, int(((da > 0) != (db > 0)).sum()))
         edges[key] = e[keep].astype(np.int32)
         slots[key] = -(-2 * most // 32) * 32
-    return _Compiled(dict(template.landmarks), edges, np.asarray(template.faces), section_slots=slots)
+        neighbours[key] = edge_neighbours(edges[key], f) if m.pieces == "largest" else None
+    return _Compiled(
+        dict(template.landmarks),
+        edges,
+        np.asarray(template.faces),
+        section_slots=slots,
+        section_neighbours=neighbours,
+    )
 
 
 def _section(v, m: Measurement, c: _Compiled):
@@ -725,7 +852,8 @@ def _section(v, m: Measurement, c: _Compiled):
     lm = [v[c.landmark_index[n]] for n in m.landmarks]
     edges = c.section_edges[_section_key(m)]
     slots = c.section_slots[_section_key(m)] if c.try_fewer_slots else MAX_CROSSINGS
-    extents = functools.partial(section_extents, expected_crossings=slots)
+    nbrs = c.section_neighbours[_section_key(m)]
+    extents = functools.partial(section_extents, expected_crossings=slots, neighbours=nbrs)
     planes = _planes(lm, m, jnp)
     if len(planes) == 1:
         return extents(v, edges, *planes[0])
@@ -742,7 +870,7 @@ def _section(v, m: Measurement, c: _Compiled):
     counts = crossing[-1]
 
     def perimeters(slots):
-        return jax.vmap(lambda c, o, n, r: _cauchy_perimeter(c, len(edges), o, n, r, N_DIRECTIONS, slots))(
+        return jax.vmap(lambda c, o, n, r: _cauchy_perimeter(c, len(edges), o, n, r, N_DIRECTIONS, slots, nbrs))(
             crossing, origins, normals, refs
         )
 
@@ -842,6 +970,7 @@ def restricted_evaluator(
         floor_index=position[floor_vertices] if np.all(position[floor_vertices] >= 0) else None,
         section_slots=c.section_slots,
         try_fewer_slots=True,
+        section_neighbours=c.section_neighbours,
     )
     return index, _evaluator(canon, sub)
 

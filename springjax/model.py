@@ -36,7 +36,9 @@ from .template import Template, load_template
 
 __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_model"]
 
-MODEL_FORMAT_VERSION = 2
+# 3: the upper-arm and underbust circumferences count only the section's longest closed piece
+# (measurements.Measurement.pieces), so the semantic parameters a model was trained on changed.
+MODEL_FORMAT_VERSION = 3
 
 
 class ModelError(ValueError):

@@ -222,3 +222,77 @@ def test_bad_inputs(template):
         M.measure(v * 0.1)
     with pytest.raises(ValueError, match="density must be in kg/m³"):
         M.measure(v, "weight", density=1.0)
+
+
+def _faces_of(v_rings, k):
+    faces = []
+    for r in range(v_rings - 1):
+        for i in range(k):
+            a, b = r * k + i, r * k + (i + 1) % k
+            faces += [[a, b, b + k], [a, b + k, a + k]]
+    return np.array(faces)
+
+
+def _tube_with_sliver(gap_faces=0):
+    """A round tube (r = 0.1, 64 sides) and, beside it in the same mesh, a short flat strip.
+
+    With ``gap_faces`` > 0 that many quads of the tube are left out, so its section is open.
+    """
+    k, heights = 64, np.linspace(0.0, 1.0, 6)
+    th = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    tube = np.array([[0.1 * np.cos(t), y, 0.1 * np.sin(t)] for y in heights for t in th])
+    faces = _faces_of(len(heights), k)
+    if gap_faces:
+        quad = np.arange(len(faces)) // 2 % k
+        faces = faces[quad >= gap_faces]
+    # The strip: 3 x 2 grid of quads in the plane x = 0.16, spanning z in [0, 0.03].
+    strip = np.array([[0.16, y, z] for y in heights[1:4] for z in (0.0, 0.015, 0.03)]) + 0
+    s = len(tube) + np.arange(9).reshape(3, 3)
+    sf = [[s[i, j], s[i, j + 1], s[i + 1, j + 1]] for i in range(2) for j in range(2)]
+    sf += [[s[i, j], s[i + 1, j + 1], s[i + 1, j]] for i in range(2) for j in range(2)]
+    faces = np.concatenate([faces, np.array(sf)])
+    v = np.concatenate([tube, strip])
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e.sort(axis=1)
+    return jnp.asarray(v), np.unique(e, axis=0), faces
+
+
+def _cut_pieces(v, e, faces, largest):
+    up, x, origin = jnp.array([0.0, 1.0, 0.0]), jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 0.37, 0.0])
+    nb = M.edge_neighbours(e, faces) if largest else None
+    return M.section_extents(v, e, origin, up, x, max_crossings=256, expected_crossings=64, neighbours=nb)
+
+
+def test_longest_closed_piece_leaves_out_a_sliver_beside_it():
+    v, e, f = _tube_with_sliver()
+    ring = 2 * np.pi * 0.1 * np.sinc(1 / 64)  # the 64-gon's perimeter
+    per, breadth, _ = (float(a) for a in _cut_pieces(v, e, f, largest=True))
+    assert per == pytest.approx(ring, abs=1e-9)
+    assert breadth == pytest.approx(0.2, abs=1e-9)
+    per_all, breadth_all, _ = (float(a) for a in _cut_pieces(v, e, f, largest=False))
+    assert per_all > ring + 0.05 and breadth_all == pytest.approx(0.26, abs=1e-9)
+    # The sliver carries no gradient; the ring's points do, as without the sliver.
+    g = jax.grad(lambda u: _cut_pieces(u, e, f, largest=True)[0])(v)
+    assert float(jnp.abs(g[len(v) - 9 :]).max()) == 0.0
+    ring_only = jax.grad(lambda u: _cut_pieces(u, e[e.max(1) < len(v) - 9], f[f.max(1) < len(v) - 9], True)[0])(v)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(ring_only), atol=1e-12)
+
+
+def test_an_open_longest_piece_keeps_every_piece():
+    # A part boundary that cuts the ring open makes its pieces uncertain: all of them count.
+    v, e, f = _tube_with_sliver(gap_faces=3)
+    assert [float(a) for a in _cut_pieces(v, e, f, True)] == [float(a) for a in _cut_pieces(v, e, f, False)]
+
+
+@pytest.mark.parametrize(("index", "name"), [(3009, "upper_arm_girth"), (3122, "underbust_circumference")])
+def test_pieces_off_the_tape_are_left_out_on_population_bodies(template, index, name):
+    # Found over 200 population bodies: an armpit sliver beside the upper-arm ring, and hanging
+    # breasts cut as loops of their own below the underbust ring.
+    v = np.asarray(sample_population(1, seed=0, start=index).vertices[0], np.float64)
+    got = float(M.measure(v, name)[name])
+    assert got == pytest.approx(reference_section(v, name, template)[0], abs=TOL_REFERENCE)
+    m = M.MEASUREMENTS[name]
+    c = M._compiled(template)
+    lm = [jnp.asarray(v[c.landmark_index[n]]) for n in m.landmarks]
+    every = float(M.section_extents(jnp.asarray(v), c.section_edges[M._section_key(m)], *M._planes(lm, m, jnp)[0])[0])
+    assert got < every - 0.01
