@@ -202,9 +202,14 @@ def fit_measurements(
     tol_vec = jnp.asarray([tol[n] for n in names], jnp.float32)
     lead = target_vec.shape[:-1]
     flat = target_vec.reshape(-1, len(names))
-    out = _run_batched(cores, flat, tol_vec)
-    out = jax.tree_util.tree_map(lambda a: a.reshape(*lead, *a.shape[1:]), out)
-    verts, params, b, achieved, ok, steps, pred, sd, dist = out
+    core, chunk, spread, spreads = cores
+    *out, x, jac = _in_chunks(core, chunk, (flat,), (tol_vec,))
+    # The unstated predictions run after the solve, as programs of their own: inside the
+    # solve's program they cost several times their separate cost (stature + chest + waist +
+    # hip with 18 predicted, 32 people, interleaved in one process: 23-27 -> 17-20 ms a person).
+    pred, sd = _in_chunks(spread, spreads, (x, jac)) if unstated else (jnp.zeros((len(flat), 0)),) * 2
+    out = jax.tree_util.tree_map(lambda a: a.reshape(*lead, *a.shape[1:]), (*out, pred, sd))
+    verts, params, b, achieved, ok, steps, dist, pred, sd = out
     ach = {n: achieved[..., i] for i, n in enumerate(names)}
     res = {n: ach[n] - target_vec[..., i].astype(ach[n].dtype) for i, n in enumerate(names)}
     return FitResult(
@@ -313,21 +318,16 @@ _CORES = _ModelCache(16)  # compiled fits (each holds its model and a few MB of 
 _FORMS = _ModelCache(4)  # weight forms: (P+1)³ floats, 1.1 MB for 64 unknowns
 
 
-def _run_batched(cores, flat: jax.Array, tol: jax.Array):
-    """``core`` over the rows of ``flat``, in compiled chunks of :data:`_CHUNK` people.
+def _in_chunks(one, many, batched: tuple, shared: tuple = ()):
+    """``one`` over the leading axis of the ``batched`` arrays, in compiled chunks of :data:`_CHUNK`.
 
-    Within a chunk the people are solved one after another (``lax.map``) on a CPU, and
-    vmapped on an accelerator. A vmapped solve steps until its slowest person has converged:
-    on 2 CPU cores that cost more than it saved (measured on stature + chest + waist + hip,
-    32 people: vmapped 79 ms per person, one after another 36 ms; most converge in 4-7 steps,
-    a few take 15-20). The last partial chunk goes person by person, so any number of people
-    compiles two solves (one person, one chunk).
+    ``many`` does a chunk of :data:`_CHUNK` at once; the last partial chunk goes one by one, so
+    any number of people compiles two programs (one person, one chunk).
     """
-    core, chunk = cores
-    n = flat.shape[0]
+    n = batched[0].shape[0]
     full = n - n % _CHUNK
-    parts = [chunk(flat[i : i + _CHUNK], tol) for i in range(0, full, _CHUNK)]
-    parts += [jax.tree_util.tree_map(lambda a: a[None], core(flat[i], tol)) for i in range(full, n)]
+    parts = [many(*(a[i : i + _CHUNK] for a in batched), *shared) for i in range(0, full, _CHUNK)]
+    parts += [jax.tree_util.tree_map(lambda a: a[None], one(*(a[i] for a in batched), *shared)) for i in range(full, n)]
     return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
 
 
@@ -516,24 +516,29 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
         # (the same functions on the vertices they read; tests/test_fitting.py checks both).
         achieved = sol.aux
         ok = sol.result == optx.RESULTS.successful
-        if unstated:
-            # σ_u² = g_uᵀ (JᵀJ)⁻¹ g_u = ‖R⁻ᵀ g_u‖² with J = QR. JᵀJ ⪰ w·I (the prior rows), so
-            # it is invertible, but in float32 its condition (~1e5: targets weigh 1/τ = 1000/m)
-            # made a pseudo-inverse drop the prior's eigenvalues as noise and report
-            # uncertainties 100x too small; R has the square root of that condition.
-            jac = _last_jacobian(sol)
-            if jac is None:  # a solver that keeps no Jacobian of its last step
-                jac = jax.jacrev(lambda y: residual(y, (target, tol))[0])(x)
-            pred, g = values_and_gradients(x, unstated)
-            r = jnp.linalg.qr(jac, mode="r")
-            sd = jnp.linalg.norm(jax.scipy.linalg.solve_triangular(r, g.T, trans="T", lower=False), axis=0)
-        else:
-            pred = sd = jnp.zeros((0,), dt)
         b = x[n_par:] * jnp.asarray(sigma_b, dt)
-        return v, f, b, achieved, ok, sol.stats["num_steps"], pred, sd, jnp.linalg.norm(x[:n_par])
+        jac = _last_jacobian(sol) if unstated else jnp.zeros((0, x.size), dt)
+        if jac is None:  # a solver that keeps no Jacobian of its last step
+            jac = jax.jacrev(lambda y: residual(y, (target, tol))[0])(x)
+        return v, f, b, achieved, ok, sol.stats["num_steps"], jnp.linalg.norm(x[:n_par]), x, jac
 
-    sequential = jax.default_backend() == "cpu"
-    batched = jax.jit(
-        lambda t, tol: jax.lax.map(lambda ti: core(ti, tol), t, batch_size=None if sequential else _CHUNK)
-    )
-    return _CORES.put(key, model, (core, batched))
+    def spread(x, jac):
+        # σ_u² = g_uᵀ (JᵀJ)⁻¹ g_u = ‖R⁻ᵀ g_u‖² with J = QR. JᵀJ ⪰ w·I (the prior rows), so
+        # it is invertible, but in float32 its condition (~1e5: targets weigh 1/τ = 1000/m)
+        # made a pseudo-inverse drop the prior's eigenvalues as noise and report
+        # uncertainties 100x too small; R has the square root of that condition.
+        pred, g = values_and_gradients(x, unstated)
+        r = jnp.linalg.qr(jac, mode="r")
+        sd = jnp.linalg.norm(jax.scipy.linalg.solve_triangular(r, g.T, trans="T", lower=False), axis=0)
+        return pred, sd
+
+    # A chunk of people is solved one after another (``lax.map``) on a CPU, and vmapped on an
+    # accelerator. A vmapped solve steps until its slowest person has converged: on 2 CPU
+    # cores that cost more than it saved (measured on stature + chest + waist + hip, 32
+    # people: vmapped 79 ms per person, one after another 36 ms; most converge in 4-7 steps,
+    # a few take 15-20). The predictions go one after another on a CPU too: vmapped, each
+    # section's lax.cond between slot counts (measurements._fewer_slots_first) runs both branches.
+    size = None if jax.default_backend() == "cpu" else _CHUNK
+    batched = jax.jit(lambda t, tol: jax.lax.map(lambda ti: core(ti, tol), t, batch_size=size))
+    spreads = jax.jit(lambda x, jac: jax.lax.map(lambda a: spread(*a), (x, jac), batch_size=size))
+    return _CORES.put(key, model, (core, batched, jax.jit(spread), spreads))

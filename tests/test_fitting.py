@@ -133,7 +133,7 @@ def test_vmapped_fit_equals_one_by_one(model):
     from springjax.fitting import DEFAULT_SOLVER, _fit_core
 
     names = ("stature", "weight")
-    core, _ = _fit_core(model, names, ("inseam",), "local", 10, 1.0, 0.3, DEFAULT_SOLVER, 60)
+    core, *_ = _fit_core(model, names, ("inseam",), "local", 10, 1.0, 0.3, DEFAULT_SOLVER, 60)
     truth = measure(sample_population(3, seed=80).vertices, names)
     targets = jnp.stack([truth[n] for n in names], axis=1)
     tol = jnp.asarray([1e-3, 0.1])
