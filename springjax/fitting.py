@@ -31,7 +31,9 @@ over the bodies that fit the targets about as well, under the prior.
 
 import collections
 import dataclasses
-from collections.abc import Mapping
+import functools
+from collections.abc import Callable, Mapping
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -104,13 +106,12 @@ def _check_targets(targets: Mapping[str, object]) -> tuple[tuple[str, ...], jax.
     names = resolve_names(list(targets))
     if len(names) != len(targets):
         raise ValueError(f"two targets name the same measurement: {list(targets)}")
-    vals = [jnp.asarray(v, dtype=jnp.float32) for v in targets.values()]
+    vals = [np.asarray(v, dtype=np.float32) for v in targets.values()]
     try:
-        stacked = jnp.stack(jnp.broadcast_arrays(*vals), axis=-1)
+        stacked = np.stack(np.broadcast_arrays(*vals), axis=-1)
     except ValueError as err:
         raise ValueError(f"target values must share one batch shape: {[v.shape for v in vals]}") from err
-    for name, v in zip(names, vals, strict=True):
-        arr = np.asarray(v)
+    for name, arr in zip(names, vals, strict=True):
         unit = MEASUREMENTS[name].unit
         lo, hi = _LIMITS[unit]
         if not np.isfinite(arr).all():
@@ -127,7 +128,7 @@ def _check_targets(targets: Mapping[str, object]) -> tuple[tuple[str, ...], jax.
             raise ValueError(
                 f"target {name} = {bad:g} {unit} is outside the plausible range [{lo}, {hi}] {unit}.{hint}"
             )
-    return names, stacked
+    return names, jnp.asarray(stacked)
 
 
 def fit_measurements(
@@ -202,23 +203,32 @@ def fit_measurements(
     tol_vec = jnp.asarray([tol[n] for n in names], jnp.float32)
     lead = target_vec.shape[:-1]
     flat = target_vec.reshape(-1, len(names))
-    core, chunk, spread, spreads = cores
-    *out, x, jac = _in_chunks(core, chunk, (flat,), (tol_vec,))
     # The unstated predictions run after the solve, as programs of their own: inside the
     # solve's program they cost several times their separate cost (stature + chest + waist +
     # hip with 18 predicted, 32 people, interleaved in one process: 23-27 -> 17-20 ms a person).
-    pred, sd = _in_chunks(spread, spreads, (x, jac)) if unstated else (jnp.zeros((len(flat), 0)),) * 2
+    *out, x, jac = _in_chunks(cores.one, cores.chunk, (flat,), (tol_vec,))
+    pred, sd = _in_chunks(cores.spread_one, cores.spread_chunk, (x, jac)) if unstated else (x[:, :0],) * 2
+    return FitResult(**_assemble(tuple(out), pred, sd, target_vec, tol_vec, names, unstated, lead))
+
+
+@functools.partial(jax.jit, static_argnames=("names", "unstated", "lead"))
+def _assemble(out, pred, sd, target_vec, tol_vec, names, unstated, lead) -> dict:
+    """The :class:`FitResult` fields from the flat solver outputs, in one program.
+
+    Built eagerly, the per-measurement dictionaries were a hundred small dispatches: about a
+    third of a single warm fit (profiled).
+    """
     out = jax.tree_util.tree_map(lambda a: a.reshape(*lead, *a.shape[1:]), (*out, pred, sd))
     verts, params, b, achieved, ok, steps, dist, pred, sd = out
     ach = {n: achieved[..., i] for i, n in enumerate(names)}
     res = {n: ach[n] - target_vec[..., i].astype(ach[n].dtype) for i, n in enumerate(names)}
-    return FitResult(
+    return dict(
         vertices=verts,
         parameters=params,
         residual_coefficients=b,
         achieved=ach,
         residuals=res,
-        missed={n: jnp.abs(res[n]) > tol[n] for n in names},
+        missed={n: jnp.abs(res[n]) > tol_vec[i].astype(res[n].dtype) for i, n in enumerate(names)},
         converged=ok,
         steps=steps,
         predicted={n: pred[..., i] for i, n in enumerate(unstated)},
@@ -319,16 +329,28 @@ _FORMS = _ModelCache(4)  # weight forms: (P+1)³ floats, 1.1 MB for 64 unknowns
 
 
 def _in_chunks(one, many, batched: tuple, shared: tuple = ()):
-    """``one`` over the leading axis of the ``batched`` arrays, in compiled chunks of :data:`_CHUNK`.
+    """A function over the leading axis of the ``batched`` arrays, in compiled chunks of :data:`_CHUNK`.
 
-    ``many`` does a chunk of :data:`_CHUNK` at once; the last partial chunk goes one by one, so
-    any number of people compiles two programs (one person, one chunk).
+    ``many`` does a chunk of :data:`_CHUNK` at once and ``one`` a chunk of one; the last
+    partial chunk goes one by one, so any number of people compiles two programs.
     """
     n = batched[0].shape[0]
     full = n - n % _CHUNK
     parts = [many(*(a[i : i + _CHUNK] for a in batched), *shared) for i in range(0, full, _CHUNK)]
-    parts += [jax.tree_util.tree_map(lambda a: a[None], one(*(a[i] for a in batched), *shared)) for i in range(full, n)]
-    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
+    parts += [one(*(a if n == 1 else a[i : i + 1] for a in batched), *shared) for i in range(full, n)]
+    return parts[0] if len(parts) == 1 else jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
+
+
+class _Compiled(NamedTuple):
+    """The programs of one fit set-up: ``core`` (one person, unbatched), and over a leading
+    batch axis ``one`` (a batch of one), ``chunk`` (:data:`_CHUNK` people), and the same pair
+    for the predictions of the unstated measurements."""
+
+    core: Callable
+    one: Callable
+    chunk: Callable
+    spread_one: Callable
+    spread_chunk: Callable
 
 
 @jax.jit
@@ -539,6 +561,15 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
     # a few take 15-20). The predictions go one after another on a CPU too: vmapped, each
     # section's lax.cond between slot counts (measurements._fewer_slots_first) runs both branches.
     size = None if jax.default_backend() == "cpu" else _CHUNK
-    batched = jax.jit(lambda t, tol: jax.lax.map(lambda ti: core(ti, tol), t, batch_size=size))
-    spreads = jax.jit(lambda x, jac: jax.lax.map(lambda a: spread(*a), (x, jac), batch_size=size))
-    return _CORES.put(key, model, (core, batched, jax.jit(spread), spreads))
+
+    def batch_of_one(*outs):
+        return jax.tree_util.tree_map(lambda y: y[None], outs)
+
+    compiled = _Compiled(
+        core=core,
+        one=jax.jit(lambda t, tol: batch_of_one(*core(t[0], tol))),
+        chunk=jax.jit(lambda t, tol: jax.lax.map(lambda ti: core(ti, tol), t, batch_size=size)),
+        spread_one=jax.jit(lambda x, jac: batch_of_one(*spread(x[0], jac[0]))),
+        spread_chunk=jax.jit(lambda x, jac: jax.lax.map(lambda a: spread(*a), (x, jac), batch_size=size)),
+    )
+    return _CORES.put(key, model, compiled)
