@@ -341,7 +341,7 @@ def _in_chunks(one, many, batched: tuple, shared: tuple = ()):
     return parts[0] if len(parts) == 1 else jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
 
 
-class _Compiled(NamedTuple):
+class _Programs(NamedTuple):
     """The programs of one fit set-up: ``core`` (one person, unbatched), and over a leading
     batch axis ``one`` (a batch of one), ``chunk`` (:data:`_CHUNK` people), and the same pair
     for the predictions of the unstated measurements."""
@@ -565,11 +565,11 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
     def batch_of_one(*outs):
         return jax.tree_util.tree_map(lambda y: y[None], outs)
 
-    compiled = _Compiled(
+    programs = _Programs(
         core=core,
         one=jax.jit(lambda t, tol: batch_of_one(*core(t[0], tol))),
         chunk=jax.jit(lambda t, tol: jax.lax.map(lambda ti: core(ti, tol), t, batch_size=size)),
         spread_one=jax.jit(lambda x, jac: batch_of_one(*spread(x[0], jac[0]))),
         spread_chunk=jax.jit(lambda x, jac: jax.lax.map(lambda a: spread(*a), (x, jac), batch_size=size)),
     )
-    return _CORES.put(key, model, compiled)
+    return _CORES.put(key, model, programs)

@@ -747,8 +747,10 @@ def edge_neighbours(edges: np.ndarray, faces: np.ndarray) -> np.ndarray:
         >>> edge_neighbours(np.array([[0, 1], [1, 2], [0, 2]]), np.array([[0, 1, 2]]))[0]
         array([ 1,  2, -1, -1], dtype=int32)
     """
-    e = np.sort(np.asarray(edges, dtype=np.int64), axis=1)
+    e = np.sort(np.asarray(edges, dtype=np.int64), axis=-1)
     f = np.asarray(faces, dtype=np.int64)
+    if e.ndim != 2 or e.shape[1] != 2 or f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"edge_neighbours needs edges (E, 2) and faces (F, 3), got {e.shape} and {f.shape}")
     nv = int(max(e.max(initial=0), f.max(initial=0))) + 1
     code = e[:, 0] * nv + e[:, 1]
     order = np.argsort(code, kind="stable")

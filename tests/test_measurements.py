@@ -278,6 +278,11 @@ def test_longest_closed_piece_leaves_out_a_sliver_beside_it():
     np.testing.assert_allclose(np.asarray(g), np.asarray(ring_only), atol=1e-12)
 
 
+def test_edge_neighbours_checks_its_input():
+    with pytest.raises(ValueError, match=r"edges \(E, 2\) and faces \(F, 3\)"):
+        M.edge_neighbours(np.array([[0, 1, 2]]), np.array([[0, 1, 2]]))
+
+
 def test_an_open_longest_piece_keeps_every_piece():
     # A part boundary that cuts the ring open makes its pieces uncertain: all of them count.
     v, e, f = _tube_with_sliver(gap_faces=3)
