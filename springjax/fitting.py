@@ -275,23 +275,51 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
     and classical trust region, with the trust region starting nearly undamped (see
     ``_TrustRegion``).
 
-    Tolerances: the solve stops when an accepted step changes every unknown by less than
-    ``atol + rtol·|x|`` and every residual by less than ``atol + rtol·|r|`` (optimistix's
-    Cauchy test). The target residuals are in units of their tolerance (1 mm) and the
-    unknowns in prior standard deviations, so the default 1e-2 stops once a step changes the
-    targets by under 10 µm. Measured on 48 held-out bodies fitted to the full tape set: 7.0
-    steps on average at 1e-2, 8.8 at 3e-3, 12.5 at 1e-3, with the same share of bodies within
-    tolerance and the bodies within 0.05 mm on average (0.4 mm at most) of the 1e-3 fits. In
-    float32 the girths carry about a micrometre of rounding (a sum of 180 chain edges), so
-    much tighter tolerances only buy rejected steps (30 steps at 1e-5 for what 1e-3 reaches in 10).
+    Stopping: at each accepted point the next (damped Newton) step is already solved for;
+    the solve stops when that step would change every unknown by less than
+    ``atol + rtol·|x|`` and, by the linearisation, every residual by less than
+    ``atol + rtol·|r|`` (optimistix's Cauchy test, applied to the step ahead instead of the
+    step just taken, which saves the evaluation that only confirms convergence; only while
+    the damping is weak, λ ≤ 0.1, so that a short step means a small gradient and not a small
+    trust region). optimistix's own test on the step taken also stops it. The target
+    residuals are in units of their tolerance (1 mm) and the unknowns in prior standard
+    deviations, so the default 3e-2 stops once a step would move the targets by under
+    ~30 µm. Measured on 48 held-out bodies fitted to the full tape set (bodies 3100-3147),
+    against the solve to 1e-3 by the step taken (9.5 steps on average): the step-taken test
+    at 1e-2 took 6.5 steps; the step-ahead test 5.3 at 1e-2, 4.5 at 3e-2 and 4.1 at 1e-1, with
+    the same share of bodies within tolerance, the same target MAE (0.093 mm), and the bodies
+    within 0.05 mm on average (1.2 mm at most) of the tight fits at 3e-2. In float32 the
+    girths carry about a micrometre of rounding (a sum of 180 chain edges), so much tighter
+    tolerances only buy rejected steps (30 steps at 1e-5 for what 1e-3 reaches in 10).
+    ``predicted_stop=False`` gives optimistix's test alone.
     """
 
-    rtol: float = 1e-2
-    atol: float = 1e-2
+    rtol: float = 3e-2
+    atol: float = 3e-2
     norm: object = optx.max_norm
     descent: optx.DampedNewtonDescent = optx.DampedNewtonDescent(linear_solver=lx.QR())
     search: optx.ClassicalTrustRegion = _TrustRegion()
     verbose: object = _quiet
+    predicted_stop: bool = True
+
+    def step(self, fn, y, args, options, state, tags):
+        new_y, new_state, _ = super().step(fn, y, args, options, state, tags)
+        if self.predicted_stop:
+            # The next step, already solved for from the point just accepted: if it would
+            # change every unknown and (by the linearisation) every residual by less than
+            # the tolerances, the point is converged and evaluating the step only confirms it.
+            # Only when the damping is weak (λ = 1/step size ≤ 0.1, a tenth of the prior's
+            # curvature at w = 1), so that a small step means a small gradient, not a small
+            # trust region.
+            proposal = new_state.y_eval - new_y
+            change = new_state.f_info.jac.mv(proposal)
+            small = optx.max_norm(jnp.abs(proposal) / (self.atol + self.rtol * jnp.abs(new_y))) < 1
+            small &= optx.max_norm(jnp.abs(change) / (self.atol + self.rtol * jnp.abs(new_state.f_info.residual))) < 1
+            accepted = (new_state.num_steps_since_acceptance == 0) & ~state.first_step
+            weak = new_state.search_state.step_size >= 10.0
+            new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | (accepted & weak & small))
+        # The aux of the point returned (optimistix's step returns that of the previous one).
+        return new_y, new_state, new_state.aux
 
 
 # One default solver object: the compiled fit is cached per solver, so a fresh default per

@@ -122,7 +122,7 @@ def test_uncertainty_from_the_solvers_last_jacobian_equals_a_fresh_one(model):
         model, targets, uncertainty_for=("inseam", "weight"), solver=optx.BFGS(rtol=1e-10, atol=1e-10), max_steps=400
     )
     assert bool(kept.converged) and bool(fresh.converged)
-    np.testing.assert_allclose(np.asarray(fresh.vertices), np.asarray(kept.vertices), atol=1e-4)  # LM stops at 10 µm
+    np.testing.assert_allclose(np.asarray(fresh.vertices), np.asarray(kept.vertices), atol=1e-4)  # LM stops at ~30 µm
     for name in ("inseam", "weight"):
         assert float(fresh.uncertainty[name]) == pytest.approx(float(kept.uncertainty[name]), rel=1e-3), name
 
@@ -159,3 +159,25 @@ def test_weight_form_is_shared_across_target_sets(model):
     fit = fit_measurements(model, {"stature": 1.7, "weight": 70.0}, n_residual=5, uncertainty_for=())
     assert fitting._FORMS.get(key) is form
     assert float(fit.achieved["weight"]) == pytest.approx(70.0, abs=0.1)
+
+
+def test_step_ahead_stop_saves_the_confirming_step(model):
+    # The default solver stops when the step it would take next is negligible, instead of
+    # taking it to find that out: fewer steps, the same fit to well under the tolerances.
+    from springjax.fitting import FitLevenbergMarquardt
+
+    body = sample_population(1, seed=82).vertices[0]
+    names = ("stature", "chest_circumference", "natural_waist_circumference", "max_hip_circumference", "inseam")
+    targets = {n: float(v) for n, v in measure(body, names).items()}
+    ahead = fit_measurements(model, targets, uncertainty_for=())
+    taken = fit_measurements(model, targets, uncertainty_for=(), solver=FitLevenbergMarquardt(predicted_stop=False))
+    tight = FitLevenbergMarquardt(rtol=1e-5, atol=1e-5, predicted_stop=False)
+    exact = fit_measurements(model, targets, uncertainty_for=(), solver=tight, max_steps=200)
+    assert bool(ahead.converged) and bool(exact.converged)
+    assert int(ahead.steps) < int(taken.steps)
+    gap = np.linalg.norm(np.asarray(ahead.vertices) - np.asarray(exact.vertices), axis=-1)
+    assert gap.max() < 1e-4  # 0.1 mm (measured: 0.02), against a per-vertex error of ~9 mm from the true body
+    # The achieved values are those of the returned body (not of the point before it).
+    again = measure(ahead.vertices, names)
+    for n in names:
+        assert float(again[n]) == pytest.approx(float(ahead.achieved[n]), abs=1e-6), n
