@@ -606,8 +606,9 @@ def _section_points(crossing, n_edges, origin, normal, reference, slots, neighbo
     if n_edges > slots:
         # Only crossing edges matter, ~40-170 of the 400-12,000 candidates (measured over 400
         # population bodies): keep `slots` of them before scanning the directions.
-        _, keep = jax.lax.top_k(crosses.astype(a.dtype), slots)
-        a, b, da, db, crosses = a[keep], b[keep], da[keep], db[keep], crosses[keep]
+        keep = _first_crossings(crosses, slots)
+        a, b, da, db = a[keep], b[keep], da[keep], db[keep]
+        crosses = jnp.arange(slots) < n_cross  # slot s holds the (s+1)-th crossing edge
     denom = jnp.where(crosses, da - db, 1.0)
     t = jnp.where(crosses, da / denom, 0.5)
     p = a + t[:, None] * (b - a) - origin
@@ -616,6 +617,26 @@ def _section_points(crossing, n_edges, origin, normal, reference, slots, neighbo
         crosses = _longest_piece(q, crosses, keep, neighbours)
         n_cross = jnp.sum(crosses)
     return q, crosses, n_cross >= 2
+
+
+def _first_crossings(crosses: jax.Array, slots: int, block: int = 48) -> jax.Array:
+    """The indices of the first ``slots`` crossing edges, in order (the last edge's where fewer cross).
+
+    Each crossing edge's rank among the crossing edges goes to that slot. The ranks are a
+    prefix count by blocks, two small triangular matrix products: XLA's cumulative sum on a
+    CPU is a reduce-window, and ``lax.top_k`` of the crossing flags a partial sort per
+    plane; both took 2-3x as long (2,000 candidates: 33 µs a plane by top_k; the 9 planes of
+    the maximum hip 0.23 ms, 0.10 this way). Counts are integers below 2²⁴, so exact in
+    float32 at full precision.
+    """
+    n = crosses.shape[0]
+    x = jnp.pad(crosses.astype(jnp.float32), (0, -n % block)).reshape(-1, block)
+    full = jax.lax.Precision.HIGHEST
+    within = jnp.matmul(x, jnp.triu(jnp.ones((block, block), jnp.float32)), precision=full)
+    before = jnp.matmul(within[:, -1], jnp.triu(jnp.ones((len(x), len(x)), jnp.float32), 1), precision=full)
+    rank = (within + before[:, None]).reshape(-1)[:n].astype(jnp.int32) - 1
+    index = jnp.arange(n, dtype=jnp.int32)
+    return jnp.full((slots,), n - 1, jnp.int32).at[jnp.where(crosses, rank, slots)].set(index, mode="drop")
 
 
 def _longest_piece(q, crosses, keep, neighbours):

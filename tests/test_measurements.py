@@ -61,6 +61,20 @@ def test_fewer_first_slots_fall_back_to_the_same_result():
     assert float(girth(v, 250)[0]) == float(full[0])  # enough slots: the first try is kept
 
 
+def test_first_crossings_are_the_crossing_edges_in_order():
+    # The compaction of the crossing flags (a blocked prefix count) keeps the first `slots`
+    # crossing edges in order, for any count: none, a few, exactly as many as slots, more,
+    # and across block boundaries (candidate counts not a multiple of the block).
+    rng = np.random.default_rng(3)
+    for n, slots, p in ((1000, 64, 0.0), (1000, 64, 0.03), (97, 16, 0.5), (2021, 192, 0.2), (48, 48, 1.0)):
+        crosses = rng.random(n) < p
+        got = np.asarray(M._first_crossings(jnp.asarray(crosses), slots))
+        want = np.flatnonzero(crosses)[:slots]
+        assert got.shape == (slots,) and got.dtype == np.int32
+        np.testing.assert_array_equal(got[: len(want)], want)
+        assert (got[len(want) :] == n - 1).all()
+
+
 def test_cylinder():
     r, k = 0.15, 200  # 200 segments: the polygon is 0.04 mm shorter than the circle
     th = np.linspace(0, 2 * np.pi, k, endpoint=False)
