@@ -30,8 +30,10 @@ over the bodies that fit the targets about as well, under the prior.
 """
 
 import collections
+import concurrent.futures
 import dataclasses
 import functools
+import os
 from collections.abc import Callable, Mapping
 from typing import NamedTuple
 
@@ -360,13 +362,40 @@ def _in_chunks(one, many, batched: tuple, shared: tuple = ()):
     """A function over the leading axis of the ``batched`` arrays, in compiled chunks of :data:`_CHUNK`.
 
     ``many`` does a chunk of :data:`_CHUNK` at once and ``one`` a chunk of one; the last
-    partial chunk goes one by one, so any number of people compiles two programs.
+    partial chunk goes one by one, so any number of people compiles two programs. On a CPU
+    the chunks run on as many threads as there are cores (:func:`_workers`): one program
+    runs its many small operations one after another on one core, and XLA runs programs
+    called from different threads side by side (measured on 2 cores, full tape set,
+    64 people: 21-22 ms a person in one thread, 11.6 in two).
     """
     n = batched[0].shape[0]
     full = n - n % _CHUNK
-    parts = [many(*(a[i : i + _CHUNK] for a in batched), *shared) for i in range(0, full, _CHUNK)]
-    parts += [one(*(a if n == 1 else a[i : i + 1] for a in batched), *shared) for i in range(full, n)]
+    calls = [(many, i, i + _CHUNK) for i in range(0, full, _CHUNK)] + [(one, i, i + 1) for i in range(full, n)]
+
+    def run(call):
+        fn, lo, hi = call
+        out = fn(*(a if n == 1 else a[lo:hi] for a in batched), *shared)
+        return jax.block_until_ready(out) if workers > 1 else out
+
+    workers = _workers(len(calls))
+    if workers == 1:
+        parts = [run(c) for c in calls]
+    else:  # (jit compiles a program once when threads first call it together)
+        with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+            parts = list(pool.map(run, calls))
     return parts[0] if len(parts) == 1 else jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
+
+
+def _workers(n_calls: int) -> int:
+    """Threads for ``n_calls`` compiled calls: the CPU cores this process may use, on a CPU
+    backend (an accelerator runs one program at a time; there chunks are vmapped instead)."""
+    if n_calls < 2 or jax.default_backend() != "cpu":
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, n_calls))
 
 
 class _Programs(NamedTuple):
