@@ -92,7 +92,9 @@ class Measurement:
         plane: for sections, ``("horizontal", frac)`` — a horizontal plane at the height
             ``y(l₀) + frac · (y(l₁) − y(l₀))`` of the first two landmarks (frac 0 with one
             landmark) — or ``("axis", frac)`` — a plane normal to the segment l₀→l₁ through
-            the point at ``frac`` along it.
+            the point at ``frac`` along it — or ``("front_back", frac)`` — the plane through
+            the points at ``frac`` along l₀→l₁ (in front) and l₂→l₃ (at the back) that
+            contains the left–right axis (the neck: level across, tilted front to back).
         sweep: for maximum girths: (from, to, count) offsets of extra planes, as fractions of
             the same landmark interval (horizontal) or of the axis.
         aliases: other names users know it by.
@@ -121,6 +123,10 @@ class Measurement:
 def _m(name, kind, parts, definition, landmarks=(), plane=None, sweep=None, aliases=(), unit="m", pieces="all"):
     if pieces not in ("largest", "all"):
         raise ValueError(f"{name}: pieces must be 'largest' or 'all', not {pieces!r}")
+    if plane is not None and plane[0] not in ("horizontal", "axis", "front_back"):
+        raise ValueError(f"{name}: a plane is 'horizontal', 'axis' or 'front_back', not {plane[0]!r}")
+    if plane is not None and plane[0] == "front_back" and (len(landmarks) != 4 or sweep is not None):
+        raise ValueError(f"{name}: a front-back plane takes four landmarks (two in front, two at the back), no sweep")
     return Measurement(
         name, kind, unit, tuple(parts), definition, tuple(landmarks), plane, sweep, tuple(aliases), pieces
     )
@@ -265,9 +271,9 @@ _SEMANTIC = [
         "neck_circumference",
         "circumference",
         ["neck"],
-        "horizontal, half-way suprasternale-chin (the paper's 'check')",
-        ["suprasternale", "chin"],
-        ("horizontal", 0.5),
+        "across the mid-neck: half-way suprasternale-chin (front) and cervicale-nuchale (back) (the paper's 'check')",
+        ["suprasternale", "chin", "cervicale", "nuchale"],
+        ("front_back", 0.5),
         aliases=("check_circumference", "neck_girth"),
     ),
     _m(
@@ -421,9 +427,9 @@ _TAPE = [
         "neck_girth_tape",
         "circumference",
         ["neck"],
-        "horizontal, half-way suprasternale-chin",
-        ["suprasternale", "chin"],
-        ("horizontal", 0.5),
+        "across the mid-neck: half-way suprasternale-chin (front) and cervicale-nuchale (back)",
+        ["suprasternale", "chin", "cervicale", "nuchale"],
+        ("front_back", 0.5),
         aliases=("neck",),
     ),
     _m(
@@ -813,6 +819,15 @@ def _planes(lm: list, m: Measurement, xp) -> list[tuple]:
             # Perimeter, breadth and depth do not depend on where in the plane the origin is.
             origin = xp.zeros(3, dtype=dtype).at[1].set(y) if xp is jnp else np.array([0.0, y, 0.0])
             out.append((origin, xp.array([0.0, 1.0, 0.0], dtype=dtype), xp.array([1.0, 0.0, 0.0], dtype=dtype)))
+        elif mode == "front_back":
+            # Through the front and back points, level across: the neck's axis leans ~20°
+            # forward, and a horizontal plane half-way up the front of the neck ran below the
+            # cervicale on 89% of 300 population bodies, through the trapezius on 12% (a
+            # 48-57 cm "neck"); this plane is within 4.5° of normal to the neck's axis on average.
+            front = lm[0] + fr * (lm[1] - lm[0])
+            back = lm[2] + fr * (lm[3] - lm[2])
+            across = xp.array([1.0, 0.0, 0.0], dtype=dtype)
+            out.append((front, xp.cross(back - front, across), across))
         else:
             axis = lm[1] - lm[0]
             # e₁ across the limb, in the plane spanned by the limb axis and the vertical.

@@ -38,7 +38,8 @@ __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_mo
 
 # 3: the upper-arm and underbust circumferences count only the section's longest closed piece
 # (measurements.Measurement.pieces), so the semantic parameters a model was trained on changed.
-MODEL_FORMAT_VERSION = 3
+# 4: the neck circumference is cut across the neck's middle, no longer horizontally (same reason).
+MODEL_FORMAT_VERSION = 4
 
 
 class ModelError(ValueError):

@@ -315,3 +315,21 @@ def test_pieces_off_the_tape_are_left_out_on_population_bodies(template, index, 
     lm = [jnp.asarray(v[c.landmark_index[n]]) for n in m.landmarks]
     every = float(M.section_extents(jnp.asarray(v), c.section_edges[M._section_key(m)], *M._planes(lm, m, jnp)[0])[0])
     assert got < every - 0.01
+
+
+def test_neck_is_cut_across_the_neck_not_through_the_shoulders(template):
+    # Population body 3072: a horizontal plane half-way up the front of its neck ran 2 cm below
+    # the cervicale, through the trapezius, and read 54.6 cm. The neck plane goes through the
+    # front and back mid-neck points and contains the left-right axis.
+    v = np.asarray(sample_population(1, seed=0, start=3072).vertices[0], np.float64)
+    got = float(M.measure(v, "neck")["neck_girth_tape"])
+    assert 0.30 < got < 0.45
+    assert got == pytest.approx(reference_section(v, "neck_girth_tape", template)[0], abs=TOL_REFERENCE)
+    lm = {n: v[template.landmarks[n]] for n in ("suprasternale", "chin", "cervicale", "nuchale")}
+    ((origin, normal, ref),) = M._planes(list(lm.values()), M.MEASUREMENTS["neck_girth_tape"], np)
+    back = 0.5 * (lm["cervicale"] + lm["nuchale"])
+    assert np.dot(back - origin, normal) == pytest.approx(0.0, abs=1e-12)
+    assert np.dot(ref, normal) == 0.0 and np.allclose(origin, 0.5 * (lm["suprasternale"] + lm["chin"]))
+    # A front-back plane needs its four landmarks.
+    with pytest.raises(ValueError, match="four landmarks"):
+        M._m("bad", "circumference", ["neck"], "", ["chin", "nuchale"], ("front_back", 0.5))
