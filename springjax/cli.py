@@ -30,7 +30,38 @@ def _setup() -> None:
     from springjax import assets
 
     if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        jax.config.update("jax_compilation_cache_dir", str(assets.cache_dir() / "jax"))
+        folder = assets.cache_dir() / "jax"
+        _prune_compile_cache(folder, COMPILE_CACHE_MAX_BYTES)
+        jax.config.update("jax_compilation_cache_dir", str(folder))
+
+
+COMPILE_CACHE_MAX_BYTES = 1 << 30
+"""The compile cache is trimmed to this size (1 GiB) when a command starts, oldest first."""
+
+
+def _prune_compile_cache(folder: Path, max_bytes: int) -> list[Path]:
+    """Delete the least recently used files of ``folder`` until the rest fit in ``max_bytes``.
+
+    Every new jax release, model format or batch size adds programs to the cache and none is
+    ever replaced, so without this it only grows. "Used" is the later of a file's access and
+    modification times. A program deleted while another process reads it stays readable to
+    that process (POSIX); a later run just compiles it again. Returns the deleted paths.
+
+    >>> _prune_compile_cache(Path("/nonexistent"), 1 << 30)
+    []
+    """
+    try:
+        entries = [(p, p.stat()) for p in folder.iterdir() if p.is_file()]
+    except OSError:  # no cache yet, or unreadable: nothing to trim
+        return []
+    entries.sort(key=lambda e: max(e[1].st_atime, e[1].st_mtime), reverse=True)
+    kept, deleted = 0, []
+    for path, st in entries:
+        kept += st.st_size
+        if kept > max_bytes:
+            path.unlink(missing_ok=True)
+            deleted.append(path)
+    return deleted
 
 
 def _fail(message: str) -> None:

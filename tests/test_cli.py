@@ -142,3 +142,19 @@ def test_register_command(tmp_path):
     assert "1 meshes" in res.output and (tmp_path / "many" / "a.registration.json").is_file()
     res = runner.invoke(app, ["register", str(tmp_path / "none.ply"), "--no-model", "--out", str(out)])
     assert res.exit_code == 1 and "no scan file" in res.output
+
+
+def test_compile_cache_is_trimmed_oldest_first(tmp_path):
+    import os
+
+    from springjax.cli import _prune_compile_cache
+
+    for i in range(5):  # five 1000-byte programs, used one after the other
+        path = tmp_path / f"prog{i}"
+        path.write_bytes(b"x" * 1000)
+        os.utime(path, (1_000_000 + i, 1_000_000 + i))
+    deleted = _prune_compile_cache(tmp_path, 2500)
+    assert sorted(p.name for p in deleted) == ["prog0", "prog1", "prog2"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["prog3", "prog4"]
+    assert _prune_compile_cache(tmp_path, 2500) == []  # already within the budget
+    assert _prune_compile_cache(tmp_path / "missing", 2500) == []
