@@ -52,6 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import mesh
 from ._typing import AnyArray
 from .template import Template, load_template
 
@@ -864,9 +865,7 @@ def _compiled(template: Template) -> _Compiled:
         most = 0
         sel = np.isin(template.face_parts, [template.part_index(p) for p in m.parts])
         f = template.faces[sel]
-        e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-        e.sort(axis=1)
-        e = np.unique(e, axis=0)
+        e = mesh.edges(f)
         keep = np.zeros(len(e), dtype=bool)
         for origin, normal, _ in _planes([v[template.landmarks[n]] for n in m.landmarks], m, np):
             d = (v - origin) @ (normal / np.linalg.norm(normal))

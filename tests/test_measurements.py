@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from springjax import measurements as M
+from springjax import mesh
 from springjax._reference import reference_section
 from springjax.population import sample_population
 
@@ -25,10 +26,7 @@ def _tube(profile, heights):
             a, b = r * k + i, r * k + (i + 1) % k
             c, d = a + k, b + k
             faces += [[a, b, d], [a, d, c]]
-    f = np.array(faces)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e.sort(axis=1)
-    return jnp.asarray(v), np.unique(e, axis=0)
+    return jnp.asarray(v), mesh.edges(np.array(faces))
 
 
 def _cut(v, edges, y=0.37, max_crossings=1024):
