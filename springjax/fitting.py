@@ -30,10 +30,9 @@ over the bodies that fit the targets about as well, under the prior.
 """
 
 import collections
-import concurrent.futures
 import dataclasses
 import functools
-import os
+import gc
 from collections.abc import Callable, Mapping
 from typing import NamedTuple
 
@@ -44,7 +43,16 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from .measurements import DEFAULT_DENSITY, MEASUREMENTS, TAPE_MEASURES, resolve_names, restricted_evaluator
+from ._limits import map_pressure
+from ._threads import run_calls
+from .measurements import (
+    DEFAULT_DENSITY,
+    MEASUREMENTS,
+    TAPE_MEASURES,
+    _measure_fn,
+    resolve_names,
+    restricted_evaluator,
+)
 from .model import SpringModel
 
 __all__ = ["FitLevenbergMarquardt", "FitResult", "fit_measurements"]
@@ -354,8 +362,23 @@ class _ModelCache:
         return value
 
 
-_CORES = _ModelCache(16)  # compiled fits (each holds its model and a few MB of arrays)
+# Compiled fits: each holds its model, a few MB of arrays and, once run single and batched,
+# about 8,000 memory maps of machine code; 16 of them aborted the process (springjax._limits).
+_CORES = _ModelCache(4)
 _FORMS = _ModelCache(4)  # weight forms: (P+1)³ floats, 1.1 MB for 64 unknowns
+
+
+def _make_room() -> None:
+    """Before compiling a new fit: while this process holds more than half the memory maps it
+    may (:func:`springjax._limits.map_pressure`), drop the measurement programs and the least
+    recently used compiled fits."""
+    if not map_pressure():
+        return
+    _measure_fn.cache_clear()
+    gc.collect()
+    while _CORES.entries and map_pressure():
+        _CORES.entries.popitem(last=False)
+        gc.collect()
 
 
 def _in_chunks(one, many, batched: tuple, shared: tuple = ()):
@@ -363,7 +386,7 @@ def _in_chunks(one, many, batched: tuple, shared: tuple = ()):
 
     ``many`` does a chunk of :data:`_CHUNK` at once and ``one`` a chunk of one; the last
     partial chunk goes one by one, so any number of people compiles two programs. On a CPU
-    the chunks run on as many threads as there are cores (:func:`_workers`): one program
+    the chunks run on as many threads as there are cores (:func:`~springjax._threads.run_calls`): one program
     runs its many small operations one after another on one core, and XLA runs programs
     called from different threads side by side (measured on 2 cores, full tape set,
     64 people: 21-22 ms a person in one thread, 11.6 in two).
@@ -374,28 +397,10 @@ def _in_chunks(one, many, batched: tuple, shared: tuple = ()):
 
     def run(call):
         fn, lo, hi = call
-        out = fn(*(a if n == 1 else a[lo:hi] for a in batched), *shared)
-        return jax.block_until_ready(out) if workers > 1 else out
+        return fn(*(a if n == 1 else a[lo:hi] for a in batched), *shared)
 
-    workers = _workers(len(calls))
-    if workers == 1:
-        parts = [run(c) for c in calls]
-    else:  # (jit compiles a program once when threads first call it together)
-        with concurrent.futures.ThreadPoolExecutor(workers) as pool:
-            parts = list(pool.map(run, calls))
+    parts = run_calls(run, calls)
     return parts[0] if len(parts) == 1 else jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
-
-
-def _workers(n_calls: int) -> int:
-    """Threads for ``n_calls`` compiled calls: the CPU cores this process may use, on a CPU
-    backend (an accelerator runs one program at a time; there chunks are vmapped instead)."""
-    if n_calls < 2 or jax.default_backend() != "cpu":
-        return 1
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, n_calls))
 
 
 class _Programs(NamedTuple):
@@ -482,6 +487,7 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
     cached = _CORES.get(key)
     if cached is not None:
         return cached
+    _make_room()
     n_par = len(model.mean_parameters)
     n_vert = model.template.n_vertices
     cov = np.asarray(model.cov_parameters, np.float64)

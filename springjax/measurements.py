@@ -53,6 +53,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import mesh
+from ._limits import map_pressure
+from ._threads import run_calls
 from ._typing import AnyArray
 from .template import Template, load_template
 
@@ -1012,7 +1014,16 @@ def restricted_evaluator(
     return index, _evaluator(canon, sub)
 
 
-@cache
+# A compiled measurement program is specialised to its batch size, and each costs seconds to
+# compile (5.5 s for the tape set on 2 cores) and ~1,300 memory maps of machine code (Linux
+# allows a process 65,530 by default; past that XLA aborts the process, see _limits.py). So
+# bodies go through in chunks of MEASURE_CHUNK and a last, smaller chunk is padded to a power
+# of two: any number of bodies needs at most 7 programs per name set; the least recently used
+# sets are dropped, and all of them when the process runs short of maps.
+MEASURE_CHUNK = 64
+
+
+@functools.lru_cache(maxsize=8)
 def _measure_fn(names: tuple[str, ...], template: Template):
     one = _evaluator(names, _compiled(template))
 
@@ -1023,6 +1034,26 @@ def _measure_fn(names: tuple[str, ...], template: Template):
     # Compiled once per (names, template) and batch shape; lax.map outside jit would re-trace
     # and recompile on every call (measured: 560 ms per body instead of a few).
     return jax.jit(batched)
+
+
+def _in_chunks(fn, flat: jax.Array, density: jax.Array) -> jax.Array:
+    """``fn(flat, density)`` in chunks of :data:`MEASURE_CHUNK` bodies, the last one padded
+    with copies of its last body to a power of two; on one thread per core (concrete arrays)."""
+    n = flat.shape[0]
+    if n == 0:
+        return fn(flat, density)
+
+    def run(call):
+        lo, hi = call
+        part, size = flat[lo:hi], 1 << (hi - lo - 1).bit_length()
+        if size > hi - lo:
+            part = jnp.concatenate([part, jnp.broadcast_to(part[-1:], (size - (hi - lo), *part.shape[1:]))])
+        return fn(part, density)[: hi - lo]
+
+    calls = [(lo, min(lo + MEASURE_CHUNK, n)) for lo in range(0, n, MEASURE_CHUNK)]
+    traced = isinstance(flat, jax.core.Tracer) or isinstance(density, jax.core.Tracer)
+    parts = [run(c) for c in calls] if traced else run_calls(run, calls)
+    return parts[0] if len(parts) == 1 else jnp.concatenate(parts)
 
 
 def _check(vertices, template: Template):
@@ -1078,11 +1109,15 @@ def measure(
     v = jnp.asarray(vertices)
     if not jnp.issubdtype(v.dtype, jnp.floating):
         v = v.astype(jnp.float32)
+    misses = _measure_fn.cache_info().misses
     fn = _measure_fn(canon, t)
+    if _measure_fn.cache_info().misses > misses and map_pressure():  # a new program: make room
+        _measure_fn.cache_clear()
+        fn = _measure_fn(canon, t)
     d = jnp.asarray(density, dtype=v.dtype)
     lead = v.shape[:-2]
     flat = v.reshape(-1, t.n_vertices, 3)
-    vals = fn(flat, d).reshape(*lead, len(canon))
+    vals = _in_chunks(fn, flat, d).reshape(*lead, len(canon))
     if not isinstance(vals, jax.core.Tracer) and bool(jnp.isnan(vals).any()):
         bad = [n for i, n in enumerate(canon) if bool(jnp.isnan(vals[..., i]).any())]
         raise ValueError(

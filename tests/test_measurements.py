@@ -331,3 +331,20 @@ def test_neck_is_cut_across_the_neck_not_through_the_shoulders(template):
     # A front-back plane needs its four landmarks.
     with pytest.raises(ValueError, match="four landmarks"):
         M._m("bad", "circumference", ["neck"], "", ["chin", "nuchale"], ("front_back", 0.5))
+
+
+def test_any_batch_size_reuses_a_few_programs(bodies, monkeypatch):
+    """Bodies go through in chunks, the last padded to a power of two: 3 and 4 bodies share a
+    program, 10 bodies with a chunk of 4 reuse the 4-body one, and the padding changes nothing."""
+    monkeypatch.setattr(M, "MEASURE_CHUNK", 4)
+    names = ["wrist_circumference", "stature", "chest_circumference"]  # a set no other test measures
+    one_by_one = np.stack([np.stack([np.asarray(M.measure(b, names)[n]) for n in names]) for b in bodies])
+    fn = M._measure_fn(tuple(names), M.load_template())
+    before = fn._cache_size()
+    for n in (3, 4, 8):
+        got = M.measure(bodies[:n], names)
+        np.testing.assert_allclose(np.stack([got[k] for k in names], 1), one_by_one[:n], rtol=1e-6)
+    assert fn._cache_size() - before == 1  # the 4-body program (1 body was compiled above)
+    many = M.measure(np.concatenate([bodies, bodies[:2]]), names)  # 10 = 4 + 4 + 2
+    np.testing.assert_allclose(many["stature"], np.concatenate([one_by_one[:, 1], one_by_one[:2, 1]]), rtol=1e-6)
+    assert fn._cache_size() - before == 2  # and the 2-body one
