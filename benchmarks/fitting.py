@@ -7,7 +7,8 @@ population stream, never seen by the default model (trained on bodies 0..2999). 
 three target sets: (a) the full tape-measure set, (b) stature + chest + waist + hip,
 (c) stature + weight. Reported per set: MAE of the given targets (mm; kg for weight), MAE of
 the tape measurements *not* given, per-vertex error against the true body (mm, centred),
-convergence rate, steps, calibration of the predicted uncertainties (unstated MAE / mean sd),
+convergence rate, steps, calibration of the predicted uncertainties (unstated MAE / mean sd, and
+the share of errors within 1 and 2 sd),
 time per person (single warm, median of --single; batched, with and without uncertainties),
 and for (a) also a tighter prior on fewer residual directions (K = 20, scale 0.3). Baseline in
 the same run: the linear one-shot
@@ -103,6 +104,11 @@ def fit_row(model, names, unstated, truth, test, args, kwargs):
         "worst_target_mm": float(err[:, ~is_kg].max()),
         "unstated_mae": float(np.mean(list(mae(got, truth, unstated).values()))) if unstated else None,
         "calibration": float(np.mean(un_err) / np.mean(un_sd)) if geo_un else float("nan"),
+        # share of unstated errors within 1 and 2 predicted sd (0.68 / 0.95 if calibrated), overall
+        # and per measurement
+        "within_1sd": float(np.mean(np.array(un_err) < np.array(un_sd))) if geo_un else float("nan"),
+        "within_2sd": float(np.mean(np.array(un_err) < 2 * np.array(un_sd))) if geo_un else float("nan"),
+        "within_1sd_per_measure": {k: float(np.mean(e < s)) for k, e, s in zip(geo_un, un_err, un_sd, strict=True)},
         "vertex_mm": vertex_error(fit.vertices, test),
         "converged": float(np.mean(np.asarray(fit.converged))),
         "mean_steps": float(np.mean(np.asarray(fit.steps))),
@@ -160,7 +166,8 @@ def main():
                 f"  {k}: converged {r['converged']:.0%}; per-body MAE of the given targets <= 1 mm (weight <= 0.1 kg) "
                 f"on {r['share_body_mae_within']:.0%}, every target within on {r['share_all_within']:.0%} "
                 f"[target for (a): 95%]; worst target error {r['worst_target_mm']:.2f} mm; "
-                f"unstated MAE / mean predicted sd {r['calibration']:.2f} (0.80 for a calibrated Gaussian); "
+                f"unstated MAE / mean predicted sd {r['calibration']:.2f} (0.80 for a calibrated Gaussian), "
+                f"errors within 1 / 2 sd {r['within_1sd']:.2f} / {r['within_2sd']:.2f} (0.68 / 0.95); "
                 f"ms per person [targets: single < 100, batched < 20]: single warm {r['ms_single']:.1f} "
                 f"({r['ms_single_no_uncertainty']:.1f} without uncertainties), batched {r['ms_batched']:.1f} "
                 f"({r['ms_batched_no_uncertainty']:.1f} without); "

@@ -26,7 +26,14 @@ measured on 48 held-out bodies; the same functions, on the vertices they read).
 
 The uncertainty of an unstated measurement u is the Gauss–Newton estimate
 σ_u = √(g_uᵀ (JᵀJ)⁻¹ g_u), with J = ∂r/∂x and g_u = ∂u/∂x at the solution: the spread of u
-over the bodies that fit the targets about as well, under the prior.
+over the bodies that fit the targets about as well, under the prior. For it the residual
+directions' prior sd is only the part of each PCA coefficient's sd that the semantic
+parameters leave unexplained (the solve's prior counts the shared part twice, which made the
+uncertainties 1.3x too wide). Measured on 200 held-out bodies, the share of unstated tape
+measures whose error is within 1σ / 2σ (0.68 / 0.95 for a calibrated Gaussian): given
+stature + chest + waist + hip, 0.71 / 0.95 (0.79 / 0.98 with the solve's prior); stature +
+weight, 0.74 / 0.97 (0.82 / 0.99). Per measurement it ranges from 0.43 (natural waist rise,
+overconfident) to 0.85 (upper arm girth).
 """
 
 import collections
@@ -167,9 +174,7 @@ def fit_measurements(
             The defaults (40, 1.0) were chosen on 100 held-out bodies: with the full tape set
             as targets, every target within tolerance on 98% of them (K = 20, scale 0.3: 15%),
             per-vertex error 8.5 mm (12.0); the unstated predictions of sparse targets are the
-            same, but their uncertainties are about 1.35x too wide (mean |error| / σ = 0.59
-            where a calibrated Gaussian gives 0.80; scale 0.3 gives 0.80): the prior counts
-            the variance the semantic parameters share with the PCA directions twice.
+            same. The uncertainties do not use this scale (see the module notes).
         mapping: ``"local"`` or ``"global"``.
         solver: an optimistix least-squares solver or minimiser (default: :class:`FitLevenbergMarquardt`).
         max_steps: solver step limit.
@@ -368,6 +373,22 @@ _CORES = _ModelCache(4)
 _FORMS = _ModelCache(4)  # weight forms: (P+1)³ floats, 1.1 MB for 64 unknowns
 
 
+def _unexplained_std(model) -> np.ndarray:
+    """(k,) the sd of each PCA coefficient that the semantic parameters leave unexplained.
+
+    The global mapping is the least-squares regression β ≈ M [f; 1] on the training bodies, so
+    its residuals are uncorrelated with f and Var(β_k) = (M_f Σ M_fᵀ)_kk + Var(residual_k),
+    with Σ the parameters' covariance. Added to generate(f) as independent prior terms, the
+    residual directions should carry only the second part: the full sd counts the variance
+    they share with f twice (on the default model the first direction keeps 24% of its sd,
+    the others 57-94%).
+    """
+    m_f = np.asarray(model.global_map, np.float64)[:, :-1]
+    explained = np.einsum("kl,lm,km->k", m_f, np.asarray(model.cov_parameters, np.float64), m_f)
+    total = np.asarray(model.pca_std, np.float64) ** 2
+    return np.sqrt(np.clip(total - explained, 0.0, None))
+
+
 def _make_room() -> None:
     """Before compiling a new fit: while this process holds more than half the memory maps it
     may (:func:`springjax._limits.map_pressure`), drop the measurement programs and the least
@@ -500,6 +521,10 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
     # The residual directions are whitened too (b = σ_b·b̂, rows σ_b·B_pca): every unknown is
     # O(1), so one damping and one step tolerance suit all of them (their σ_b span 1-12).
     sigma_b = np.asarray(model.pca_std[:k_res], np.float64) * residual_scale
+    # The uncertainties take the residual directions' prior from what the semantic parameters
+    # leave of them (see _unexplained_std); the solve keeps the wider one, which reaches more
+    # targets. In the whitened unknowns that rescales the prior rows of b̂ by σ_b / σ_b'.
+    b_rows_scale = jnp.asarray(sigma_b / np.maximum(_unexplained_std(model)[:k_res], 1e-6 * sigma_b), dt)
     rows = np.concatenate([chol.T @ basis, sigma_b[:, None] * np.asarray(model.pca_basis[:k_res], np.float64)])
     offset0 = fbar @ basis + offset
     soles = np.asarray(model._sole_columns()) // 3
@@ -613,6 +638,7 @@ def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_sca
         # made a pseudo-inverse drop the prior's eigenvalues as noise and report
         # uncertainties 100x too small; R has the square root of that condition.
         pred, g = values_and_gradients(x, unstated)
+        jac = jac.at[jac.shape[0] - k_res :].multiply(b_rows_scale[:, None])
         r = jnp.linalg.qr(jac, mode="r")
         sd = jnp.linalg.norm(jax.scipy.linalg.solve_triangular(r, g.T, trans="T", lower=False), axis=0)
         return pred, sd

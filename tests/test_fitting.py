@@ -181,3 +181,21 @@ def test_step_ahead_stop_saves_the_confirming_step(model):
     again = measure(ahead.vertices, names)
     for n in names:
         assert float(again[n]) == pytest.approx(float(ahead.achieved[n]), abs=1e-6), n
+
+
+def test_unexplained_sd_is_the_sd_of_the_global_mappings_residuals():
+    # Independent check: regress PCA-like coefficients on correlated parameters and compare
+    # with the spread of the regression's actual residuals.
+    import types
+
+    from springjax.fitting import _unexplained_std
+    from springjax.mapping import design_matrix, fit_global
+
+    rng = np.random.default_rng(0)
+    params = rng.normal(size=(4000, 5)) @ rng.normal(size=(5, 5))
+    coeffs = params @ rng.normal(size=(5, 7)) + rng.normal(size=(4000, 7)) * np.arange(1, 8)
+    gmap = fit_global(params, coeffs)
+    fake_model = types.SimpleNamespace(global_map=gmap, cov_parameters=np.cov(params.T), pca_std=coeffs.std(axis=0))
+    residual_sd = (coeffs - design_matrix(params) @ gmap.T).std(axis=0)
+    np.testing.assert_allclose(_unexplained_std(fake_model), residual_sd, rtol=1e-2)
+    assert np.all(residual_sd < coeffs.std(axis=0))
