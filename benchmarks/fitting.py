@@ -166,9 +166,13 @@ def main():
                 f"  {k}: converged {r['converged']:.0%}; per-body MAE of the given targets <= 1 mm (weight <= 0.1 kg) "
                 f"on {r['share_body_mae_within']:.0%}, every target within on {r['share_all_within']:.0%} "
                 f"[target for (a): 95%]; worst target error {r['worst_target_mm']:.2f} mm; "
-                f"unstated MAE / mean predicted sd {r['calibration']:.2f} (0.80 for a calibrated Gaussian), "
-                f"errors within 1 / 2 sd {r['within_1sd']:.2f} / {r['within_2sd']:.2f} (0.68 / 0.95); "
-                f"ms per person [targets: single < 100, batched < 20]: single warm {r['ms_single']:.1f} "
+                + (
+                    f"unstated MAE / mean predicted sd {r['calibration']:.2f} (0.80 for a calibrated Gaussian), "
+                    f"errors within 1 / 2 sd {r['within_1sd']:.2f} / {r['within_2sd']:.2f} (0.68 / 0.95); "
+                    if r["unstated_mae"] is not None
+                    else ""
+                )
+                + f"ms per person [targets: single < 100, batched < 20]: single warm {r['ms_single']:.1f} "
                 f"({r['ms_single_no_uncertainty']:.1f} without uncertainties), batched {r['ms_batched']:.1f} "
                 f"({r['ms_batched_no_uncertainty']:.1f} without); "
                 f"mean steps {r['mean_steps']:.1f}"
