@@ -94,8 +94,9 @@ def fit_row(model, names, unstated, truth, test, args, kwargs):
     within = np.where(is_kg, err <= 0.1, err <= 1.0)
     body_mae_ok = (err[:, ~is_kg].mean(axis=1) <= 1.0) & np.all(err[:, is_kg] <= 0.1, axis=1)
     geo_un = [k for k in unstated if scale(k) != 1.0]
-    un_err = [np.abs(np.asarray(fit.predicted[k]) - np.asarray(truth[k])) * 1000 for k in geo_un]
-    un_sd = [np.asarray(fit.uncertainty[k]) * 1000 for k in geo_un]
+    # (measures, bodies), mm
+    un_err = np.array([np.abs(np.asarray(fit.predicted[k]) - np.asarray(truth[k])) * 1000 for k in geo_un])
+    un_sd = np.array([np.asarray(fit.uncertainty[k]) * 1000 for k in geo_un])
     return {
         "given_mae": float(np.mean(list(per_target.values()))),
         "given_mae_per_target": per_target,
@@ -106,8 +107,8 @@ def fit_row(model, names, unstated, truth, test, args, kwargs):
         "calibration": float(np.mean(un_err) / np.mean(un_sd)) if geo_un else float("nan"),
         # share of unstated errors within 1 and 2 predicted sd (0.68 / 0.95 if calibrated), overall
         # and per measurement
-        "within_1sd": float(np.mean(np.array(un_err) < np.array(un_sd))) if geo_un else float("nan"),
-        "within_2sd": float(np.mean(np.array(un_err) < 2 * np.array(un_sd))) if geo_un else float("nan"),
+        "within_1sd": float(np.mean(un_err < un_sd)) if geo_un else float("nan"),
+        "within_2sd": float(np.mean(un_err < 2 * un_sd)) if geo_un else float("nan"),
         "within_1sd_per_measure": {k: float(np.mean(e < s)) for k, e, s in zip(geo_un, un_err, un_sd, strict=True)},
         "vertex_mm": vertex_error(fit.vertices, test),
         "converged": float(np.mean(np.asarray(fit.converged))),
