@@ -24,7 +24,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from springjax.fitting import _CHUNK, fit_measurements
+from springjax.fitting import _CHUNK, Fitter, fit_measurements
 from springjax.measurements import MEASUREMENTS, TAPE_MEASURES, measure
 from springjax.model import load_default_model
 from springjax.population import sample_population
@@ -76,6 +76,14 @@ def fit_row(model, names, unstated, truth, test, args, kwargs):
             t0 = time.perf_counter()
             jax.block_until_ready(fit_measurements(model, {k: truth[k][i] for k in names}, **call, **kwargs).vertices)
             into.append(time.perf_counter() - t0)
+    # The same single fits through a Fitter the caller keeps (what a service fitting many people
+    # does): the one-shot form's look-up and checks are its only extra cost.
+    fitter = Fitter(model, names, **kwargs)
+    kept = []
+    for i in range(min(args.single, n)):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fitter({k: truth[k][i] for k in names}).vertices)
+        kept.append(time.perf_counter() - t0)
     if unstated:
         t0 = time.perf_counter()
         plain = fit_measurements(model, {k: truth[k] for k in names}, uncertainty_for=(), **kwargs)
@@ -111,10 +119,11 @@ def fit_row(model, names, unstated, truth, test, args, kwargs):
         "within_2sd": float(np.mean(un_err < 2 * un_sd)) if geo_un else float("nan"),
         "within_1sd_per_measure": {k: float(np.mean(e < s)) for k, e, s in zip(geo_un, un_err, un_sd, strict=True)},
         "vertex_mm": vertex_error(fit.vertices, test),
-        "converged": float(np.mean(np.asarray(fit.converged))),
+        "converged": float(np.mean(np.asarray(fit.success))),
         "mean_steps": float(np.mean(np.asarray(fit.steps))),
         "ms_single": 1e3 * float(np.median(singles)),
         "ms_single_no_uncertainty": 1e3 * float(np.median(singles_plain)),
+        "ms_single_kept_fitter": 1e3 * float(np.median(kept)),
         "ms_batched": 1e3 * dt,
         "ms_batched_no_uncertainty": 1e3 * dt_plain,
         "settings": kwargs,
@@ -174,7 +183,9 @@ def main():
                     else ""
                 )
                 + f"ms per person [targets: single < 100, batched < 20]: single warm {r['ms_single']:.1f} "
-                f"({r['ms_single_no_uncertainty']:.1f} without uncertainties), batched {r['ms_batched']:.1f} "
+                f"({r['ms_single_no_uncertainty']:.1f} without uncertainties; a kept Fitter "
+                f"{r['ms_single_kept_fitter']:.1f}, {r['ms_single_kept_fitter'] / r['ms_single']:.2f}x the one-shot), "
+                f"batched {r['ms_batched']:.1f} "
                 f"({r['ms_batched_no_uncertainty']:.1f} without); "
                 f"mean steps {r['mean_steps']:.1f}"
             )

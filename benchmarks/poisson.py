@@ -77,7 +77,7 @@ def baseline_solvers(t, host):
         "superlu": splu(lap, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}).solve
     }
     try:
-        from sksparse.cholmod import cholesky
+        from sksparse.cholmod import cholesky  # noqa: PLC0415 (optional: the [cholmod] extra)
 
         solvers["cholmod"] = cholesky(lap)
     except ImportError:

@@ -27,7 +27,7 @@ import springjax as sj
 from springjax import mesh
 from springjax.dataset import build_dataset, load_dataset
 from springjax.population import SamplerSettings, load_generator, sample_parameters
-from springjax.scans import simulate_scan
+from springjax.scans import ScanSettings, simulate_scan
 
 GIRTHS = {
     "chest": ("nipple_l", ("upper_torso",)),
@@ -59,7 +59,7 @@ def main():
         t0 = time.perf_counter()
         build_dataset(Path(tmp) / "pop.npz", args.n, seed=0)
         build_s = time.perf_counter() - t0
-        pop, _ = load_dataset(Path(tmp) / "pop.npz")
+        pop = load_dataset(Path(tmp) / "pop.npz")
     # Baseline: the same bodies' arithmetic as a per-target sparse loop, on 100 bodies.
     m = min(100, args.n)
     ph, ed, _, _ = sample_parameters(np.arange(m), 0, SamplerSettings(), gen.modifiers)
@@ -120,7 +120,7 @@ def main():
     for kind in ("points", "mesh"):
         for i in range(args.scans):
             t0 = time.perf_counter()
-            s = simulate_scan(v[i], seed=i, kind=kind)
+            s = simulate_scan(v[i], seed=i, settings=ScanSettings(kind=kind))
             dt = time.perf_counter() - t0
             area = mesh.face_areas(v[i].astype(np.float64), t.faces)
             holes = s.truth.vertex_in_hole

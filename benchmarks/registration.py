@@ -33,7 +33,7 @@ import trimesh
 from springjax.model import load_default_model
 from springjax.population import sample_population
 from springjax.registration import _umeyama, register
-from springjax.scans import simulate_scan
+from springjax.scans import ScanSettings, simulate_scan
 from springjax.template import load_template
 
 
@@ -82,11 +82,15 @@ def main():
     methods = ["springjax", "springjax_template"] + ([] if args.skip_trimesh else ["trimesh_amberg", "trimesh_sumner"])
     rows = {m: [] for m in methods}
     # compile once outside the timings (a user registering many scans pays this once)
-    register(template, simulate_scan(np.asarray(pop.vertices[0]), seed=999, n_points=20_000), model=model)
-    register(template, simulate_scan(np.asarray(pop.vertices[0]), seed=999, n_points=20_000))
+    register(
+        template,
+        simulate_scan(np.asarray(pop.vertices[0]), seed=999, settings=ScanSettings(n_points=20_000)),
+        model=model,
+    )
+    register(template, simulate_scan(np.asarray(pop.vertices[0]), seed=999, settings=ScanSettings(n_points=20_000)))
     for i in range(args.n):
         kind = "points" if i % 2 == 0 else "mesh"
-        scan = simulate_scan(np.asarray(pop.vertices[i]), seed=i, kind=kind)
+        scan = simulate_scan(np.asarray(pop.vertices[i]), seed=i, settings=ScanSettings(kind=kind))
         for m in methods:
             t0 = time.perf_counter()
             if m == "springjax":

@@ -33,7 +33,7 @@ import plotly.io as pio
 from IPython.display import HTML, display
 
 import springjax as sj
-from springjax.io import write_mesh
+from springjax.meshfiles import write_mesh
 from springjax.viewer import body_figure
 
 pio.renderers.default = "notebook"  # embed plotly.js: no internet needed, survives HTML export

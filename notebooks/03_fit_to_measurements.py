@@ -48,7 +48,7 @@ targets = {
 }
 fit = sj.fit_measurements(model, targets)
 print(fit.table(targets))
-print(f"converged: {bool(fit.converged)}; distance from the population mean: {float(fit.prior_distance):.2f} sd"
+print(f"converged: {bool(fit.success)}; distance from the population mean: {float(fit.prior_distance):.2f} sd"
       + ("  (implausible: far outside the training bodies)" if bool(fit.implausible) else ""))  # fmt: skip
 
 # %% [markdown]

@@ -1,3 +1,6 @@
+"""``python -m springjax``: the command line."""
+
 from .cli import app
 
-app(prog_name="springjax")
+if __name__ == "__main__":
+    app(prog_name="springjax")

@@ -45,6 +45,8 @@ from pathlib import Path
 
 import platformdirs
 
+from .errors import AssetError
+
 __all__ = [
     "WHEEL_FILENAME",
     "WHEEL_SHA256",
@@ -77,10 +79,6 @@ _FIX_OFFLINE = (
     f"{WHEEL_NAME}=={WHEEL_VERSION}`, copy {WHEEL_FILENAME} here and set "
     f"{ENV_DATA}=/path/to/{WHEEL_FILENAME} (or to an extracted anny/data/mpfb2 folder)."
 )
-
-
-class AssetError(RuntimeError):
-    """The MakeHuman data could not be found, fetched or verified; the message says how to fix it."""
 
 
 def cache_dir() -> Path:
@@ -345,6 +343,7 @@ def read_bytes(relpath: str) -> bytes:
     (folder / MANIFEST_NAME).unlink(missing_ok=True)
     folder = data_dir(refresh=True)
     data = (folder / relpath).read_bytes()
-    if hashlib.sha256(data).hexdigest() != _load_manifest(folder)["files"][relpath][1]:
+    manifest = _load_manifest(folder)
+    if manifest is None or hashlib.sha256(data).hexdigest() != manifest["files"][relpath][1]:
         raise AssetError(f"{folder / relpath} fails its hash check even after a rebuild.")
     return data

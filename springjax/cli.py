@@ -3,7 +3,7 @@
 import sys
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, NoReturn
 
 import typer
 
@@ -64,7 +64,7 @@ def _prune_compile_cache(folder: Path, max_bytes: int) -> list[Path]:
     return deleted
 
 
-def _fail(message: str) -> None:
+def _fail(message: str) -> NoReturn:
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(code=1)
 
@@ -110,18 +110,16 @@ def template(
 ) -> None:
     """Export the template mesh (metres)."""
     import springjax
-    from springjax import io
+    from springjax import meshfiles
+    from springjax.render import PART_COLOURS
 
     try:
         t = springjax.load_template()
-        io.write_template(out, t)
+        colours = PART_COLOURS[t.face_parts] if out.suffix.lower() == ".ply" else None  # one colour per part
+        meshfiles.write_mesh(out, t.vertices, t.faces, face_colours=colours)
     except (ValueError, OSError, springjax.AssetError) as err:
         _fail(str(err))
     typer.echo(f"wrote {out}")
-
-
-def main() -> None:  # pragma: no cover - console entry point
-    app()
 
 
 dataset_app = typer.Typer(help="Build and inspect population datasets.", no_args_is_help=True)
@@ -176,7 +174,8 @@ def dataset_info(path: Annotated[Path, typer.Argument(help="A dataset file.")]) 
     from springjax.dataset import DatasetError, load_dataset
 
     try:
-        pop, meta = load_dataset(path)
+        pop = load_dataset(path)
+        meta = pop.meta
     except DatasetError as err:
         _fail(str(err))
     typer.echo(json.dumps({k: v for k, v in meta.items() if k != "settings"}, indent=1))
@@ -200,21 +199,15 @@ def scan_simulate(
 ) -> None:
     """Simulate a raw scan of one dataset body, with ground truth in the sidecars."""
     from springjax.dataset import DatasetError, load_dataset
-    from springjax.scans import simulate_scan, write_scan
+    from springjax.scans import ScanSettings, simulate_scan, write_scan
 
     try:
-        pop, _ = load_dataset(dataset)
+        pop = load_dataset(dataset)
         if not 0 <= index < len(pop):
             _fail(f"--index {index} is out of range: the dataset has {len(pop)} bodies (0..{len(pop) - 1})")
         t0 = time.perf_counter()
-        scan = simulate_scan(
-            pop.vertices[index],
-            seed=seed,
-            kind=kind,
-            n_points=n_points,
-            noise=noise_mm / 1000,
-            outlier_fraction=outliers,
-        )
+        settings = ScanSettings(kind=kind, n_points=n_points, noise=noise_mm / 1000, outlier_fraction=outliers)
+        scan = simulate_scan(pop.vertices[index], seed=seed, settings=settings)
         write_scan(out, scan)
     except (DatasetError, ValueError, OSError) as err:
         _fail(str(err))
@@ -223,9 +216,6 @@ def scan_simulate(
         f"{len(scan.markers)} markers, holes {scan.meta['hole_fraction_of_surface']:.1%} of the surface "
         f"({time.perf_counter() - t0:.2f} s)"
     )
-
-
-_UNITS = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
 
 
 @app.command("measure")
@@ -244,16 +234,17 @@ def measure_cmd(
     import trimesh
 
     from springjax.measurements import MEASUREMENTS, measure
+    from springjax.units import LENGTH_UNITS
 
-    if units not in _UNITS:
-        _fail(f"--units must be m, cm or mm, got {units!r}")
+    if units not in LENGTH_UNITS:
+        _fail(f"--units must be one of {', '.join(LENGTH_UNITS)}, got {units!r}")
     try:
         loaded = trimesh.load(mesh_file, process=False)
-        vertices = np.asarray(loaded.vertices, dtype=np.float64)
+        vertices = np.asarray(loaded.vertices, dtype=np.float64)  # type: ignore[attr-defined]
         values = measure(vertices, names or None)
     except (ValueError, OSError) as err:
         _fail(str(err))
-    scale = _UNITS[units]
+    scale = 1.0 / LENGTH_UNITS[units]
     out = {k: round(float(v) * (scale if MEASUREMENTS[k].unit == "m" else 1.0), 3) for k, v in values.items()}
     if json_out:
         typer.echo(json.dumps({"units": {"length": units, "weight": "kg"}, "values": out}, indent=1))
@@ -291,22 +282,18 @@ def train(
 
 
 def _parse_change(text: str) -> tuple[str, float]:
+    from springjax.units import parse_quantity
+
     if "=" not in text:
         _fail(f"--set takes NAME=VALUE (e.g. calf_circumference=+5cm), got {text!r}")
     name, value = text.split("=", 1)
-    value = value.strip().lower()
-    scale = 1.0
-    for suffix, factor in (("mm", 1e-3), ("cm", 1e-2), ("m", 1.0)):
-        if value.endswith(suffix):
-            value, scale = value[: -len(suffix)], factor
-            break
-    else:
-        _fail(f"give a unit for {name}: e.g. {name}=+5cm (cm, mm or m)")
     try:
-        return name.strip(), float(value) * scale
+        change, kind = parse_quantity(value)
     except ValueError:
-        _fail(f"not a number: {text!r}")
-    raise AssertionError  # unreachable: _fail raises
+        _fail(f"give a unit for {name}: e.g. {name}=+5cm (cm, mm, in or m), got {value!r}")
+    if kind != "m":
+        _fail(f"{name} is a length: give it in cm, mm, in or m, got {value!r}")
+    return name.strip(), change
 
 
 @app.command()
@@ -321,7 +308,7 @@ def reshape(
     """Reshape the mean body by changing semantic parameters, and write the mesh."""
     import numpy as np
 
-    from springjax import io
+    from springjax import meshfiles
     from springjax.model import ModelError, SpringModel, load_default_model
 
     changes = dict(_parse_change(s) for s in set_)
@@ -329,7 +316,7 @@ def reshape(
         model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
         v0 = model.generate(model.mean_parameters, mapping=mapping)
         v = model.reshape(None, changes, mapping=mapping)
-        io.write_mesh(out, np.asarray(v), model.template.faces)
+        meshfiles.write_mesh(out, np.asarray(v), model.template.faces)
     except (ModelError, ValueError, OSError) as err:
         _fail(str(err))
     d = model.measure(v) - model.measure(v0)
@@ -354,10 +341,10 @@ def register(
     import numpy as np
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from springjax import io
+    from springjax import meshfiles
+    from springjax.batch import register_many
     from springjax.model import ModelError, SpringModel, load_default_model
     from springjax.registration import register as register_scan
-    from springjax.registration import register_many
     from springjax.template import load_template
 
     try:
@@ -390,7 +377,7 @@ def register(
         return
     try:
         res = register_scan(t, scan, model=model, units=units, on_progress=_say)
-        io.write_mesh(out, res.vertices, t.faces)
+        meshfiles.write_mesh(out, res.vertices, t.faces)
     except (ValueError, OSError) as err:
         _fail(str(err))
     fit = res.residuals[res.data_driven] * (1000 if units is None else 1)
@@ -404,16 +391,20 @@ def register(
 
 
 def _parse_value(name: str, text: str) -> float:
-    """'178cm' / '1780mm' / '1.78m' / '72kg' -> metres or kilograms."""
-    t = text.strip().lower()
-    for suffix, factor in (("mm", 1e-3), ("cm", 1e-2), ("kg", 1.0), ("m", 1.0)):
-        if t.endswith(suffix):
-            try:
-                return float(t[: -len(suffix)]) * factor
-            except ValueError:
-                break
-    _fail(f"--{name.replace('_', '-')} needs a number with a unit (e.g. 178cm, 72kg), got {text!r}")
-    raise AssertionError  # unreachable
+    """'178cm' / '1780mm' / '1.78m' / '70in' / '72kg' / '160lb' -> metres or kilograms."""
+    from springjax.measurements import MEASUREMENTS, resolve_names
+    from springjax.units import parse_quantity
+
+    flag = f"--{name.replace('_', '-')}"
+    try:
+        value, kind = parse_quantity(text)
+    except ValueError:
+        _fail(f"{flag} needs a number with a unit (e.g. 178cm, 72kg), got {text!r}")
+    expected = MEASUREMENTS[resolve_names(name)[0]].unit
+    if kind != expected:
+        _fail(f"{flag} is in {'kilograms' if expected == 'kg' else 'metres'}: give it as e.g. "
+              f"{'72kg or 160lb' if expected == 'kg' else '178cm or 70in'}, got {text!r}")  # fmt: skip
+    return value
 
 
 def _render_png(path: Path, bodies: list, faces, titles: list[str]) -> None:
@@ -467,7 +458,7 @@ def fit(
     """Fit a body to tape measurements; print target / achieved / error and write mesh + PNG."""
     import numpy as np
 
-    from springjax import io
+    from springjax import meshfiles
     from springjax.fitting import fit_measurements
     from springjax.model import ModelError, SpringModel, load_default_model
 
@@ -499,7 +490,7 @@ def fit(
     try:
         model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
         result = fit_measurements(model, targets)
-        io.write_mesh(out, np.asarray(result.vertices), model.template.faces)
+        meshfiles.write_mesh(out, np.asarray(result.vertices), model.template.faces)
         _render_png(out.with_suffix(".png"), [result.vertices], model.template.faces, ["fitted body"])
     except (ModelError, ValueError, OSError) as err:
         _fail(str(err))
@@ -521,7 +512,7 @@ def demo(
 
     import numpy as np
 
-    from springjax import io
+    from springjax import meshfiles
     from springjax.fitting import fit_measurements
     from springjax.model import load_default_model
 
@@ -535,20 +526,21 @@ def demo(
     f = model.mean_parameters
     mean_body = model.generate(f)
     rows = {}
-    bodies, titles = [mean_body], ["mean body"]
+    bodies: list = [mean_body]
+    titles = ["mean body"]
     for mp in ("local", "global"):
         v = model.reshape(f, {"calf_circumference": 0.05}, mapping=mp)
-        io.write_mesh(out / f"calf_plus_5cm_{mp}.obj", np.asarray(v), faces)
+        meshfiles.write_mesh(out / f"calf_plus_5cm_{mp}.obj", np.asarray(v), faces)
         d = np.asarray(model.measure(v) - model.measure(model.generate(f, mapping=mp))) * 100
         rows[mp] = {n: round(float(x), 3) for n, x in zip(model.parameter_names, d, strict=True)}
         bodies.append(v)
         titles.append(f"+5 cm calf, {mp}")
-    io.write_mesh(out / "mean_body.obj", np.asarray(mean_body), faces)
+    meshfiles.write_mesh(out / "mean_body.obj", np.asarray(mean_body), faces)
     targets = {"stature": 1.78, "chest_circumference": 1.00, "natural_waist_circumference": 0.86,
                "max_hip_circumference": 1.02}  # fmt: skip
     unstated = ("weight", "inseam", "arm_length")  # a few predictions, not all (each compiles)
     fitted = fit_measurements(model, targets, uncertainty_for=unstated)
-    io.write_mesh(out / "fitted_body.obj", np.asarray(fitted.vertices), faces)
+    meshfiles.write_mesh(out / "fitted_body.obj", np.asarray(fitted.vertices), faces)
     bodies.append(fitted.vertices)
     titles.append("fitted to 4 measurements")
     _render_png(out / "demo.png", bodies, faces, titles)

@@ -20,38 +20,23 @@ uninterrupted build. The final file is written to a temporary name and renamed i
 """
 
 import dataclasses
-import hashlib
-import io
 import json
 import shutil
-import zipfile
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from . import assets
-from .io import atomic_write_bytes
+from ._version import __version__
+from .errors import DatasetError
 from .population import PHENOTYPE_NAMES, Population, SamplerSettings, sample_population
+from .store import atomic_write_bytes, read_versioned, write_versioned
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "DatasetError", "build_dataset", "load_dataset", "save_dataset"]
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "Dataset", "DatasetError", "build_dataset", "load_dataset", "save_dataset"]
 
 FORMAT_NAME = "springjax-dataset"
 FORMAT_VERSION = 1
-
-
-class DatasetError(ValueError):
-    """A dataset file is missing, truncated, from another version, or inconsistent."""
-
-
-def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return buf.getvalue()
-
-
-def _vertices_hash(v: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(v, dtype=np.float32).tobytes()).hexdigest()
 
 
 def _settings_dict(settings: SamplerSettings) -> dict:
@@ -60,8 +45,6 @@ def _settings_dict(settings: SamplerSettings) -> dict:
 
 def save_dataset(path: str | Path, population: Population, *, settings: SamplerSettings | None = None) -> Path:
     """Write a :class:`~springjax.population.Population` as a dataset file (atomically)."""
-    from . import __version__
-
     meta = {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
@@ -70,10 +53,8 @@ def save_dataset(path: str | Path, population: Population, *, settings: SamplerS
         "settings": _settings_dict(settings) if settings is not None else None,
         "springjax_version": __version__,
         "data_wheel_sha256": assets.WHEEL_SHA256,
-        "vertices_sha256": _vertices_hash(population.vertices),
     }
     arrays = {
-        "meta": np.array(json.dumps(meta)),
         "vertices": np.asarray(population.vertices, dtype=np.float32),
         "phenotypes": np.asarray(population.phenotypes, dtype=np.float32),
         "edits": np.asarray(population.edits, dtype=np.float32),
@@ -83,11 +64,25 @@ def save_dataset(path: str | Path, population: Population, *, settings: SamplerS
         "phenotype_names": np.array(PHENOTYPE_NAMES),
         "edit_names": np.array(population.edit_names),
     }
-    return atomic_write_bytes(path, _npz_bytes(arrays))
+    return write_versioned(path, arrays, meta, hashed=["vertices"], hash_key="vertices_sha256")
 
 
-def load_dataset(path: str | Path, *, verify: bool = True) -> tuple[Population, dict]:
-    """Read a dataset file; returns ``(population, meta)``.
+@dataclasses.dataclass(frozen=True)
+class Dataset(Population):
+    """A :class:`~springjax.Population` read from a dataset file, with the file's provenance.
+
+    It is a Population: pass it wherever one is taken (``SpringModel.train(dataset)``).
+
+    Attributes:
+        meta: the file's metadata: format and version, n, seed, sampler settings, the
+            springjax version and data wheel hash it was built with, its content hash.
+    """
+
+    meta: dict
+
+
+def load_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
+    """Read a dataset file as a :class:`Dataset` (the population and its metadata).
 
     Checks the format name and version, the array shapes, and (``verify=True``) the
     vertices' content hash.
@@ -96,23 +91,17 @@ def load_dataset(path: str | Path, *, verify: bool = True) -> tuple[Population, 
         DatasetError: the file is missing, not a dataset, truncated, from another format
             version, or its content does not match its hash.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(f"no dataset file at {path}; build one with `springjax dataset build --out {path}`")
-    try:
-        # Open the file ourselves: np.load leaks its handle when a damaged zip makes it raise.
-        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta"]))
-            arrays = {k: z[k] for k in z.files if k != "meta"}
-    except (zipfile.BadZipFile, OSError, EOFError, KeyError, ValueError) as err:
-        raise DatasetError(f"{path} is not a readable springjax dataset (truncated or damaged?): {err}") from err
-    if meta.get("format") != FORMAT_NAME:
-        raise DatasetError(f"{path} is not a springjax dataset (format {meta.get('format')!r})")
-    if meta.get("version") != FORMAT_VERSION:
-        raise DatasetError(
-            f"{path} has dataset format version {meta.get('version')}, this springjax reads version "
-            f"{FORMAT_VERSION}; rebuild it with `springjax dataset build`"
-        )
+    meta, arrays = read_versioned(
+        path,
+        format=FORMAT_NAME,
+        version=FORMAT_VERSION,
+        error=DatasetError,
+        what="springjax dataset (truncated or damaged?)",
+        missing="no dataset file at {path}; build one with `springjax dataset build --out {path}`",
+        outdated="Rebuild it with `springjax dataset build`.",
+        hashed=["vertices"] if verify else [],
+        hash_key="vertices_sha256",
+    )
     v = arrays.get("vertices")
     n = meta.get("n")
     if v is None or v.ndim != 3 or v.shape[0] != n or v.shape[2] != 3:
@@ -120,9 +109,7 @@ def load_dataset(path: str | Path, *, verify: bool = True) -> tuple[Population, 
     for name in ("phenotypes", "edits", "sex", "age_years", "indices"):
         if name not in arrays or len(arrays[name]) != n:
             raise DatasetError(f"{path}: member {name!r} is missing or has the wrong length")
-    if verify and _vertices_hash(v) != meta.get("vertices_sha256"):
-        raise DatasetError(f"{path}: vertex data does not match its recorded hash (damaged file)")
-    pop = Population(
+    return Dataset(
         vertices=v,
         phenotypes=arrays["phenotypes"],
         edits=arrays["edits"],
@@ -131,8 +118,8 @@ def load_dataset(path: str | Path, *, verify: bool = True) -> tuple[Population, 
         edit_names=tuple(str(x) for x in arrays["edit_names"]),
         seed=int(meta["seed"]),
         indices=arrays["indices"],
+        meta=meta,
     )
-    return pop, meta
 
 
 def build_dataset(
@@ -184,11 +171,11 @@ def build_dataset(
     for s in starts:
         m = min(chunk, n - s)
         cfile = partial / f"chunk-{s:07d}.npz"
-        pop = None
+        pop: Population | None = None
         if cfile.exists():
             try:
-                pop, meta = load_dataset(cfile)
-                if meta["n"] != m or int(pop.indices[0]) != s:
+                pop = load_dataset(cfile)
+                if pop.meta["n"] != m or int(pop.indices[0]) != s:
                     pop = None
             except DatasetError:
                 pop = None  # a damaged chunk is simply rebuilt

@@ -43,6 +43,7 @@ import scipy.sparse as sp
 from jax.experimental import sparse as jsparse
 from jax.interpreters import batching, mlir
 from jaxtyping import Array, Float, Int
+from scipy.sparse.linalg import splu
 
 from ._typing import AnyArray
 from .template import Template
@@ -160,13 +161,11 @@ class _HostFactor:
         self.n = matrix.shape[0]
         self.backend = backend
         if backend == "cholmod":
-            from sksparse.cholmod import cholesky
+            from sksparse.cholmod import cholesky  # noqa: PLC0415 (optional: the [cholmod] extra)
 
             self._factor = cholesky(matrix)
             self._solve = self._factor
         else:
-            from scipy.sparse.linalg import splu
-
             self._factor = splu(
                 matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
             )
@@ -184,7 +183,7 @@ class _HostFactor:
 
 def _default_backend() -> str:
     try:
-        import sksparse.cholmod  # noqa: F401
+        import sksparse.cholmod  # noqa: F401, PLC0415 (optional: the [cholmod] extra)
     except ImportError:
         return "superlu"
     return "cholmod"
@@ -337,10 +336,11 @@ class PoissonSolver(eqx.Module):
             ``None`` for CHOLMOD when installed, else SuperLU.
         cg_tol: relative residual tolerance of the CG path.
 
-    Example:
-        >>> solver = PoissonSolver(t)
-        >>> y = solver(deformation_matrices(t, body))      # (V, 3), centroid = template's
-        >>> ys = solver(S_batch)                           # (B, V, 3); jax.vmap works too
+    Example::
+
+        solver = PoissonSolver(t)
+        y = solver(deformation_matrices(t, body))      # (V, 3), centroid = template's
+        ys = solver(S_batch)                           # (B, V, 3); jax.vmap works too
     """
 
     corner_index: Int[Array, "V D"]
@@ -474,10 +474,10 @@ class PoissonSolver(eqx.Module):
         if self.host is not None and _is_concrete(matrices) and (centroid is None or _is_concrete(centroid)):
             # Eager call: straight to the host (a NumPy input is not copied into JAX first, and
             # there is no callback).
-            target = np.asarray(self.centroid if centroid is None else centroid)
-            if not np.isfinite(target).all():
+            host_target = np.asarray(self.centroid if centroid is None else centroid)
+            if not np.isfinite(host_target).all():
                 raise ValueError("centroid contains NaN or Inf values")
-            y = self.host(np.asarray(matrices), target)
+            y = self.host(np.asarray(matrices), host_target)
             # Any NaN/Inf in y makes its first vertex (the translation offset, from the sum of all
             # the others) non-finite too: a cheap check next to a full scan.
             if not np.isfinite(y[..., 0, :]).all():
@@ -538,8 +538,8 @@ def collapse_linear(
     Returns:
         ``(Bᵀ, c)``: Bᵀ of shape (P, 3V) and c of shape (3V,), vertex-major (x, y, z of vertex 0
         first). B is returned transposed because a row-major (P, 3V) array makes both
-        ``f @ Bᵀ`` (one body) and ``F @ Bᵀ`` (a batch) contiguous GEMV/GEMM calls — measured
-        1.1× and 1.75× NumPy's floor here, against 1.5× and 3× for the (3V, P) layout.
+        ``f @ Bᵀ`` (one body) and ``F @ Bᵀ`` (a batch) contiguous GEMV/GEMM calls
+        (``benchmarks/poisson.py`` compares the two layouts).
     """
     basis = jnp.asarray(basis)
     if basis.ndim != 4 or basis.shape[1:] != (solver.n_faces, 3, 3):
@@ -555,8 +555,7 @@ def evaluate_collapsed(
     """Vertices (…, V, 3) = (params @ Bᵀ + c) of a collapsed linear model (:func:`collapse_linear`).
 
     A batch is evaluated as one product ``[params, 1] @ [Bᵀ; c]``, so the offset is added inside
-    the GEMM instead of in a second pass over the (batch × 3V) output (measured 1.25× faster
-    for 1,000 bodies).
+    the GEMM instead of in a second pass over the (batch × 3V) output.
     """
     basis_t = jnp.asarray(basis_t)
     params = jnp.asarray(params)

@@ -3,17 +3,18 @@
 Used by ``benchmarks/paper_table2.py``, ``scripts/render_paper_figures.py`` and the
 notebooks, so each figure has one definition.
 
-Example:
-    >>> model = load_default_model()
-    >>> table = table2(model)              # {mapping: {parameter: offset in metres}}
-    >>> round(100 * table["local"]["calf_circumference"], 2)
-    5.02
+Example::
+
+    model = load_default_model()
+    table = table2(model)                  # {mapping: {parameter: offset in metres}}
+    round(100 * table["local"]["calf_circumference"], 2)  # 5.02 on the default model
 """
 
 import numpy as np
 
 from .mapping import PARAMETER_PARTS
 from .model import SpringModel
+from .render import render_views
 
 __all__ = [
     "PAPER_TABLE2",
@@ -103,8 +104,6 @@ def render_edits(
 ) -> None:
     """One row of Figures 8–12 on a matplotlib axis: the mean body, then each edit of
     ``sds`` training standard deviations, side by side."""
-    from .render import render_views
-
     t = model.template
     f = model.mean_parameters
     bodies = [("mean body", model.generate(f, mapping=mapping))]

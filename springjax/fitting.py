@@ -1,75 +1,87 @@
 """Fit a body to tape measurements by gradient-based optimisation (Levenberg–Marquardt).
 
-Unknowns x = [z; b]: whitened semantic parameters z, with f = f̄ + Lz and Σ = LLᵀ the
-training population's covariance of f, plus (optionally) K residual PCA coefficients b for
-what the 23 parameters cannot express. The body is
+Unknowns x = [z; b̂]: whitened semantic parameters z, with f = f̄ + Lz and Σ = LLᵀ the
+training population's covariance of f, plus K whitened residual PCA coefficients b̂ for what
+the 23 parameters cannot express (b = σ_b ⊙ b̂). The body is
 
     v(x) = generate(f̄ + L z) + b @ B_pca[:K],
 
 and x minimises the sum of squares of the residual vector
 
-    r(x) = [ (measure_t(v(x)) − target_t) / τ_t  for each target t ;   √w · z ;   √w · b / σ_b ],
+    r(x) = [ (measure_t(v(x)) − target_t) / τ_t  for each target t ;   √w · z ;   √w · b̂ ],
 
 i.e. the targets weighted by their tolerances τ (1 mm, 0.1 kg for weight, by default) and a
-Mahalanobis prior that keeps the unstated measurements plausible (w = ``prior_weight``; σ_b =
-``residual_scale`` × the PCA coefficients' training sd). Solved by Levenberg–Marquardt
-(:class:`FitLevenbergMarquardt`: optimistix's, started nearly undamped) with the Jacobian by
-reverse mode (few targets, many unknowns).
+Mahalanobis prior that keeps the unstated measurements plausible (w = ``prior_weight``;
+σ_b = ``residual_scale`` × the PCA coefficients' training sd). Solved by Levenberg–Marquardt
+(:class:`~springjax.fit_solver.FitLevenbergMarquardt`) with the Jacobian by reverse mode (few
+targets, many unknowns).
 
 v(x) is affine in x (the mappings and the Poisson decoder collapse to one matrix, see
 :mod:`springjax.model`), so each measurement is evaluated on just the vertices it reads
 (:func:`springjax.measurements.restricted_evaluator`: its section's edges, its landmarks), and
 weight, which reads the whole surface, as the cubic form V(x) = Σ T_pqr x̃_p x̃_q x̃_r. The
 returned achieved values are those the solver measured at its last accepted point: they
-equal :func:`springjax.measure` of the returned body to rounding (0.01 mm at most in float32,
-measured on 48 held-out bodies; the same functions, on the vertices they read).
+equal :func:`springjax.measure` of the returned body to rounding (the same functions, on the
+vertices they read).
 
 The uncertainty of an unstated measurement u is the Gauss–Newton estimate
 σ_u = √(g_uᵀ (JᵀJ)⁻¹ g_u), with J = ∂r/∂x and g_u = ∂u/∂x at the solution: the spread of u
 over the bodies that fit the targets about as well, under the prior. For it the residual
 directions' prior sd is only the part of each PCA coefficient's sd that the semantic
-parameters leave unexplained (the solve's prior counts the shared part twice, which made the
-uncertainties 1.3x too wide). Measured on 200 held-out bodies, the share of unstated tape
-measures whose error is within 1σ / 2σ (0.68 / 0.95 for a calibrated Gaussian): given
-stature + chest + waist + hip, 0.71 / 0.95 (0.79 / 0.98 with the solve's prior); stature +
-weight, 0.74 / 0.97 (0.82 / 0.99). Per measurement it ranges from 0.43 (natural waist rise,
-overconfident) to 0.85 (upper arm girth).
+parameters leave unexplained (:func:`_unexplained_std`; the solve's prior counts the shared
+part twice). ``benchmarks/fitting.py`` measures how well these uncertainties are calibrated.
+
+A :class:`Fitter` is set up once for a model and a set of target names (it holds the compiled
+programs and the weight form) and then fits any number of people; :func:`fit_measurements` is
+its one-shot form.
 """
 
-import collections
 import dataclasses
 import functools
-import gc
 from collections.abc import Callable, Mapping
 from typing import NamedTuple
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from ._limits import map_pressure
+from ._limits import SETUPS
 from ._threads import run_calls
-from .measurements import (
-    DEFAULT_DENSITY,
-    MEASUREMENTS,
-    TAPE_MEASURES,
-    _measure_fn,
-    resolve_names,
-    restricted_evaluator,
-)
+from .errors import SolveError
+from .fit_solver import FitLevenbergMarquardt, last_jacobian
+from .measurements import DEFAULT_DENSITY, MEASUREMENTS, TAPE_MEASURES, resolve_names, restricted_evaluator
 from .model import SpringModel
+from .units import PLAUSIBLE, unit_hint
 
-__all__ = ["FitLevenbergMarquardt", "FitResult", "fit_measurements"]
+__all__ = ["FitLevenbergMarquardt", "FitResult", "Fitter", "fit_measurements"]
 
-_LIMITS = {"m": (0.02, 2.6), "kg": (15.0, 350.0)}
+_CHUNK = 16  # people per compiled batch
 
 
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=[
+        "vertices",
+        "parameters",
+        "residual_coefficients",
+        "achieved",
+        "residuals",
+        "missed",
+        "success",
+        "steps",
+        "predicted",
+        "uncertainty",
+        "prior_distance",
+        "implausible",
+    ],
+    meta_fields=["message"],
+)
 @dataclasses.dataclass(frozen=True)
 class FitResult:
-    """The outcome of :func:`fit_measurements` (arrays carry the batch dimensions of the targets).
+    """The outcome of :func:`fit_measurements` (NumPy arrays with the targets' batch dimensions).
+
+    A pytree (its arrays are the leaves), like :class:`springjax.RegistrationResult`.
 
     Attributes:
         vertices: (…, V, 3) the fitted body, metres.
@@ -78,7 +90,8 @@ class FitResult:
         achieved: ``{target: (…)}`` the fitted body's measurements.
         residuals: ``{target: (…)}`` achieved − target (metres, kg).
         missed: ``{target: (…) bool}`` |residual| > tolerance.
-        converged: (…) bool, the solver reported success.
+        success: (…) bool, the solver converged (optimistix reported success) within its
+            step limit.
         steps: (…) solver steps taken.
         predicted: ``{unstated measurement: (…)}`` on the fitted body.
         uncertainty: ``{unstated measurement: (…)}`` Gauss–Newton standard deviation.
@@ -86,20 +99,22 @@ class FitResult:
             training population (in standard deviations).
         implausible: (…) bool, prior_distance > 5: the targets were met (or nearly) only by
             extrapolating far beyond the bodies the model was trained on.
+        message: why ``success`` is false for some fits (empty when every fit converged).
     """
 
-    vertices: jax.Array
-    parameters: jax.Array
-    residual_coefficients: jax.Array
-    achieved: dict[str, jax.Array]
-    residuals: dict[str, jax.Array]
-    missed: dict[str, jax.Array]
-    converged: jax.Array
-    steps: jax.Array
-    predicted: dict[str, jax.Array]
-    uncertainty: dict[str, jax.Array]
-    prior_distance: jax.Array
-    implausible: jax.Array
+    vertices: np.ndarray
+    parameters: np.ndarray
+    residual_coefficients: np.ndarray
+    achieved: dict[str, np.ndarray]
+    residuals: dict[str, np.ndarray]
+    missed: dict[str, np.ndarray]
+    success: np.ndarray
+    steps: np.ndarray
+    predicted: dict[str, np.ndarray]
+    uncertainty: dict[str, np.ndarray]
+    prior_distance: np.ndarray
+    implausible: np.ndarray
+    message: str
 
     def table(self, targets: Mapping[str, float], index: int | None = None) -> str:
         """A plain-text table target / achieved / error (one body, or body ``index``)."""
@@ -118,6 +133,8 @@ class FitResult:
 
 
 def _check_targets(targets: Mapping[str, object]) -> tuple[tuple[str, ...], jax.Array]:
+    """The canonical target names and the (…, T) target values, after checking that every value
+    is finite, positive and plausible for a body in metres / kilograms (:mod:`springjax.units`)."""
     if not targets:
         raise ValueError("no targets given: pass at least one measurement, e.g. {'stature': 1.78}")
     names = resolve_names(list(targets))
@@ -130,22 +147,138 @@ def _check_targets(targets: Mapping[str, object]) -> tuple[tuple[str, ...], jax.
         raise ValueError(f"target values must share one batch shape: {[v.shape for v in vals]}") from err
     for name, arr in zip(names, vals, strict=True):
         unit = MEASUREMENTS[name].unit
-        lo, hi = _LIMITS[unit]
+        lo, hi = PLAUSIBLE[unit]
         if not np.isfinite(arr).all():
             raise ValueError(f"target {name} is not a finite number")
         if (arr <= 0).any():
             raise ValueError(f"target {name} must be positive, got {arr.min():g}")
         if (arr > hi).any() or (arr < lo).any():
             bad = float(arr.max() if (arr > hi).any() else arr.min())
-            hint = ""
-            if unit == "m" and bad > hi:
-                hint = " It looks like centimetres or millimetres: springjax takes metres (e.g. 1.78)."
-            if unit == "kg" and bad > hi:
-                hint = " It looks like grams or pounds: springjax takes kilograms."
+            hint = unit_hint(bad, unit)
             raise ValueError(
                 f"target {name} = {bad:g} {unit} is outside the plausible range [{lo}, {hi}] {unit}.{hint}"
             )
     return names, jnp.asarray(stacked)
+
+
+class Fitter:
+    """Fits bodies to one set of target measurements, set up once and then called per person
+    or per batch of people (see the module docstring for the maths).
+
+    Set-up checks the settings, builds the affine body v(x), the restricted evaluators of the
+    targets and the unstated measurements, the weight form where weight is involved, and the
+    jit-compiled solve and prediction programs (compiled on first use, once for one person and
+    once for a chunk of :data:`_CHUNK`). A Fitter built with the same model (the same object)
+    and settings shares those programs with the others: they are kept in
+    :data:`springjax._limits.SETUPS`. :func:`fit_measurements` is the one-shot form; a service
+    that fits many people keeps a Fitter.
+
+    Args:
+        model: a :class:`~springjax.SpringModel`.
+        target_names: the measurements every call gives values for; names or aliases from
+            :data:`springjax.MEASUREMENTS`.
+        tolerances: ``{name: τ}`` per-target tolerance (defaults: 1 mm, 0.1 kg for weight).
+        prior_weight: w, the weight of the population prior.
+        n_residual: K, PCA residual directions used beyond the semantic parameters (0: none).
+        residual_scale: prior scale of those directions, as a fraction of their training sd.
+            The uncertainties do not use this scale (see the module docstring).
+        mapping: ``"local"`` or ``"global"``.
+        solver: an optimistix least-squares solver or minimiser (default:
+            :class:`~springjax.fit_solver.FitLevenbergMarquardt`).
+        max_steps: solver step limit.
+        uncertainty_for: unstated measurements to predict with uncertainties (default: the
+            tape-measure set, less the targets).
+
+    Example::
+
+        fitter = Fitter(model, ["stature", "chest", "waist"])  # set up (compiles on first use)
+        fit = fitter({"stature": 1.78, "chest": 1.00, "waist": 0.86})
+        fits = fitter({"stature": [1.6, 1.9], "chest": [0.9, 1.1], "waist": [0.7, 0.9]})
+    """
+
+    def __init__(
+        self,
+        model: SpringModel,
+        target_names: str | tuple[str, ...] | list[str],
+        *,
+        tolerances: Mapping[str, float] | None = None,
+        prior_weight: float = 1.0,
+        n_residual: int = 40,
+        residual_scale: float = 1.0,
+        mapping: str = "local",
+        solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
+        max_steps: int = 60,
+        uncertainty_for: tuple[str, ...] | list[str] | None = None,
+    ):
+        requested = [target_names] if isinstance(target_names, str) else list(target_names)
+        if not requested:
+            raise ValueError("no targets given: pass at least one measurement, e.g. {'stature': 1.78}")
+        names = resolve_names(requested)
+        if len(set(names)) != len(names):
+            raise ValueError(f"two targets name the same measurement: {requested}")
+        tol = {n: (0.1 if MEASUREMENTS[n].unit == "kg" else 1e-3) for n in names}
+        for k, v in (tolerances or {}).items():
+            canon = resolve_names(k)[0]
+            if canon not in names:
+                raise ValueError(f"a tolerance is given for {k!r}, which is not a target")
+            if not v > 0:
+                raise ValueError(f"tolerance of {k!r} must be > 0, got {v}")
+            tol[canon] = float(v)
+        if prior_weight <= 0:
+            raise ValueError(f"prior_weight must be > 0, got {prior_weight}")
+        model.linear_map(mapping)  # a clear error for an unknown mapping
+        if uncertainty_for is None:
+            uncertainty_for = tuple(n for n in TAPE_MEASURES if n not in names)
+        self.model = model
+        self.names = names
+        self.unstated = tuple(n for n in resolve_names(list(uncertainty_for)) if n not in names)
+        self.tolerances = tol
+        settings = _Settings(
+            mapping,
+            int(min(n_residual, model.pca_basis.shape[0])),
+            float(prior_weight),
+            float(residual_scale),
+            solver or _DEFAULT_SOLVER,
+            int(max_steps),
+            jnp.zeros(()).dtype,  # the solve runs in JAX's default float dtype (see _FitProblem)
+        )
+        self.programs: _Programs = SETUPS.get(
+            "fit", model, (names, self.unstated, settings), lambda: _programs(model, names, self.unstated, settings)
+        )
+
+    def __call__(self, targets: Mapping[str, object], *, throw: bool = False) -> "FitResult":
+        """Fit one body per person to ``targets``.
+
+        Args:
+            targets: ``{name: value}`` for every target name of this Fitter (names or aliases,
+                any order), in metres / kilograms. Values may be arrays of one batch shape
+                (one fit per person).
+            throw: raise :class:`springjax.SolveError` when a fit does not converge, as
+                optimistix's ``throw=True`` does. By default the result says so instead
+                (``success`` and ``message``), so a batch returns every fit that did converge.
+
+        Returns:
+            A :class:`FitResult` with the targets' batch dimensions. Targets that cannot all be
+            met are met as well as the tolerances and prior allow; ``missed`` says which, and
+            ``residuals`` by how much.
+        """
+        names, target_vec = _check_targets(targets)
+        if sorted(names) != sorted(self.names):
+            raise ValueError(f"this Fitter fits {list(self.names)}; the targets given are {list(names)}")
+        target_vec = target_vec[..., [names.index(n) for n in self.names]]
+        tol_vec = jnp.asarray([self.tolerances[n] for n in self.names], jnp.float32)
+        lead = target_vec.shape[:-1]
+        flat = target_vec.reshape(-1, len(self.names))
+        p = self.programs
+        # The unstated predictions run after the solve, as programs of their own: inside the
+        # solve's program they cost several times their separate cost.
+        *out, x, jac = _in_chunks(p.one, p.chunk, (flat,), (tol_vec,))
+        pred, sd = _in_chunks(p.spread_one, p.spread_chunk, (x, jac)) if self.unstated else (x[:, :0],) * 2
+        fields = jax.device_get(_assemble(tuple(out), pred, sd, target_vec, tol_vec, self.names, self.unstated, lead))
+        message = _failures(np.asarray(fields["success"]), self.programs.max_steps)
+        if throw and message:
+            raise SolveError(message)
+        return FitResult(**fields, message=message)
 
 
 def fit_measurements(
@@ -159,80 +292,56 @@ def fit_measurements(
     mapping: str = "local",
     solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
     max_steps: int = 60,
-    uncertainty_for: tuple[str, ...] | None = None,
-) -> FitResult:
-    """Fit a body to any subset of the measurements (see the module docstring for the maths).
+    uncertainty_for: tuple[str, ...] | list[str] | None = None,
+    throw: bool = False,
+) -> "FitResult":
+    """Fit a body to any subset of the measurements: the one-shot form of :class:`Fitter`.
 
-    Args:
-        model: a :class:`~springjax.SpringModel`.
-        targets: ``{name: value}`` in metres / kilograms; names or aliases from
-            :data:`springjax.MEASUREMENTS`. Values may be arrays (one fit per person, batched).
-        tolerances: ``{name: τ}`` per-target tolerance (defaults: 1 mm, 0.1 kg for weight).
-        prior_weight: w, the weight of the population prior.
-        n_residual: K, PCA residual directions used beyond the semantic parameters (0: none).
-        residual_scale: prior scale of those directions, as a fraction of their training sd.
-            The defaults (40, 1.0) were chosen on 100 held-out bodies: with the full tape set
-            as targets, every target within tolerance on 98% of them (K = 20, scale 0.3: 15%),
-            per-vertex error 8.5 mm (12.0); the unstated predictions of sparse targets are the
-            same. The uncertainties do not use this scale (see the module notes).
-        mapping: ``"local"`` or ``"global"``.
-        solver: an optimistix least-squares solver or minimiser (default: :class:`FitLevenbergMarquardt`).
-        max_steps: solver step limit.
-        uncertainty_for: unstated measurements to predict with uncertainties (default: the
-            tape-measure set, less the targets).
+    ``Fitter(model, list(targets), **settings)(targets)``; the compiled programs for the model
+    and settings are kept (:data:`springjax._limits.SETUPS`), so the next call with the same
+    target names does not compile again. The arguments are :class:`Fitter`'s, and ``throw``
+    is :meth:`Fitter.__call__`'s.
 
     Returns:
         A :class:`FitResult`. Targets that cannot all be met are met as well as the tolerances
         and prior allow; ``missed`` says which, and ``residuals`` by how much.
 
-    Example:
-        >>> fit = fit_measurements(model, {"stature": 1.78, "chest": 1.00, "waist": 0.86})
-        >>> print(fit.table({"stature": 1.78, "chest": 1.00, "waist": 0.86}))
+    Example::
+
+        fit = fit_measurements(model, {"stature": 1.78, "chest": 1.00, "waist": 0.86})
+        print(fit.table({"stature": 1.78, "chest": 1.00, "waist": 0.86}))
     """
-    names, target_vec = _check_targets(targets)
-    tol = {n: (0.1 if MEASUREMENTS[n].unit == "kg" else 1e-3) for n in names}
-    for k, v in (tolerances or {}).items():
-        canon = resolve_names(k)[0]
-        if canon not in names:
-            raise ValueError(f"a tolerance is given for {k!r}, which is not a target")
-        if not v > 0:
-            raise ValueError(f"tolerance of {k!r} must be > 0, got {v}")
-        tol[canon] = float(v)
-    if prior_weight <= 0:
-        raise ValueError(f"prior_weight must be > 0, got {prior_weight}")
-    k_res = int(min(n_residual, model.pca_basis.shape[0]))
-    if uncertainty_for is None:
-        uncertainty_for = tuple(n for n in TAPE_MEASURES if n not in names)
-    unstated = tuple(n for n in resolve_names(list(uncertainty_for)) if n not in names)
-    cores = _fit_core(
+    _check_targets(targets)  # bad names and values fail before any set-up
+    fitter = Fitter(
         model,
-        names,
-        unstated,
-        mapping,
-        k_res,
-        float(prior_weight),
-        float(residual_scale),
-        solver or DEFAULT_SOLVER,
-        int(max_steps),
+        list(targets),
+        tolerances=tolerances,
+        prior_weight=prior_weight,
+        n_residual=n_residual,
+        residual_scale=residual_scale,
+        mapping=mapping,
+        solver=solver,
+        max_steps=max_steps,
+        uncertainty_for=uncertainty_for,
     )
-    tol_vec = jnp.asarray([tol[n] for n in names], jnp.float32)
-    lead = target_vec.shape[:-1]
-    flat = target_vec.reshape(-1, len(names))
-    # The unstated predictions run after the solve, as programs of their own: inside the
-    # solve's program they cost several times their separate cost (stature + chest + waist +
-    # hip with 18 predicted, 32 people, interleaved in one process: 23-27 -> 17-20 ms a person).
-    *out, x, jac = _in_chunks(cores.one, cores.chunk, (flat,), (tol_vec,))
-    pred, sd = _in_chunks(cores.spread_one, cores.spread_chunk, (x, jac)) if unstated else (x[:, :0],) * 2
-    return FitResult(**_assemble(tuple(out), pred, sd, target_vec, tol_vec, names, unstated, lead))
+    return fitter(targets, throw=throw)
+
+
+def _failures(success: np.ndarray, max_steps: int) -> str:
+    """The message of a result whose fits did not all converge ("" when they did)."""
+    if success.all():
+        return ""
+    if success.ndim == 0:
+        return f"the fit did not converge within {max_steps} solver steps"
+    bad = np.flatnonzero(~success.ravel())
+    which = ", ".join(map(str, bad[:10])) + (", …" if len(bad) > 10 else "")
+    return f"{len(bad)} of {success.size} fits did not converge within {max_steps} solver steps (people {which})"
 
 
 @functools.partial(jax.jit, static_argnames=("names", "unstated", "lead"))
 def _assemble(out, pred, sd, target_vec, tol_vec, names, unstated, lead) -> dict:
-    """The :class:`FitResult` fields from the flat solver outputs, in one program.
-
-    Built eagerly, the per-measurement dictionaries were a hundred small dispatches: about a
-    third of a single warm fit (profiled).
-    """
+    """The :class:`FitResult` fields from the flat solver outputs, in one program (built
+    eagerly, the per-measurement dictionaries were a hundred small dispatches)."""
     out = jax.tree_util.tree_map(lambda a: a.reshape(*lead, *a.shape[1:]), (*out, pred, sd))
     verts, params, b, achieved, ok, steps, dist, pred, sd = out
     ach = {n: achieved[..., i] for i, n in enumerate(names)}
@@ -244,7 +353,7 @@ def _assemble(out, pred, sd, target_vec, tol_vec, names, unstated, lead) -> dict
         achieved=ach,
         residuals=res,
         missed={n: jnp.abs(res[n]) > tol_vec[i].astype(res[n].dtype) for i, n in enumerate(names)},
-        converged=ok,
+        success=ok,
         steps=steps,
         predicted={n: pred[..., i] for i, n in enumerate(unstated)},
         uncertainty={n: sd[..., i] for i, n in enumerate(unstated)},
@@ -253,124 +362,20 @@ def _assemble(out, pred, sd, target_vec, tol_vec, names, unstated, lead) -> dict
     )
 
 
-class _TrustRegion(optx.ClassicalTrustRegion):
-    """optimistix's classical trust region, starting from a larger step (weaker damping).
-
-    optimistix's Levenberg–Marquardt damps with λ = 1/step size and starts at step size 1.
-    Here λ = 1 equals the prior's curvature (the prior rows are √w·z with w = 1), so every
-    early step went only half-way in the prior-dominated directions (measured: 7 steps to
-    settle where a Gauss–Newton step settles in 2). The fitting problem is close to linear
-    (girths and lengths change smoothly with the shape), so it starts nearly undamped; a
-    step that fails the trust-region test still shrinks it as usual.
-    """
-
-    initial_step_size: float = 100.0
-
-    def init(self, y, f_info_struct):
-        state = super().init(y, f_info_struct)
-        return eqx.tree_at(lambda s: s.step_size, state, jnp.asarray(self.initial_step_size))
-
-    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
-        # At the minimum, a float32 loss changes by rounding only (~1e-7 relative), and half of
-        # those "increases" failed the ratio test: each rejection shrank the step and the solve
-        # idled for 10-15 steps before stopping (measured). A step that leaves the loss the
-        # same to rounding is accepted, so the convergence test gets to see it.
-        step_size, accept, result, new_state = super().step(first_step, y, y_eval, f_info, f_eval_info, state)
-        f, f_eval = f_info.as_min(), f_eval_info.as_min()
-        same = jnp.abs(f_eval - f) <= 64 * jnp.finfo(f.dtype).eps * jnp.abs(f)
-        return step_size, accept | same, result, new_state
+# One default solver object: a fresh default equals it, so the compiled fits are shared.
+_DEFAULT_SOLVER = FitLevenbergMarquardt()
 
 
-def _quiet(**_):
-    return None
+class _Settings(NamedTuple):
+    """What a fit's compiled programs depend on besides the model and the names."""
 
-
-class FitLevenbergMarquardt(optx.AbstractGaussNewton):
-    """Levenberg–Marquardt for :func:`fit_measurements`: optimistix's damped Newton descent
-    and classical trust region, with the trust region starting nearly undamped (see
-    ``_TrustRegion``).
-
-    Stopping: at each accepted point the next (damped Newton) step is already solved for;
-    the solve stops when that step would change every unknown by less than
-    ``atol + rtol·|x|`` and, by the linearisation, every residual by less than
-    ``atol + rtol·|r|`` (optimistix's Cauchy test, applied to the step ahead instead of the
-    step just taken, which saves the evaluation that only confirms convergence; only while
-    the damping is weak, λ ≤ 0.1, so that a short step means a small gradient and not a small
-    trust region). optimistix's own test on the step taken also stops it. The target
-    residuals are in units of their tolerance (1 mm) and the unknowns in prior standard
-    deviations, so the default 3e-2 stops once a step would move the targets by under
-    ~30 µm. Measured on 48 held-out bodies fitted to the full tape set (bodies 3100-3147),
-    against the solve to 1e-3 by the step taken (9.5 steps on average): the step-taken test
-    at 1e-2 took 6.5 steps; the step-ahead test 5.3 at 1e-2, 4.5 at 3e-2 and 4.1 at 1e-1, with
-    the same share of bodies within tolerance, the same target MAE (0.093 mm), and the bodies
-    within 0.05 mm on average (1.2 mm at most) of the tight fits at 3e-2. In float32 the
-    girths carry about a micrometre of rounding (a sum of 180 chain edges), so much tighter
-    tolerances only buy rejected steps (30 steps at 1e-5 for what 1e-3 reaches in 10).
-    ``predicted_stop=False`` gives optimistix's test alone.
-    """
-
-    rtol: float = 3e-2
-    atol: float = 3e-2
-    norm: object = optx.max_norm
-    descent: optx.DampedNewtonDescent = optx.DampedNewtonDescent(linear_solver=lx.QR())
-    search: optx.ClassicalTrustRegion = _TrustRegion()
-    verbose: object = _quiet
-    predicted_stop: bool = True
-
-    def step(self, fn, y, args, options, state, tags):
-        new_y, new_state, _ = super().step(fn, y, args, options, state, tags)
-        if self.predicted_stop:
-            # The next step, already solved for from the point just accepted: if it would
-            # change every unknown and (by the linearisation) every residual by less than
-            # the tolerances, the point is converged and evaluating the step only confirms it.
-            # Only when the damping is weak (λ = 1/step size ≤ 0.1, a tenth of the prior's
-            # curvature at w = 1), so that a small step means a small gradient, not a small
-            # trust region.
-            proposal = new_state.y_eval - new_y
-            change = new_state.f_info.jac.mv(proposal)
-            small = optx.max_norm(jnp.abs(proposal) / (self.atol + self.rtol * jnp.abs(new_y))) < 1
-            small &= optx.max_norm(jnp.abs(change) / (self.atol + self.rtol * jnp.abs(new_state.f_info.residual))) < 1
-            accepted = (new_state.num_steps_since_acceptance == 0) & ~state.first_step
-            weak = new_state.search_state.step_size >= 10.0
-            new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | (accepted & weak & small))
-        # The aux of the point returned (optimistix's step returns that of the previous one).
-        return new_y, new_state, new_state.aux
-
-
-# One default solver object: the compiled fit is cached per solver, so a fresh default per
-# call would recompile every time.
-DEFAULT_SOLVER = FitLevenbergMarquardt()
-_CHUNK = 16  # people per compiled batch
-
-
-class _ModelCache:
-    """A small LRU of things built for a model, keyed by tuples starting with ``id(model)``.
-
-    Each entry keeps its model alive, so the id in its key cannot be reused by another model.
-    """
-
-    def __init__(self, maxsize: int):
-        self.maxsize = maxsize
-        self.entries: collections.OrderedDict = collections.OrderedDict()
-
-    def get(self, key):
-        """The cached value, or ``None``."""
-        if key not in self.entries:
-            return None
-        self.entries.move_to_end(key)
-        return self.entries[key][1]
-
-    def put(self, key, model, value):
-        self.entries[key] = (model, value)
-        while len(self.entries) > self.maxsize:
-            self.entries.popitem(last=False)
-        return value
-
-
-# Compiled fits: each holds its model, a few MB of arrays and, once run single and batched,
-# about 8,000 memory maps of machine code; 16 of them aborted the process (springjax._limits).
-_CORES = _ModelCache(4)
-_FORMS = _ModelCache(4)  # weight forms: (P+1)³ floats, 1.1 MB for 64 unknowns
+    mapping: str
+    n_residual: int
+    prior_weight: float
+    residual_scale: float
+    solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser
+    max_steps: int
+    dtype: jnp.dtype
 
 
 def _unexplained_std(model) -> np.ndarray:
@@ -380,8 +385,7 @@ def _unexplained_std(model) -> np.ndarray:
     its residuals are uncorrelated with f and Var(β_k) = (M_f Σ M_fᵀ)_kk + Var(residual_k),
     with Σ the parameters' covariance. Added to generate(f) as independent prior terms, the
     residual directions should carry only the second part: the full sd counts the variance
-    they share with f twice (on the default model the first direction keeps 24% of its sd,
-    the others 57-94%).
+    they share with f twice.
     """
     m_f = np.asarray(model.global_map, np.float64)[:, :-1]
     explained = np.einsum("kl,lm,km->k", m_f, np.asarray(model.cov_parameters, np.float64), m_f)
@@ -389,28 +393,14 @@ def _unexplained_std(model) -> np.ndarray:
     return np.sqrt(np.clip(total - explained, 0.0, None))
 
 
-def _make_room() -> None:
-    """Before compiling a new fit: while this process holds more than half the memory maps it
-    may (:func:`springjax._limits.map_pressure`), drop the measurement programs and the least
-    recently used compiled fits."""
-    if not map_pressure():
-        return
-    _measure_fn.cache_clear()
-    gc.collect()
-    while _CORES.entries and map_pressure():
-        _CORES.entries.popitem(last=False)
-        gc.collect()
-
-
 def _in_chunks(one, many, batched: tuple, shared: tuple = ()):
     """A function over the leading axis of the ``batched`` arrays, in compiled chunks of :data:`_CHUNK`.
 
     ``many`` does a chunk of :data:`_CHUNK` at once and ``one`` a chunk of one; the last
     partial chunk goes one by one, so any number of people compiles two programs. On a CPU
-    the chunks run on as many threads as there are cores (:func:`~springjax._threads.run_calls`): one program
-    runs its many small operations one after another on one core, and XLA runs programs
-    called from different threads side by side (measured on 2 cores, full tape set,
-    64 people: 21-22 ms a person in one thread, 11.6 in two).
+    the chunks run on as many threads as there are cores (:func:`~springjax._threads.run_calls`):
+    one program runs its many small operations one after another on one core, and XLA runs
+    programs called from different threads side by side.
     """
     n = batched[0].shape[0]
     full = n - n % _CHUNK
@@ -434,6 +424,7 @@ class _Programs(NamedTuple):
     chunk: Callable
     spread_one: Callable
     spread_chunk: Callable
+    max_steps: int
 
 
 @jax.jit
@@ -442,9 +433,8 @@ def _volume_form(rows: jax.Array, offset: jax.Array, faces: jax.Array) -> jax.Ar
 
     V = (1/6) Σ_f a_f · (b_f × c_f) (divergence theorem), each corner affine in x̃, so
     V(x) = Σ_pqr T_pqr x̃_p x̃_q x̃_r with T_pqr = (1/6) Σ_f ε_ijk A_f[p,i] B_f[q,j] C_f[r,k].
-    Built once per model and set of unknowns, 512 faces at a time (about 0.7 s for 26k faces
-    and 64 unknowns; NumPy float64 took 6.5 s); evaluating it is then (P+1)³ multiply-adds
-    instead of generating and differentiating the whole mesh (2.5 ms a step, measured).
+    Built once per model and set of unknowns, 512 faces at a time; evaluating it is then
+    (P+1)³ multiply-adds instead of generating and differentiating the whole mesh.
 
     Args:
         rows: (P, 3V); offset: (3V,); faces: (F, 3) with F a multiple of 512 (pad with
@@ -473,192 +463,189 @@ def _padded_faces(faces: np.ndarray) -> jax.Array:
     return jnp.asarray(np.concatenate([faces, np.zeros((pad, 3), faces.dtype)]))
 
 
-def _cached_form(model, settings: tuple, rows: jax.Array, offset: jax.Array) -> jax.Array:
-    """The weight form of ``model`` for its unknowns, kept across target sets.
+class _FitProblem:
+    """The least-squares problem of one model, target set and settings: the affine body v(x),
+    the measurements on it, the residual r(x) of the module docstring, and the spread of the
+    unstated measurements at a solution.
 
-    The form depends on the model, the mapping, the residual directions and the dtype, not on
-    which measurements are targets, so trying another target set (or another set of predicted
-    measures) that involves weight reuses it instead of rebuilding it (0.7-1 s each time).
+    Built in NumPy float64, then cast to the solve's dtype (JAX's default float dtype:
+    optimistix builds parts of its operators in it, and the residuals must match them).
     """
-    key = (id(model), *settings)
-    form = _FORMS.get(key)
-    if form is None:
-        form = _FORMS.put(key, model, _volume_form(rows, offset, _padded_faces(np.asarray(model.template.faces))))
-    return form
 
+    def __init__(self, model: SpringModel, names: tuple, unstated: tuple, settings: _Settings):
+        dt = settings.dtype
+        k_res = settings.n_residual
+        self.names, self.unstated, self.settings = names, unstated, settings
+        self.n_par = n_par = len(model.mean_parameters)
+        self.n_vert = n_vert = model.template.n_vertices
+        cov = np.asarray(model.cov_parameters, np.float64)
+        chol = np.linalg.cholesky(cov + 1e-10 * np.eye(n_par))
+        basis, offset = (np.asarray(a, np.float64) for a in model.linear_map(settings.mapping))
+        fbar = np.asarray(model.mean_parameters, np.float64)
+        # The body is affine in the unknowns: v(x) = offset0 + x @ rows, with the whitened
+        # parameters' rows Lᵀ B and the residual PCA directions' rows (up to the floor shift,
+        # which no measurement sees: heights are differences, horizontal planes follow landmarks).
+        # The residual directions are whitened too (b = σ_b·b̂, rows σ_b·B_pca): every unknown is
+        # O(1), so one damping and one step tolerance suit all of them.
+        sigma_b = np.asarray(model.pca_std[:k_res], np.float64) * settings.residual_scale
+        # The uncertainties take the residual directions' prior from what the semantic parameters
+        # leave of them (see _unexplained_std); the solve keeps the wider one, which reaches more
+        # targets. In the whitened unknowns that rescales the prior rows of b̂ by σ_b / σ_b'.
+        self.b_rows_scale = jnp.asarray(sigma_b / np.maximum(_unexplained_std(model)[:k_res], 1e-6 * sigma_b), dt)
+        rows = np.concatenate([chol.T @ basis, sigma_b[:, None] * np.asarray(model.pca_basis[:k_res], np.float64)])
+        offset0 = fbar @ basis + offset
+        # int32, a copy: JAX keeps the device copy of a NumPy constant it has captured, so the
+        # template's own int64 array, captured by a float64 fit, would come back int64 in a
+        # float32 one and fail strict promotion there.
+        self.soles = soles = np.array(model.template.floor_vertices, np.int32)
+        self.sqrt_w = jnp.sqrt(jnp.asarray(settings.prior_weight, dt))
+        self.rows = jnp.asarray(rows, dt)
+        self.offset = jnp.asarray(offset0, dt)
+        self.fbar = jnp.asarray(fbar, dt)
+        self.chol = jnp.asarray(chol, dt)
+        self.sigma_b = jnp.asarray(sigma_b, dt)
+        self.density = jnp.asarray(DEFAULT_DENSITY, dt)
+        # Each measurement reads a few hundred to a few thousand vertices (its section's edges,
+        # its landmarks): generate and differentiate only those. Weight reads the whole surface,
+        # so it is a cubic form in x instead, shared by every target set of this model and these
+        # unknowns (it does not depend on the targets).
+        self.evaluators = {}
+        for n in dict.fromkeys(names + unstated):
+            if n == "weight":
+                key = (settings.mapping, k_res, settings.residual_scale, dt)
+                faces = _padded_faces(np.asarray(model.template.faces))
+                form = SETUPS.get(
+                    "weight_form", model, key, functools.partial(_volume_form, self.rows, self.offset, faces)
+                )
+                self.evaluators[n] = ("form", form)
+                continue
+            index, one = restricted_evaluator([n], model.template, soles)
+            sub = rows.reshape(len(rows), n_vert, 3)[:, index]
+            self.evaluators[n] = (
+                "sub",
+                (jnp.asarray(sub, dt), jnp.asarray(offset0.reshape(n_vert, 3)[index], dt), one),
+            )
 
-def _last_jacobian(sol) -> jax.Array | None:
-    """The residual Jacobian at ``sol.value``, if the solver kept it (Gauss–Newton family, ``jac="bwd"``).
-
-    optimistix's Gauss–Newton solvers keep the function information of their last accepted
-    point (``state.f_info``), where ``jac="bwd"`` materialises the Jacobian; reusing it saves
-    a second linearisation of the targets after the solve.
-    """
-    jac = getattr(getattr(sol.state, "f_info", None), "jac", None)
-    if isinstance(jac, lx.PyTreeLinearOperator):
-        return jac.as_matrix()
-    return None
-
-
-def _fit_core(model, names, unstated, mapping, k_res, prior_weight, residual_scale, solver, max_steps):
-    # The solve runs in JAX's default float dtype (float64 when x64 is enabled): optimistix
-    # builds parts of its operators in that dtype, and the residuals must match them.
-    dt = jnp.zeros(()).dtype
-    key = (id(model), names, unstated, mapping, k_res, prior_weight, residual_scale, id(solver), max_steps, dt)
-    cached = _CORES.get(key)
-    if cached is not None:
-        return cached
-    _make_room()
-    n_par = len(model.mean_parameters)
-    n_vert = model.template.n_vertices
-    cov = np.asarray(model.cov_parameters, np.float64)
-    chol = np.linalg.cholesky(cov + 1e-10 * np.eye(n_par))
-    basis, offset = (np.asarray(a, np.float64) for a in model._maps(mapping))
-    fbar = np.asarray(model.mean_parameters, np.float64)
-    # The body is affine in the unknowns: v(x) = offset0 + x @ rows, with the whitened
-    # parameters' rows Lᵀ B and the residual PCA directions' rows (up to the floor shift,
-    # which no measurement sees: heights are differences, horizontal planes follow landmarks).
-    # The residual directions are whitened too (b = σ_b·b̂, rows σ_b·B_pca): every unknown is
-    # O(1), so one damping and one step tolerance suit all of them (their σ_b span 1-12).
-    sigma_b = np.asarray(model.pca_std[:k_res], np.float64) * residual_scale
-    # The uncertainties take the residual directions' prior from what the semantic parameters
-    # leave of them (see _unexplained_std); the solve keeps the wider one, which reaches more
-    # targets. In the whitened unknowns that rescales the prior rows of b̂ by σ_b / σ_b'.
-    b_rows_scale = jnp.asarray(sigma_b / np.maximum(_unexplained_std(model)[:k_res], 1e-6 * sigma_b), dt)
-    rows = np.concatenate([chol.T @ basis, sigma_b[:, None] * np.asarray(model.pca_basis[:k_res], np.float64)])
-    offset0 = fbar @ basis + offset
-    soles = np.asarray(model._sole_columns()) // 3
-    sqrt_w = jnp.sqrt(jnp.asarray(prior_weight, dt))
-    rows_j = jnp.asarray(rows, dt)
-    offset_j = jnp.asarray(offset0, dt)
-
-    # Each measurement reads a few hundred to a few thousand vertices (its section's edges,
-    # its landmarks): generate and differentiate only those. Weight reads the whole surface,
-    # so it is a cubic form in x instead.
-    evaluators = {}
-    for n in dict.fromkeys(names + unstated):
-        if n == "weight":
-            evaluators[n] = ("form", _cached_form(model, (mapping, k_res, residual_scale, dt), rows_j, offset_j))
-            continue
-        index, one = restricted_evaluator([n], model.template, soles)
-        sub = rows.reshape(len(rows), n_vert, 3)[:, index]
-        evaluators[n] = ("sub", (jnp.asarray(sub, dt), jnp.asarray(offset0.reshape(n_vert, 3)[index], dt), one))
-
-    def value_of(x, name):
+    def value(self, x, name):
         """A measurement of the body v(x)."""
-        kind, data = evaluators[name]
+        kind, data = self.evaluators[name]
         if kind == "form":
-            yt = jnp.concatenate([x, jnp.ones((1,), dt)])
+            yt = jnp.concatenate([x, jnp.ones((1,), x.dtype)])
             return DEFAULT_DENSITY * jnp.einsum("pqr,p,q,r->", data, yt, yt, yt)
         sub, base, one = data
-        return one(base + jnp.tensordot(x, sub, axes=1), jnp.asarray(DEFAULT_DENSITY, dt))[0]
+        return one(base + jnp.tensordot(x, sub, axes=1), self.density)[0]
 
-    def value_and_gradient(x, name):
+    def value_and_gradient(self, x, name):
         """A measurement of the body v(x) and its gradient w.r.t. x (one reverse pass)."""
-        kind, data = evaluators[name]
+        kind, data = self.evaluators[name]
         if kind == "form":
-            return jax.value_and_grad(value_of)(x, name)
+            return jax.value_and_grad(self.value)(x, name)
         sub, base, one = data
         v_sub = base + jnp.tensordot(x, sub, axes=1)
-        val, g = jax.value_and_grad(lambda u: one(u, jnp.asarray(DEFAULT_DENSITY, dt))[0])(v_sub)
+        val, g = jax.value_and_grad(lambda u: one(u, self.density)[0])(v_sub)
         return val, jnp.tensordot(sub, g, axes=([1, 2], [0, 1]))
 
-    def values_and_gradients(x, which):
-        pairs = [value_and_gradient(x, n) for n in which]
+    def values_and_gradients(self, x, which):
+        pairs = [self.value_and_gradient(x, n) for n in which]
         return jnp.stack([p[0] for p in pairs]), jnp.stack([p[1] for p in pairs])
 
-    # optimistix traces the residual several times (closure conversion, shapes, the loop
-    # body): jitted, the traces made in one context share one jaxpr of the measurements
-    # (tracing them was most of a warm `springjax demo`'s fit).
-    targets_vg = jax.jit(lambda x: values_and_gradients(x, names))
+    def full_body(self, x):
+        """The whole body v(x), standing on y = 0 as :meth:`SpringModel.generate` puts it."""
+        v = (self.offset + x @ self.rows).reshape(self.n_vert, 3)
+        return v.at[:, 1].add(-jnp.min(v[self.soles, 1]))
 
-    @jax.jit
-    def targets_only(x):
-        return jnp.stack([value_of(x, n) for n in names])
+    def measured_targets(self):
+        """x ↦ the targets' values, with a custom VJP: the forward pass of a linearisation
+        computes their Jacobian once (one backward pass per target, through that measurement
+        alone) and the backward rule is a matrix product. optimistix builds the least-squares
+        Jacobian from one VJP per residual row, and most rows are prior terms."""
+        # Jitted, the several traces optimistix makes of the residual (closure conversion,
+        # shapes, the loop body) share one jaxpr of the measurements.
+        targets_vg = jax.jit(lambda x: self.values_and_gradients(x, self.names))
+        # The primal is traced once more than the forward rule (optimistix's closure conversion
+        # traces the residual outside the solve's context), so it is the cheaper values-only trace.
+        targets_only = jax.jit(lambda x: jnp.stack([self.value(x, n) for n in self.names]))
 
-    # The targets with a custom VJP: the forward pass of a linearisation computes their
-    # Jacobian once (one backward pass per target, through that measurement alone); the
-    # backward rule is then a matrix product. optimistix builds the least-squares Jacobian
-    # from one VJP per residual row, and most rows are prior terms.
-    # The primal is traced once more than the forward rule (optimistix's closure conversion
-    # traces the residual outside the solve's context), so it is the cheaper values-only trace.
-    @jax.custom_vjp
-    def measured_targets(x):
-        return targets_only(x)
+        @jax.custom_vjp
+        def measured(x):
+            return targets_only(x)
 
-    def _fwd(x):
-        return targets_vg(x)
+        measured.defvjp(targets_vg, lambda jac, ct: (ct @ jac,))
+        return measured
 
-    def _bwd(jac, ct):
-        return (ct @ jac,)
+    def residual_fn(self):
+        """r(x; target, τ) of the module docstring, with the measured values as aux (the solution
+        carries them at its x, so the result needs no second evaluation)."""
+        measured = self.measured_targets()
 
-    measured_targets.defvjp(_fwd, _bwd)
+        def residual(x, args):
+            target, tol = args
+            values = measured(x)
+            return jnp.concatenate([(values - target) / tol, x * self.sqrt_w]), values
 
-    def residual(x, args):
-        target, tol = args
-        values = measured_targets(x)
-        # The measured values ride along as aux: the solution carries them at its x, so the
-        # result needs no second evaluation.
-        return jnp.concatenate([(values - target) / tol, x * sqrt_w]), values
+        return residual
 
-    def full_body(x):
-        v = (offset_j + x @ rows_j).reshape(n_vert, 3)
-        return v.at[:, 1].add(-jnp.min(v[soles, 1]))  # standing on y = 0, as generate()
-
-    @jax.jit
-    def core(target, tol):
-        x0 = jnp.zeros(n_par + k_res, dt)
+    def solve(self, residual, target, tol):
+        """One person's fit: (vertices, f, b, achieved, success, steps, ‖z‖, x, J)."""
+        dt = self.settings.dtype
+        x0 = jnp.zeros(self.n_par + self.settings.n_residual, dt)
         target, tol = target.astype(dt), tol.astype(dt)
         sol = optx.least_squares(
             residual,
-            solver,
+            self.settings.solver,
             x0,
             args=(target, tol),
             has_aux=True,
-            max_steps=max_steps,
+            max_steps=self.settings.max_steps,
             throw=False,
             options={"jac": "bwd"},
         )
         x = sol.value
-        v = full_body(x)
-        f = jnp.asarray(fbar, dt) + jnp.asarray(chol, dt) @ x[:n_par]
-        # The values the solve measured at x: measure() of the returned body, to rounding
-        # (the same functions on the vertices they read; tests/test_fitting.py checks both).
-        achieved = sol.aux
+        f = self.fbar + self.chol @ x[: self.n_par]
         ok = sol.result == optx.RESULTS.successful
-        b = x[n_par:] * jnp.asarray(sigma_b, dt)
-        jac = _last_jacobian(sol) if unstated else jnp.zeros((0, x.size), dt)
+        b = x[self.n_par :] * self.sigma_b
+        jac = last_jacobian(sol) if self.unstated else jnp.zeros((0, x.size), dt)
         if jac is None:  # a solver that keeps no Jacobian of its last step
             jac = jax.jacrev(lambda y: residual(y, (target, tol))[0])(x)
-        return v, f, b, achieved, ok, sol.stats["num_steps"], jnp.linalg.norm(x[:n_par]), x, jac
+        # sol.aux: the values the solve measured at x, measure() of the returned body to rounding.
+        return self.full_body(x), f, b, sol.aux, ok, sol.stats["num_steps"], jnp.linalg.norm(x[: self.n_par]), x, jac
 
-    def spread(x, jac):
-        # σ_u² = g_uᵀ (JᵀJ)⁻¹ g_u = ‖R⁻ᵀ g_u‖² with J = QR. JᵀJ ⪰ w·I (the prior rows), so
-        # it is invertible, but in float32 its condition (~1e5: targets weigh 1/τ = 1000/m)
-        # made a pseudo-inverse drop the prior's eigenvalues as noise and report
-        # uncertainties 100x too small; R has the square root of that condition.
-        pred, g = values_and_gradients(x, unstated)
-        jac = jac.at[jac.shape[0] - k_res :].multiply(b_rows_scale[:, None])
+    def spread(self, x, jac):
+        """The unstated measurements at x and their Gauss–Newton sd σ_u = ‖R⁻ᵀ g_u‖ (J = QR).
+
+        JᵀJ ⪰ w·I (the prior rows), so it is invertible, but in float32 its condition (~1e5:
+        targets weigh 1/τ = 1000/m) makes a pseudo-inverse drop the prior's eigenvalues as
+        noise; R has the square root of that condition.
+        """
+        pred, g = self.values_and_gradients(x, self.unstated)
+        k_res = self.settings.n_residual
+        jac = jac.at[jac.shape[0] - k_res :].multiply(self.b_rows_scale[:, None])
         r = jnp.linalg.qr(jac, mode="r")
         sd = jnp.linalg.norm(jax.scipy.linalg.solve_triangular(r, g.T, trans="T", lower=False), axis=0)
         return pred, sd
 
-    # A chunk of people is solved one after another (``lax.map``) on a CPU, and vmapped on an
-    # accelerator. A vmapped solve steps until its slowest person has converged: on 2 CPU
-    # cores that cost more than it saved (measured on stature + chest + waist + hip, 32
-    # people: vmapped 79 ms per person, one after another 36 ms; most converge in 4-7 steps,
-    # a few take 15-20). The predictions go one after another on a CPU too: vmapped, each
-    # section's lax.cond between slot counts (measurements._fewer_slots_first) runs both branches.
+
+def _programs(model: SpringModel, names: tuple, unstated: tuple, settings: _Settings) -> _Programs:
+    """The compiled programs of one :class:`_FitProblem`.
+
+    A chunk of people is solved one after another (``lax.map``) on a CPU, and vmapped on an
+    accelerator: a vmapped solve steps until its slowest person has converged, which on a
+    CPU costs more than it saves. The predictions go one after another on a CPU too: vmapped,
+    each section's ``lax.cond`` between slot counts runs both branches.
+    """
+    problem = _FitProblem(model, names, unstated, settings)
+    residual = problem.residual_fn()
+    core = jax.jit(lambda target, tol: problem.solve(residual, target, tol))
     size = None if jax.default_backend() == "cpu" else _CHUNK
 
     def batch_of_one(*outs):
         return jax.tree_util.tree_map(lambda y: y[None], outs)
 
-    programs = _Programs(
+    return _Programs(
         core=core,
         one=jax.jit(lambda t, tol: batch_of_one(*core(t[0], tol))),
         chunk=jax.jit(lambda t, tol: jax.lax.map(lambda ti: core(ti, tol), t, batch_size=size)),
-        spread_one=jax.jit(lambda x, jac: batch_of_one(*spread(x[0], jac[0]))),
-        spread_chunk=jax.jit(lambda x, jac: jax.lax.map(lambda a: spread(*a), (x, jac), batch_size=size)),
+        spread_one=jax.jit(lambda x, jac: batch_of_one(*problem.spread(x[0], jac[0]))),
+        spread_chunk=jax.jit(lambda x, jac: jax.lax.map(lambda a: problem.spread(*a), (x, jac), batch_size=size)),
+        max_steps=settings.max_steps,
     )
-    return _CORES.put(key, model, programs)

@@ -24,11 +24,14 @@ major 3×3 per face), fᵢ ∈ R^L its semantic parameters, x = [f; 1] ∈ R^{L+
 import hashlib
 from functools import cache
 
+import igl
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import assets
 from .measurements import SEMANTIC_PARAMETERS
+from .store import FileCache
 from .template import Template
 
 __all__ = [
@@ -155,42 +158,31 @@ def _template_key(template: Template) -> str:
     return h.hexdigest()[:16]
 
 
+_GEODESIC_CACHE = FileCache(assets.cache_dir, "geodesics")
+
+
 @cache
 def part_centre_distances(template: Template) -> np.ndarray:
     """(16, V) exact geodesic distances from each part's centre vertex C_j to every vertex.
 
-    C_j is the template vertex nearest the centroid of part j. Computed with libigl (about
-    1.5 s per part) and cached on disk in the springjax cache, keyed by the template.
+    C_j is the template vertex nearest the centroid of part j. Computed with libigl's exact
+    geodesics and kept in the springjax cache, keyed by the template.
     """
-    import igl
 
-    from . import assets
-    from .io import atomic_write_bytes
+    def build() -> dict[str, np.ndarray]:
+        v = np.asarray(template.vertices, dtype=np.float64)
+        f = np.asarray(template.faces, dtype=np.int64)
+        rows = []
+        for j in range(len(template.part_names)):
+            idx = np.flatnonzero(template.vertex_parts == j)
+            centre = idx[np.argmin(np.linalg.norm(v[idx] - v[idx].mean(axis=0), axis=1))]
+            vt = np.arange(len(v), dtype=np.int64)
+            rows.append(igl.exact_geodesic(v, f, VS=np.array([centre], np.int64), VT=vt))
+        return {"distances": np.stack(rows)}
 
-    path = assets.cache_dir() / f"geodesics-{_template_key(template)}.npy"
-    try:
-        d = np.load(path)
-        if d.shape == (len(template.part_names), template.n_vertices):
-            return d
-    except (OSError, ValueError):
-        pass
-    v = np.asarray(template.vertices, dtype=np.float64)
-    f = np.asarray(template.faces, dtype=np.int64)
-    rows = []
-    for j in range(len(template.part_names)):
-        idx = np.flatnonzero(template.vertex_parts == j)
-        centre = idx[np.argmin(np.linalg.norm(v[idx] - v[idx].mean(axis=0), axis=1))]
-        rows.append(igl.exact_geodesic(v, f, VS=np.array([centre], np.int64), VT=np.arange(len(v), dtype=np.int64)))
-    d = np.stack(rows)
-    import io as _io
-
-    buf = _io.BytesIO()
-    np.save(buf, d)
-    try:
-        atomic_write_bytes(path, buf.getvalue())
-    except OSError:
-        pass
-    return d
+    shape = (len(template.part_names), template.n_vertices)
+    arrays = _GEODESIC_CACHE.get(_template_key(template), build, valid=lambda a: a["distances"].shape == shape)
+    return arrays["distances"]
 
 
 def geodesic_mask(template: Template, epsilon: float = 0.25, parameters=SEMANTIC_PARAMETERS) -> np.ndarray:

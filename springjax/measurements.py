@@ -46,23 +46,25 @@ import dataclasses
 import difflib
 import functools
 from collections.abc import Callable, Sequence
-from functools import cache
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from . import mesh
-from ._limits import map_pressure
+from ._limits import SETUPS
 from ._threads import run_calls
 from ._typing import AnyArray
 from .template import Template, load_template
+from .units import body_height_hint
 
 __all__ = [
     "MEASUREMENTS",
     "SEMANTIC_PARAMETERS",
     "TAPE_MEASURES",
     "Measurement",
+    "Measurer",
     "edge_neighbours",
     "measure",
     "measurement_names",
@@ -135,7 +137,6 @@ def _m(name, kind, parts, definition, landmarks=(), plane=None, sweep=None, alia
     )
 
 
-L, R = "_l", "_r"
 TORSO = ("upper_torso", "lower_torso")
 
 # The paper's Table I, in its order (L = 23). "check circumference" (21) is read as the
@@ -572,7 +573,8 @@ def section_extents(
     out = _fewer_slots_first(extents, n_cross, expected_crossings, max_crossings, len(edges))
     # More crossings than slots would lose hull points, so the result turns NaN instead.
     nan = jnp.asarray(jnp.nan, dtype=out[0].dtype)
-    return tuple(jnp.where(n_cross > max_crossings, nan, x) for x in out)
+    perimeter, breadth, depth = (jnp.where(n_cross > max_crossings, nan, x) for x in out)
+    return perimeter, breadth, depth
 
 
 def _crossings(vertices, edges, origin, normal):
@@ -634,9 +636,7 @@ def _first_crossings(crosses: jax.Array, slots: int, block: int = 48) -> jax.Arr
     Each crossing edge's rank among the crossing edges goes to that slot. The ranks are a
     prefix count by blocks, two small triangular matrix products: XLA's cumulative sum on a
     CPU is a reduce-window, and ``lax.top_k`` of the crossing flags a partial sort per
-    plane; both took 2-3x as long (2,000 candidates: 33 µs a plane by top_k; the 9 planes of
-    the maximum hip 0.23 ms, 0.10 this way). Counts are integers below 2²⁴, so exact in
-    float32 at full precision.
+    plane, both slower. Counts are integers below 2²⁴, so exact in float32 at full precision.
     """
     n = crosses.shape[0]
     x = jnp.pad(crosses.astype(jnp.float32), (0, -n % block)).reshape(-1, block)
@@ -751,7 +751,7 @@ def _hull_perimeter(q, crosses, n_directions):
 
 # Candidate edges of a section are those of its parts within this distance of the plane(s)
 # on the template (or crossing them). Planes are placed by landmarks, so on a body in
-# correspondence they cut close to the same ring of edges; 4 cm is several rings of slack.
+# correspondence they cut close to the same ring of edges; 12 cm is several rings of slack.
 # The trimesh reference, which slices the whole parts, checks that nothing is lost.
 SECTION_BAND = 0.12
 
@@ -809,6 +809,8 @@ def _planes(lm: list, m: Measurement, xp) -> list[tuple]:
 
     ``lm`` holds the positions of ``m.landmarks``; ``xp`` is ``numpy`` or ``jax.numpy``.
     """
+    if m.plane is None:
+        raise ValueError(f"{m.name} is not a section measurement: it has no plane")
     mode, frac = m.plane
     fracs = [frac] if m.sweep is None else [float(x) for x in np.linspace(*m.sweep)]  # weak-typed scalars
     if mode == "horizontal" and len(lm) == 1 and m.sweep is not None:
@@ -856,8 +858,13 @@ class _Compiled:
     section_neighbours: dict[tuple, np.ndarray | None] = dataclasses.field(default_factory=dict)
 
 
-@cache
 def _compiled(template: Template) -> _Compiled:
+    """The index arrays of every measurement on ``template``, built once per template and kept
+    in :data:`springjax._limits.SETUPS`."""
+    return SETUPS.get("indices", template, None, lambda: _build_indices(template))
+
+
+def _build_indices(template: Template) -> _Compiled:
     v = np.asarray(template.vertices, dtype=np.float64)
     edges, slots, neighbours = {}, {}, {}
     for m in MEASUREMENTS.values():
@@ -915,7 +922,8 @@ def _section(v, m: Measurement, c: _Compiled):
 
     per = _fewer_slots_first(perimeters, counts, slots, MAX_CROSSINGS, len(edges))
     best = jnp.argmax(jnp.where(counts > MAX_CROSSINGS, jnp.inf, per))  # an overflow wins: NaN
-    return extents(v, edges, *(x[best] for x in stacked))
+    origin, normal, reference = (x[best] for x in stacked)
+    return extents(v, edges, origin, normal, reference)
 
 
 def _evaluate_one(v, m: Measurement, c: _Compiled, density, sections: dict):
@@ -980,8 +988,10 @@ def restricted_evaluator(
         ``one(v_sub, density)`` → (len(names),) array for ``v_sub = vertices[index]``.
 
     Example:
-        >>> index, one = restricted_evaluator(["stature"], template, soles)
-        >>> one(vertices[index], 1000.0)  # same as measure(vertices, "stature"), floor on the soles
+        >>> t = load_template()
+        >>> index, one = restricted_evaluator(["stature"], t, t.floor_vertices)
+        >>> abs(float(one(jnp.asarray(t.vertices[index]), 1000.0)[0]) - t.stature) < 1e-6
+        True
     """
     canon = resolve_names(list(names))
     c = _compiled(template)
@@ -1015,25 +1025,10 @@ def restricted_evaluator(
 
 
 # A compiled measurement program is specialised to its batch size, and each costs seconds to
-# compile (5.5 s for the tape set on 2 cores) and ~1,300 memory maps of machine code (Linux
-# allows a process 65,530 by default; past that XLA aborts the process, see _limits.py). So
-# bodies go through in chunks of MEASURE_CHUNK and a last, smaller chunk is padded to a power
-# of two: any number of bodies needs at most 7 programs per name set; the least recently used
-# sets are dropped, and all of them when the process runs short of maps.
+# compile and ~1,300 memory maps of machine code (see springjax._limits). So bodies go through
+# in chunks of MEASURE_CHUNK and a last, smaller chunk is padded to a power of two: any number
+# of bodies needs at most 7 programs per set-up.
 MEASURE_CHUNK = 64
-
-
-@functools.lru_cache(maxsize=8)
-def _measure_fn(names: tuple[str, ...], template: Template):
-    one = _evaluator(names, _compiled(template))
-
-    def batched(flat, density):
-        # Bodies go through in small groups (lax.map) so memory stays bounded for any batch.
-        return jax.lax.map(lambda x: one(x, density), flat, batch_size=8)
-
-    # Compiled once per (names, template) and batch shape; lax.map outside jit would re-trace
-    # and recompile on every call (measured: 560 ms per body instead of a few).
-    return jax.jit(batched)
 
 
 def _in_chunks(fn, flat: jax.Array, density: jax.Array) -> jax.Array:
@@ -1070,19 +1065,89 @@ def _check(vertices, template: Template):
     height = v[..., 1].max(axis=-1) - v[..., 1].min(axis=-1)
     if (height > 3.0).any() or (height < 0.3).any():
         bad = float(np.ravel(height)[np.argmax(np.abs(np.log(np.ravel(height) / 1.7)))])
-        unit = " (millimetres? springjax works in metres: divide by 1000)" if bad > 500 else ""
-        unit = unit or (" (centimetres? divide by 100)" if bad > 30 else "")
-        raise ValueError(f"a body is {bad:g} tall, which looks like the wrong unit{unit}; expected metres")
+        raise ValueError(
+            f"a body is {bad:g} tall, which looks like the wrong unit{body_height_hint(bad)}; expected metres"
+        )
+
+
+class Measurer:
+    """Measurements of bodies in correspondence with one template, set up once and then called.
+
+    Set-up resolves the names, builds the index arrays the measurements read (each section's
+    candidate edges, the landmarks) and one jit-compiled program over a chunk of bodies; each
+    call then validates the bodies and runs that program (compiled once per chunk size). The
+    definitions are :data:`MEASUREMENTS`' (see the module docstring for the equations).
+    :func:`measure` is the one-shot form; keep a ``Measurer`` to measure many batches.
+
+    Args:
+        template: the template the bodies correspond to (the default template).
+        names: measurement names or aliases; all of them by default.
+
+    Example:
+        >>> measurer = Measurer(load_template(), ["stature", "waist"])
+        >>> measurer.names
+        ('stature', 'natural_waist_circumference')
+        >>> m = measurer(load_template().vertices)
+        >>> round(float(m["stature"]), 2)
+        1.67
+    """
+
+    def __init__(self, template: Template | None = None, names: str | Sequence[str] | None = None):
+        self.template = template or load_template()
+        self.names = resolve_names(names)
+        one = _evaluator(self.names, _compiled(self.template))
+
+        def batched(flat, density):
+            # Bodies go through in small groups (lax.map) so memory stays bounded for any batch.
+            return jax.lax.map(lambda x: one(x, density), flat, batch_size=8)
+
+        # lax.map outside jit would re-trace and recompile on every call.
+        self.program = jax.jit(batched)
+
+    def __call__(
+        self, vertices: Float[AnyArray, "*batch V 3"], *, density: float | int = DEFAULT_DENSITY
+    ) -> dict[str, Float[Array, "*batch"]]:
+        """``{name: (…) array}`` in metres (weight in kilograms), in :attr:`names` order.
+
+        Args:
+            vertices: (…, V, 3) bodies in metres; any leading batch dimensions.
+            density: body density for ``weight``, kg/m³.
+
+        Raises:
+            ValueError: wrong shape, NaN, a unit that looks wrong, a density out of range, or
+                a section the body makes undefined.
+        """
+        t = self.template
+        _check(vertices, t)
+        if not 100 <= float(density) <= 5000:
+            raise ValueError(f"density must be in kg/m³ (a body is about 1000), got {density}")
+        v = jnp.asarray(vertices)
+        if not jnp.issubdtype(v.dtype, jnp.floating):
+            v = v.astype(jnp.float32)
+        d = jnp.asarray(density, dtype=v.dtype)
+        lead = v.shape[:-2]
+        flat = v.reshape(-1, t.n_vertices, 3)
+        vals = _in_chunks(self.program, flat, d).reshape(*lead, len(self.names))
+        if not isinstance(vals, jax.core.Tracer) and bool(jnp.isnan(vals).any()):
+            bad = [n for i, n in enumerate(self.names) if bool(jnp.isnan(vals[..., i]).any())]
+            raise ValueError(
+                f"measurements {bad} are undefined on this body: a cutting plane crossed more edges than "
+                "springjax allows for a section; is the body in correspondence with the template?"
+            )
+        return {n: vals[..., i] for i, n in enumerate(self.names)}
 
 
 def measure(
-    vertices: AnyArray,
+    vertices: Float[AnyArray, "*batch V 3"],
     names: str | Sequence[str] | None = None,
     *,
     density: float | int = DEFAULT_DENSITY,
     template: Template | None = None,
-) -> dict[str, jax.Array]:
-    """Measure bodies in correspondence with the template.
+) -> dict[str, Float[Array, "*batch"]]:
+    """Measure bodies in correspondence with the template: the one-shot form of :class:`Measurer`.
+
+    The set-up for ``(template, names)`` is kept in :data:`springjax._limits.SETUPS`, so calling
+    this again with the same names runs the compiled program instead of compiling it again.
 
     Args:
         vertices: (…, V, 3) in metres; any leading batch dimensions.
@@ -1097,31 +1162,11 @@ def measure(
         ValueError: wrong shape, NaN, a unit that looks wrong, unknown names.
 
     Example:
-        >>> m = measure(pop.vertices, ["stature", "waist"])
-        >>> m["natural_waist_circumference"].shape
-        (3000,)
+        >>> m = measure(load_template().vertices, ["stature", "waist"])
+        >>> sorted(m)
+        ['natural_waist_circumference', 'stature']
     """
     t = template or load_template()
-    _check(vertices, t)
-    if not 100 <= float(density) <= 5000:
-        raise ValueError(f"density must be in kg/m³ (a body is about 1000), got {density}")
     canon = resolve_names(names)
-    v = jnp.asarray(vertices)
-    if not jnp.issubdtype(v.dtype, jnp.floating):
-        v = v.astype(jnp.float32)
-    misses = _measure_fn.cache_info().misses
-    fn = _measure_fn(canon, t)
-    if _measure_fn.cache_info().misses > misses and map_pressure():  # a new program: make room
-        _measure_fn.cache_clear()
-        fn = _measure_fn(canon, t)
-    d = jnp.asarray(density, dtype=v.dtype)
-    lead = v.shape[:-2]
-    flat = v.reshape(-1, t.n_vertices, 3)
-    vals = _in_chunks(fn, flat, d).reshape(*lead, len(canon))
-    if not isinstance(vals, jax.core.Tracer) and bool(jnp.isnan(vals).any()):
-        bad = [n for i, n in enumerate(canon) if bool(jnp.isnan(vals[..., i]).any())]
-        raise ValueError(
-            f"measurements {bad} are undefined on this body: a cutting plane crossed more edges than "
-            "springjax allows for a section; is the body in correspondence with the template?"
-        )
-    return {n: vals[..., i] for i, n in enumerate(canon)}
+    measurer = SETUPS.get("measure", t, canon, lambda: Measurer(t, canon))
+    return measurer(vertices, density=density)

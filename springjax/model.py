@@ -14,12 +14,7 @@ Generated bodies are placed on the floor (lowest vertex at y = 0), like the trai
 """
 
 import dataclasses
-import functools
-import hashlib
-import io
-import json
 import time
-import zipfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -27,11 +22,16 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
-from . import mapping
-from .deformation import PoissonSolver, collapse_linear, deformation_matrices
-from .io import atomic_write_bytes
+from . import assets, mapping
+from ._typing import AnyArray
+from .dataset import load_dataset
+from .deformation import PoissonSolver, collapse_linear, deformation_matrices, evaluate_collapsed
+from .errors import ModelError
 from .measurements import SEMANTIC_PARAMETERS, measure, resolve_names
+from .population import sample_population
+from .store import read_versioned, write_versioned
 from .template import Template, load_template
 
 __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_model"]
@@ -40,10 +40,6 @@ __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_mo
 # (measurements.Measurement.pieces), so the semantic parameters a model was trained on changed.
 # 4: the neck circumference is cut across the neck's middle, no longer horizontally (same reason).
 MODEL_FORMAT_VERSION = 4
-
-
-class ModelError(ValueError):
-    """A model file is missing, damaged, from another version, or for another template."""
 
 
 class SpringModel(eqx.Module):
@@ -80,55 +76,78 @@ class SpringModel(eqx.Module):
 
     # ---- use -------------------------------------------------------------------------------
 
-    def generate(self, parameters, *, mapping: str = "local") -> jax.Array:
+    def generate(
+        self, parameters: Float[AnyArray, "*batch L"], *, mapping: str = "local"
+    ) -> Float[Array, "*batch V 3"]:
         """Vertices (…, V, 3) for semantic parameters (…, L), metres, standing on y = 0.
 
         Args:
             parameters: (…, L) values in metres, in :attr:`parameter_names` order.
             mapping: ``"local"`` (the paper's local mapping) or ``"global"``.
         """
-        basis, offset = self._maps(mapping)
+        basis, offset = self.linear_map(mapping)
         f = jnp.asarray(parameters)
         if f.shape[-1:] != (len(self.parameter_names),):
             raise ValueError(f"parameters must end in {len(self.parameter_names)} values, got shape {f.shape}")
         return self._decode(f, basis, offset)
 
-    def generate_pca(self, coefficients) -> jax.Array:
+    def generate_pca(self, coefficients: Float[AnyArray, "*batch K"]) -> Float[Array, "*batch V 3"]:
         """Vertices (…, V, 3) for PCA coefficients (…, k) (standing on y = 0)."""
         return self._decode(jnp.asarray(coefficients), self.pca_basis, self.pca_offset)
 
     def _decode(self, f, basis, offset):
-        """(f @ B + c), put on the floor, as one matrix product.
+        """(f @ B + c) put on the floor (its lowest vertex at y = 0), by :func:`evaluate_collapsed`.
 
         The lowest vertex is a sole vertex, so the floor height comes from a small product over
-        those columns first; the full product then takes [f, 1, −floor] @ [B; c; e_y] (e_y: 1 at
-        every y coordinate), writing the (… × 3V) result once instead of in three passes
-        (for batches: 1,000 bodies 145 → 49 ms; a single body takes the plain product).
+        those columns first. For a batch the floor shift rides in the same product,
+        [f, −floor] @ [B; e_y] + c (e_y: 1 at every y coordinate), writing the (… × 3V) result
+        once instead of twice; a single body takes the plain product and a shift.
         """
         f = f.astype(basis.dtype)  # the model is float32; mixing dtypes is an error under strict promotion
-        soles = self._sole_columns()
+        soles = self.floor_columns
         floor = jnp.min(f @ basis[:, soles] + offset[soles], axis=-1)
         ey = jnp.zeros_like(offset).at[1::3].set(1.0)
         if f.ndim == 1:  # one body: building the augmented matrix would cost more than it saves
-            return (f @ basis + offset - floor * ey).reshape(-1, 3)
-        lead = f.shape[:-1]
-        flat = f.reshape(-1, f.shape[-1]).astype(basis.dtype)
-        x = jnp.concatenate([flat, jnp.ones_like(flat[:, :1]), -floor.reshape(-1, 1).astype(basis.dtype)], axis=1)
-        out = x @ jnp.concatenate([basis, offset[None], ey[None]], axis=0)
-        return out.reshape(*lead, -1, 3)
+            return evaluate_collapsed(basis, offset, f) - (floor * ey).reshape(-1, 3)
+        return evaluate_collapsed(
+            jnp.concatenate([basis, ey[None]]), offset, jnp.concatenate([f, -floor[..., None]], -1)
+        )
 
-    def _sole_columns(self) -> np.ndarray:
-        """y-coordinate columns of the vertices that can be lowest (the soles and the toes)."""
-        return _sole_columns(self.template)
+    @property
+    def floor_columns(self) -> np.ndarray:
+        """Columns of the y coordinates of the vertices that can be a body's lowest
+        (:attr:`springjax.Template.floor_vertices`), in the flattened (3V,) vertex order."""
+        return 3 * self.template.floor_vertices + 1
 
-    def parameters_from_dict(self, values: dict[str, float], base=None) -> jax.Array:
+    def linear_map(self, mapping: str = "local") -> tuple[Float[Array, "L V3"], Float[Array, " V3"]]:
+        """The collapsed mapping ``(B, c)``: a body's vertices are ``(f @ B + c).reshape(V, 3)``
+        before :meth:`generate` puts it on the floor.
+
+        Args:
+            mapping: ``"local"`` (the paper's local mapping) or ``"global"``.
+        """
+        if mapping == "local":
+            return self.local_basis, self.local_offset
+        if mapping == "global":
+            return self.global_basis, self.global_offset
+        raise ValueError(f"mapping must be 'local' or 'global', got {mapping!r}")
+
+    def parameters_from_dict(
+        self, values: dict[str, float], base: Float[AnyArray, "*batch L"] | None = None
+    ) -> Float[Array, "*batch L"]:
         """A parameter vector: ``base`` (default :attr:`mean_parameters`) with ``values`` set."""
         f = jnp.asarray(self.mean_parameters if base is None else base)
         for name, val in values.items():
             f = f.at[..., self._index(name)].set(val)
         return f
 
-    def reshape(self, parameters=None, changes: dict[str, float] | None = None, *, mapping: str = "local") -> jax.Array:
+    def reshape(
+        self,
+        parameters: Float[AnyArray, "*batch L"] | None = None,
+        changes: dict[str, float] | None = None,
+        *,
+        mapping: str = "local",
+    ) -> Float[Array, "*batch V 3"]:
         """Regenerate a body with some semantic parameters changed by the given amounts.
 
         Args:
@@ -143,7 +162,7 @@ class SpringModel(eqx.Module):
             delta = delta.at[..., self._index(name)].add(val)
         return self.generate(f + delta, mapping=mapping)
 
-    def measure(self, vertices) -> jax.Array:
+    def measure(self, vertices: Float[AnyArray, "*batch V 3"]) -> Float[Array, "*batch L"]:
         """The L semantic parameters (…, L) of bodies (…, V, 3), in :attr:`parameter_names` order."""
         m = measure(vertices, self.parameter_names, template=self.template)
         return jnp.stack([m[n] for n in self.parameter_names], axis=-1)
@@ -155,13 +174,6 @@ class SpringModel(eqx.Module):
                 f"{name!r} is not one of this model's semantic parameters: {', '.join(self.parameter_names)}"
             )
         return self.parameter_names.index(canon)
-
-    def _maps(self, mapping_name: str):
-        if mapping_name == "local":
-            return self.local_basis, self.local_offset
-        if mapping_name == "global":
-            return self.global_basis, self.global_offset
-        raise ValueError(f"mapping must be 'local' or 'global', got {mapping_name!r}")
 
     # ---- training ------------------------------------------------------------------------------
 
@@ -187,7 +199,7 @@ class SpringModel(eqx.Module):
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         report = {}
         for name in ("global", "local"):
-            basis, offset = self._maps(name)
+            basis, offset = self.linear_map(name)
             jac = jax.jacfwd(lambda f, b=basis, c=offset: self.measure(((f @ b) + c).reshape(-1, 3)))(fbar)
             cond = float(np.linalg.cond(np.asarray(jac, dtype=np.float64)))
             err = float(jnp.abs(jac - jnp.eye(len(fbar), dtype=jac.dtype)).max())
@@ -227,9 +239,7 @@ class SpringModel(eqx.Module):
         t = template or load_template()
         say = on_progress or (lambda msg: None)
         if isinstance(bodies, str | Path):
-            from .dataset import load_dataset
-
-            bodies = load_dataset(bodies)[0]
+            bodies = load_dataset(bodies)
         verts = np.asarray(getattr(bodies, "vertices", bodies), dtype=np.float32)
         if verts.ndim != 3 or verts.shape[1:] != (t.n_vertices, 3):
             raise ValueError(f"bodies must be (n, {t.n_vertices}, 3), got {verts.shape}")
@@ -323,56 +333,37 @@ class SpringModel(eqx.Module):
     def save(self, path: str | Path) -> Path:
         """Write the model as a versioned ``.npz`` (atomically; arrays hashed)."""
         arrays = {k: np.asarray(getattr(self, k)) for k in self._ARRAYS}
-        digest = hashlib.sha256(b"".join(np.ascontiguousarray(arrays[k]).tobytes() for k in self._ARRAYS))
         meta = {
             "format": "springjax-model",
             "version": MODEL_FORMAT_VERSION,
             "parameter_names": list(self.parameter_names),
             "n_vertices": self.template.n_vertices,
             "info": self.info,
-            "sha256": digest.hexdigest(),
         }
-        buf = io.BytesIO()
-        np.savez(buf, meta=np.array(json.dumps(meta)), **arrays)
-        return atomic_write_bytes(path, buf.getvalue())
+        return write_versioned(path, arrays, meta, hashed=self._ARRAYS, hash_key="sha256")
 
     @classmethod
     def load(cls, path: str | Path, *, template: Template | None = None) -> "SpringModel":
         """Read a model written by :meth:`save`, checking format, version, shapes and hash."""
-        path = Path(path)
-        if not path.is_file():
-            raise ModelError(f"no model file at {path}; train one with `springjax train --out {path}`")
-        try:
-            with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
-                meta = json.loads(str(z["meta"]))
-                arrays = {k: z[k] for k in cls._ARRAYS}
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
-            raise ModelError(f"{path} is not a readable springjax model (damaged?): {err}") from err
-        if meta.get("format") != "springjax-model" or meta.get("version") != MODEL_FORMAT_VERSION:
-            raise ModelError(
-                f"{path} is model format {meta.get('format')!r} version {meta.get('version')}; this springjax "
-                f"reads version {MODEL_FORMAT_VERSION}. Retrain it with `springjax train`."
-            )
+        meta, arrays = read_versioned(
+            path,
+            format="springjax-model",
+            version=MODEL_FORMAT_VERSION,
+            error=ModelError,
+            what="springjax model (damaged?)",
+            missing="no model file at {path}; train one with `springjax train --out {path}`",
+            outdated="Retrain it with `springjax train`.",
+            hashed=cls._ARRAYS,
+        )
         t = template or load_template()
         if meta["n_vertices"] != t.n_vertices or arrays["local_basis"].shape[1] != 3 * t.n_vertices:
             raise ModelError(f"{path} was trained for a template of {meta['n_vertices']} vertices, not {t.n_vertices}")
-        digest = hashlib.sha256(b"".join(np.ascontiguousarray(arrays[k]).tobytes() for k in cls._ARRAYS))
-        if digest.hexdigest() != meta["sha256"]:
-            raise ModelError(f"{path}: array data does not match its recorded hash (damaged file)")
         return cls(
-            **{k: jnp.asarray(v) for k, v in arrays.items()},
+            **{k: jnp.asarray(arrays[k]) for k in cls._ARRAYS},
             parameter_names=tuple(meta["parameter_names"]),
             template=t,
             info=meta["info"],
         )
-
-
-@functools.cache
-def _sole_columns(t: Template) -> np.ndarray:
-    """Computed once per template: every eager ``generate`` call needs it."""
-    feet = np.flatnonzero(np.isin(t.vertex_parts, [t.part_index("foot_l"), t.part_index("foot_r")]))
-    low = feet[t.vertices[feet, 1] < 0.03]
-    return 3 * low + 1
 
 
 def load_default_model(
@@ -383,9 +374,6 @@ def load_default_model(
     The file lives in the springjax cache (``model-default-n{n}-s{seed}-v{version}.npz``);
     later calls load it in well under a second.
     """
-    from . import assets
-    from .population import sample_population
-
     path = assets.cache_dir() / f"model-default-n{n}-s{seed}-v{MODEL_FORMAT_VERSION}.npz"
     if path.is_file():
         try:

@@ -17,6 +17,7 @@ Files read:
 """
 
 import dataclasses
+import difflib
 import gzip
 import json
 from functools import cache
@@ -189,15 +190,13 @@ def load_target(name: str) -> Target:
     """Read one shape target by name, e.g. ``"legs/measure-calf-circ-incr"``.
 
     Raises:
-        KeyError: no target of that name; the message suggests the closest names.
+        ValueError: no target of that name; the message suggests the closest names.
     """
     names = list_targets()
     if name not in names:
-        import difflib
-
         close = difflib.get_close_matches(name, names, n=3, cutoff=0.5)
         hint = f" Did you mean {', '.join(close)}?" if close else ""
-        raise KeyError(f"No MakeHuman target named {name!r}.{hint}")
+        raise ValueError(f"No MakeHuman target named {name!r}.{hint}")
     target = parse_target(assets.read_bytes(f"targets/{name}.target.gz"), name)
     if target.indices.size and target.indices.max() >= BODY_VERTEX_COUNT + 10_000:
         raise assets.AssetError(f"target {name} indexes vertex {target.indices.max()}, beyond the mesh")

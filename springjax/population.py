@@ -34,13 +34,16 @@ Bodies are returned in metres, standing on the floor (lowest vertex at y = 0).
 """
 
 import dataclasses
+import difflib
+import hashlib
 import itertools
 from functools import cache
 
 import numpy as np
 import scipy.sparse as sp
 
-from . import mpfb
+from . import assets, mpfb
+from .store import FileCache
 from .template import Template, load_template
 
 __all__ = [
@@ -193,8 +196,7 @@ class BodyGenerator:
     The targets are held as one sparse CSR matrix T (targets × 3V, float32, metres). The
     product with the weights is done in chunks as a dense GEMM over the targets actually
     used, because the macro corners touch 99% of the vertices: densifying those rows costs
-    ~100 MB and turns a ~20 s sparse product for 3,000 bodies into ~2 s (measured by
-    ``benchmarks/population.py``).
+    ~100 MB and is many times faster than the sparse product (``benchmarks/population.py``).
     """
 
     def __init__(self, template: Template | None = None):
@@ -242,8 +244,6 @@ class BodyGenerator:
         names = self.edit_names
         for k, v in values.items():
             if k not in names:
-                import difflib
-
                 close = difflib.get_close_matches(k, names, n=3)
                 hint = f" Did you mean {', '.join(close)}?" if close else ""
                 raise ValueError(f"unknown edit {k!r}.{hint}")
@@ -284,39 +284,26 @@ def _build_target_matrix(names: tuple[str, ...], n_vertices: int) -> sp.csr_matr
     )
 
 
+_TARGET_CACHE = FileCache(assets.cache_dir, "targets")
+
+
 def _cached_target_matrix(names: tuple[str, ...], n_vertices: int) -> sp.csr_matrix:
     """The targets as CSR, read from (or written to) the springjax cache.
 
-    Parsing the ~700 gzip text files takes ~10 s; the cached matrix loads in well under one.
-    The cache file is keyed by the data wheel's hash and the list of target names, written
-    atomically, and rebuilt when it does not load or does not match.
+    Parsing the ~700 gzip text files is slow; the cached matrix loads in well under a second.
+    The cache file is keyed by the data wheel's hash and the list of target names, and rebuilt
+    when it does not load or does not match (:class:`springjax.store.FileCache`).
     """
-    import hashlib
-    import io as _io
-
-    from . import assets
-    from .io import atomic_write_bytes
-
     key = hashlib.sha256(
         "\n".join([assets.WHEEL_SHA256, str(_TARGET_CACHE_VERSION), str(n_vertices), *names]).encode()
     ).hexdigest()[:16]
-    path = assets.cache_dir() / f"targets-{key}.npz"
-    try:
-        with np.load(path) as z:
-            if str(z["key"]) == key:
-                m = sp.csr_matrix((z["data"], z["indices"], z["indptr"]), shape=tuple(z["shape"]))
-                if m.shape == (len(names), 3 * n_vertices):
-                    return m
-    except (OSError, KeyError, ValueError):
-        pass
-    m = _build_target_matrix(names, n_vertices)
-    buf = _io.BytesIO()
-    np.savez(buf, key=np.array(key), data=m.data, indices=m.indices, indptr=m.indptr, shape=np.array(m.shape))
-    try:
-        atomic_write_bytes(path, buf.getvalue())
-    except OSError:
-        pass  # an unwritable cache only costs the rebuild next time
-    return m
+
+    def build() -> dict[str, np.ndarray]:
+        m = _build_target_matrix(names, n_vertices)
+        return {"data": m.data, "indices": m.indices, "indptr": m.indptr, "shape": np.array(m.shape)}
+
+    a = _TARGET_CACHE.get(key, build, valid=lambda a: tuple(a["shape"]) == (len(names), 3 * n_vertices))
+    return sp.csr_matrix((a["data"], a["indices"], a["indptr"]), shape=tuple(int(x) for x in a["shape"]))
 
 
 @cache
@@ -417,7 +404,7 @@ def sample_parameters(
     ages = np.zeros(n)
     vertical = np.array([m.name.split("/")[1].startswith(_VERTICAL) or "-scale-vert" in m.name for m in modifiers])
     sd_per_edit = np.where(vertical, settings.vertical_edit_sd, settings.edit_sd)
-    sided = {}
+    sided: dict[str, list[int]] = {}
     for k, m in enumerate(modifiers):
         if m.name.endswith(("-l", "-r")):
             sided.setdefault(m.name[:-2], []).append(k)
@@ -454,7 +441,6 @@ def sample_population(
     seed: int = 0,
     start: int = 0,
     settings: SamplerSettings | None = None,
-    **overrides,
 ) -> Population:
     """Sample ``n`` adult bodies in correspondence with the template.
 
@@ -466,8 +452,8 @@ def sample_population(
         n: number of bodies (> 0).
         seed: the population's seed.
         start: index of the first body (the rows are bodies ``start … start + n − 1``).
-        settings: a :class:`SamplerSettings`; keyword ``overrides`` replace its fields
-            (e.g. ``sex="female"``, ``asymmetry_sd=0.1``).
+        settings: a :class:`SamplerSettings` (default: ``SamplerSettings()``), e.g.
+            ``SamplerSettings(sex="female", asymmetry_sd=0.1)``.
 
     Returns:
         A :class:`Population` (vertices (n, 13380, 3) float32, metres).
@@ -481,7 +467,7 @@ def sample_population(
         raise ValueError(f"n must be a positive integer, got {n!r}")
     if start < 0:
         raise ValueError(f"start must be >= 0, got {start}")
-    settings = dataclasses.replace(settings or SamplerSettings(), **overrides)
+    settings = settings or SamplerSettings()
     gen = load_generator()
     idx = np.arange(start, start + n)
     ph, ed, sex, ages = sample_parameters(idx, seed, settings, gen.modifiers)

@@ -44,11 +44,11 @@ nearest scan points (which averages scanner noise), n_i their mean normal.
 """
 
 import dataclasses
-import json
+import difflib
+import functools
 import os
 import time
-from collections.abc import Callable, Iterable, Mapping
-from pathlib import Path
+from collections.abc import Callable, Mapping
 
 import equinox as eqx
 import jax
@@ -56,16 +56,17 @@ import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
+from jaxtyping import Float
 from scipy.spatial import cKDTree
 
 from . import mesh
-from .io import atomic_write_bytes, write_mesh
+from ._typing import AnyArray
+from .errors import SolveError
 from .scans import Scan, read_scan
 from .template import Template
+from .units import length_factor
 
-__all__ = ["RegistrationResult", "RegistrationSettings", "register", "register_many"]
-
-_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+__all__ = ["RegistrationResult", "RegistrationSettings", "register"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,9 +135,16 @@ class RegistrationSettings:
             raise ValueError(f"neighbours must be >= 1, got {self.neighbours}")
 
 
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["vertices", "residuals", "data_driven", "coarse_vertices", "rotation", "translation"],
+    meta_fields=["scale", "success", "message", "stats", "seconds"],
+)
 @dataclasses.dataclass(frozen=True)
 class RegistrationResult:
     """The outcome of :func:`register` (NumPy arrays, metres, in the scan's frame and units).
+
+    A pytree (its arrays are the leaves), like :class:`springjax.FitResult`.
 
     Attributes:
         vertices: (V, 3) the registered template.
@@ -196,9 +204,7 @@ def _check_points(points: np.ndarray, units: str | None) -> tuple[np.ndarray, fl
             )
         scale = 1.0
     else:
-        if units not in _UNITS:
-            raise ValueError(f"units must be one of {sorted(_UNITS)}, got {units!r}")
-        scale = _UNITS[units]
+        scale = length_factor(units)
     points = points.astype(np.float64) * scale
     extent *= scale
     if not 0.5 < extent < 3.0:
@@ -314,8 +320,10 @@ def _coarse_residuals(unknowns, a: _CoarseTerms):
 
 @eqx.filter_jit
 def _coarse_solve(unknowns, terms: _CoarseTerms, full_basis, full_offset):
-    solver = optx.GaussNewton(rtol=1e-3, atol=1e-6, linear_solver=lx.Normal(lx.Cholesky()))
-    sol = optx.least_squares(_coarse_residuals, solver, unknowns, args=terms, max_steps=3, throw=False)
+    solver: optx.AbstractLeastSquaresSolver = optx.GaussNewton(
+        rtol=1e-3, atol=1e-6, linear_solver=lx.Normal(lx.Cholesky())
+    )
+    sol: optx.Solution = optx.least_squares(_coarse_residuals, solver, unknowns, args=terms, max_steps=3, throw=False)
     x = _coarse_vertices(sol.value, full_basis, full_offset, terms.std, terms.origin)
     return sol.value, x, sol.stats["num_steps"]
 
@@ -373,8 +381,7 @@ class _BlockJacobiNormalCG(lx.AbstractLinearSolver):
     """Preconditioned CG on the normal equations JᵀJ δ = Jᵀr of the free-form energy.
 
     JᵀJ is applied matrix-free through the Jacobian operator optimistix hands over (a JVP,
-    then its transpose: about 2.5 ms per product here for 160k unknowns; a hand-written
-    gather-based JᵀJ measured slower, 3.7 ms). The preconditioner is the exact inverse of
+    then its transpose; a hand-written gather-based JᵀJ was slower). The preconditioner is the exact inverse of
     JᵀJ's 12 × 12 diagonal blocks, built from the energy's terms:
 
         H_i = (α deg_i G² + β) I + (s_i I₃ + w_i n_i n_iᵀ) ⊗ ṽ_i ṽ_iᵀ,
@@ -464,8 +471,8 @@ def _free_solve(d, a: _FreeTerms, degree, rtol, max_steps):
         atol=1e-10,
         max_steps=max_steps,
     )
-    solver = optx.GaussNewton(rtol=1e-3, atol=1e-7, linear_solver=linear)
-    sol = optx.least_squares(_free_residuals, solver, d, args=a, max_steps=2, throw=False)
+    solver: optx.AbstractLeastSquaresSolver = optx.GaussNewton(rtol=1e-3, atol=1e-7, linear_solver=linear)
+    sol: optx.Solution = optx.least_squares(_free_residuals, solver, d, args=a, max_steps=2, throw=False)
     return sol.value, a.vertices(sol.value), sol.stats["num_steps"]
 
 
@@ -482,8 +489,6 @@ def _as_scan(scan) -> Scan:
 
 
 def _check_markers(template: Template, markers: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    import difflib
-
     out = {}
     for name, pos in markers.items():
         if name not in template.landmarks:
@@ -499,13 +504,14 @@ def _check_markers(template: Template, markers: Mapping[str, np.ndarray]) -> dic
 
 def register(
     template: Template,
-    scan: Scan | str | os.PathLike | np.ndarray,
+    scan: Scan | str | os.PathLike | Float[AnyArray, "P 3"],
     *,
     markers: Mapping[str, np.ndarray] | None = None,
     model=None,
     settings: RegistrationSettings | None = None,
     units: str | None = None,
     on_progress: Callable[[str], None] | None = None,
+    throw: bool = False,
 ) -> RegistrationResult:
     """Warp ``template`` onto ``scan`` (see the module docstring for the energy and stages).
 
@@ -520,14 +526,17 @@ def register(
         units: the scan's units when not metres (``"mm"``, ``"cm"``); a scan that looks like
             millimetres is an error unless this is given.
         on_progress: called with a short message per stage and round.
+        throw: raise :class:`springjax.SolveError` when the registration does not succeed, as
+            optimistix's ``throw=True`` does. By default the result says so instead
+            (``success`` and ``message``).
 
     Returns:
         A :class:`RegistrationResult` in the scan's frame (metres).
 
-    Example:
-        >>> res = register(load_template(), simulate_scan(body), model=load_default_model())
-        >>> res.success, float(np.mean(res.residuals)) < 0.002
-        (True, True)
+    Example::
+
+        res = register(load_template(), simulate_scan(body), model=load_default_model())
+        res.success, float(np.mean(res.residuals)) < 0.002  # (True, True)
     """
     t0 = time.perf_counter()
     if settings is None:
@@ -540,169 +549,34 @@ def register(
     for region in settings.data_free_regions:
         if region not in template.regions:
             raise ValueError(f"unknown template region {region!r}; known: {', '.join(sorted(template.regions))}")
-    stats: list[dict] = []
-
-    # Stage 1: rigid (or similarity) alignment, template frame -> scan frame.
-    tv = template.vertices.astype(np.float64)
-    if len(markers) >= 3:
-        names = sorted(markers)
-        src = tv[[template.landmarks[k] for k in names]]
-        dst = np.stack([markers[k] for k in names])
-        s, r, tr = _umeyama(src, dst, with_scale=model is None)
-    else:
-        # No markers: match centroids and heights (the scan is taken upright, Y up).
-        s = float(np.ptp(points[:, 1]) / np.ptp(tv[:, 1])) if model is None else 1.0
-        r, tr = np.eye(3), points.mean(0) - s * tv.mean(0)
-    inv = lambda p: ((p - tr) @ r) / s  # noqa: E731 - scan frame -> template frame
-
-    # The scan in the template frame: its spatial index, normals and hole boundaries.
-    ts = time.perf_counter()
-    local_points = inv(points)
-    tree = cKDTree(local_points)
-    normals = np.asarray(scan.normals, dtype=np.float64)
-    norm = np.linalg.norm(normals, axis=1)
-    estimated = not (np.isfinite(norm).all() and (norm > 0.5).all())
-    knn = None
-    if estimated or scan.faces is None:
-        _, knn = tree.query(local_points, k=16, workers=-1)
-    if estimated:
-        normals = _estimate_normals(local_points, knn)
-        _, near = cKDTree(tv).query(local_points, workers=-1)  # orient like the nearest template normal
-        normals[np.einsum("ij,ij->i", normals, template.vertex_normals[near]) < 0] *= -1
-    else:
-        normals = (normals / norm[:, None]) @ r
-    boundary = _boundary_points(local_points, normals, scan.faces, knn, settings.boundary_threshold)
-    local = _PreparedScan(local_points, normals, boundary, tree)
-    stats.append(
-        {
-            "stage": "scan",
-            "points": len(points),
-            "boundary_points": int(boundary.sum()),
-            "estimated_normals": bool(estimated),
-            "seconds": time.perf_counter() - ts,
-        }
-    )
-    marker_names = sorted(markers)
-    marker_idx = np.array([template.landmarks[k] for k in marker_names], dtype=np.int32)
-    marker_pos = np.stack([inv(markers[k]) for k in marker_names]) if markers else np.zeros((0, 3))
     eligible = np.ones(template.n_vertices, dtype=bool)
     for region in settings.data_free_regions:
         eligible[template.regions[region]] = False
-    if not markers:  # a few rigid ICP steps on the template
-        x = tv.copy()
-        for _ in range(5):
-            c, _n, w, _ = _correspond(x, template.vertex_normals, local, settings, eligible, 0.1)
-            if w.sum() < 3:
-                break
-            _s, r1, t1 = _umeyama(x[w > 0], c[w > 0], with_scale=False)
-            x = x @ r1.T + t1
-        base = x
-    else:
-        base = tv
+
+    # Stage 1: rigid (or similarity) alignment, template frame -> scan frame.
+    s, r, tr = _align(template, points, markers, with_scale=model is None)
+    inv = lambda p: ((p - tr) @ r) / s  # noqa: E731 - scan frame -> template frame
+    local, scan_stats = _prepare_scan(template, inv(points), scan, r, settings)
+    stats: list[dict] = [scan_stats]
+    marker_names = sorted(markers)
+    marker_idx = np.array([template.landmarks[k] for k in marker_names], dtype=np.int32)
+    marker_pos = np.stack([inv(markers[k]) for k in marker_names]) if markers else np.zeros((0, 3))
+    base = _rigid_icp(template, local, settings, eligible) if not markers else template.vertices.astype(np.float64)
     say("aligned")
 
     # Stage 2: coarse fit of the shape model.
-    f32 = jnp.float32
-
-    def scalar(value):
-        return jnp.asarray(value, f32)
-
-    faces = template.faces
     if model is not None:
-        ts = time.perf_counter()
-        sub = _coarse_subset(template, settings.coarse_vertices, marker_idx)
-        cols = (3 * sub[:, None] + np.arange(3)).ravel()
-        full_basis = jnp.asarray(model.pca_basis, dtype=f32)
-        full_offset = jnp.asarray(model.pca_offset, dtype=f32)
-        basis, offset = full_basis[:, cols], full_offset[cols]
-        std = jnp.asarray(model.pca_std, dtype=f32)
-        origin = jnp.asarray(tv.mean(0), dtype=f32)
-        sub_markers = jnp.asarray(np.searchsorted(sub, marker_idx).astype(np.int32))
-        # Unknowns: whitened PCA coefficients, rotation vector, translation (the PCA offset is
-        # the mean training body, standing in the template's frame).
-        unknowns = (jnp.zeros(basis.shape[0], f32), jnp.zeros(3, f32), jnp.zeros(3, f32))
-        x = np.asarray(full_offset.reshape(-1, 3), dtype=np.float64)
-        steps = 0
-        everywhere = np.ones(template.n_vertices, dtype=bool)
-        n_it = settings.coarse_iterations
-        for it in range(n_it + 1):
-            if it == 0:  # markers only: stature, limb lengths and pose before any closest point
-                c, n, w = x, mesh.vertex_normals(x, faces), np.zeros(template.n_vertices)
-            else:
-                frac = (it - 1) / max(n_it - 1, 1)
-                cut = settings.max_distance * (1 - frac) + settings.final_max_distance * frac
-                c, n, w, _ = _correspond(x, mesh.vertex_normals(x, faces), local, settings, everywhere, cut)
-            terms = _CoarseTerms(
-                basis, offset, std, origin, jnp.asarray(c[sub], f32), jnp.asarray(n[sub], f32),
-                jnp.asarray(w[sub], f32), sub_markers, jnp.asarray(marker_pos, f32), scalar(settings.point_weight),
-                scalar(settings.coarse_marker_weight), scalar(settings.prior_weight),
-            )  # fmt: skip
-            unknowns, xj, k = _coarse_solve(unknowns, terms, full_basis, full_offset)
-            x = np.asarray(xj, dtype=np.float64)
-            steps += int(k)
-        base = x
-        stats.append(
-            {
-                "stage": "coarse",
-                "iterations": settings.coarse_iterations,
-                "gauss_newton_steps": steps,
-                "data_fraction": float(w.mean()),
-                "seconds": time.perf_counter() - ts,
-            }
-        )
+        base, coarse_stats = _coarse_fit(template, model, local, marker_idx, marker_pos, settings)
+        stats.append(coarse_stats)
         say("shape model fitted")
 
     # Stage 3: free-form rounds.
-    e = mesh.edges(faces)
-    degree = jnp.asarray(np.bincount(e.ravel(), minlength=template.n_vertices), f32)
-    vt = np.concatenate([base - base.mean(0), np.ones((len(base), 1))], axis=1)
-    d = jnp.zeros((template.n_vertices, 3, 4), f32)
-    g = jnp.asarray([1.0, 1.0, 1.0, settings.translation_weight], f32)
-    base_j, vt_j = jnp.asarray(base, f32), jnp.asarray(vt, f32)
-    e0, e1 = jnp.asarray(e[:, 0]), jnp.asarray(e[:, 1])
-    marker_idx_j = jnp.asarray(marker_idx)
-    x = base
-    n_rounds = len(settings.stiffness)
-    w = np.zeros(template.n_vertices)
-    for k, alpha in enumerate(settings.stiffness):
-        ts = time.perf_counter()
-        frac = k / max(n_rounds - 1, 1)
-        cut = settings.max_distance * (1 - frac) + settings.final_max_distance * frac
-        c, n, w, _ = _correspond(x, mesh.vertex_normals(x, faces), local, settings, eligible, cut)
-        terms = _FreeTerms(
-            base_j, vt_j, e0, e1, g, scalar(alpha), scalar(settings.identity_weight), jnp.asarray(c, f32),
-            jnp.asarray(n, f32), jnp.asarray(w, f32), scalar(settings.point_weight), marker_idx_j,
-            jnp.asarray(marker_pos, f32), scalar(settings.marker_weight),
-        )  # fmt: skip
-        d, xj, steps = _free_solve(d, terms, degree, settings.cg_rtol, settings.cg_max_steps)
-        x = np.asarray(xj, dtype=np.float64)
-        stats.append(
-            {
-                "stage": "free",
-                "round": k,
-                "stiffness": float(alpha),
-                "cut_off": cut,
-                "data_fraction": float(w.mean()),
-                "gauss_newton_steps": int(steps),
-                "seconds": time.perf_counter() - ts,
-            }
-        )
-        say(f"free-form round {k + 1}/{n_rounds}")
-    c, n, w, _ = _correspond(x, mesh.vertex_normals(x, faces), local, settings, eligible, settings.final_max_distance)
-    residuals = s * np.abs(np.einsum("ij,ij->i", n, x - c))
+    x, free_stats = _free_form(template, base, local, marker_idx, marker_pos, settings, eligible, say)
+    stats += free_stats
 
-    # Does this look like a registered body?
-    data = w > 0
-    frac = float(data[eligible].mean())
-    med = float(np.median(residuals[eligible]))
-    message = ""
-    if frac < 0.6:
-        message = (
-            f"only {frac:.0%} of the template found scan surface within "
-            f"{settings.final_max_distance * 100:.1f} cm: is this a body scan, in metres, with markers that match?"
-        )
-    elif med > 0.005:
-        message = f"the median vertex is {med * 1000:.1f} mm from the scan: the registration did not converge"
+    residuals, data, message = _diagnose(template, x, local, settings, eligible, s)
+    if throw and message:
+        raise SolveError(message)
     to_scan = lambda p: s * p @ r.T + tr  # noqa: E731
     return RegistrationResult(
         vertices=to_scan(x) / unit_scale,
@@ -719,65 +593,204 @@ def register(
     )
 
 
-def register_many(
-    template: Template,
-    scans: str | os.PathLike | Iterable[str | os.PathLike],
-    out_dir: str | os.PathLike,
-    *,
-    model=None,
-    settings: RegistrationSettings | None = None,
-    units: str | None = None,
-    suffix: str = ".obj",
-    on_progress: Callable[[int, int, str], None] | None = None,
-) -> list[Path]:
-    """Register every scan (a folder's ``*.ply``/``*.obj``, or a list of files) into ``out_dir``.
+def _align(
+    template: Template, points: np.ndarray, markers: Mapping[str, np.ndarray], *, with_scale: bool
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """Stage 1: (s, R, t) with template frame → scan frame x ↦ s x Rᵀ + t, from the markers by
+    Umeyama's method when there are three or more; else centroids and heights matched (the scan
+    taken upright, Y up), scaled only where ``with_scale``."""
+    tv = template.vertices.astype(np.float64)
+    if len(markers) >= 3:
+        names = sorted(markers)
+        src = tv[[template.landmarks[k] for k in names]]
+        dst = np.stack([markers[k] for k in names])
+        return _umeyama(src, dst, with_scale=with_scale)
+    s = float(np.ptp(points[:, 1]) / np.ptp(tv[:, 1])) if with_scale else 1.0
+    return s, np.eye(3), points.mean(0) - s * tv.mean(0)
 
-    Each scan ``NAME`` gives ``out_dir/NAME{suffix}`` (the mesh) and ``NAME.registration.json``
-    (success, message, stats), both written atomically, the JSON last: a scan whose JSON
-    exists is skipped, so an interrupted run resumes where it stopped. A scan that fails to
-    load or register is recorded in its JSON (``success: false``) and the run goes on.
 
-    Returns the list of mesh paths written or found.
-    """
-    if isinstance(scans, str | os.PathLike):
-        folder = Path(scans)
-        if not folder.is_dir():
-            raise ValueError(f"{folder} is not a folder of scans")
-        paths = sorted(
-            p for p in folder.iterdir() if p.suffix.lower() in (".ply", ".obj") and not p.name.endswith(".truth.npz")
-        )
+def _prepare_scan(
+    template: Template, local_points: np.ndarray, scan: Scan, r: np.ndarray, settings: RegistrationSettings
+) -> tuple["_PreparedScan", dict]:
+    """The scan in the template frame: its spatial index, normals (the file's, rotated, or
+    estimated from 16 neighbours and oriented like the nearest template normal) and hole
+    boundaries; and the stage's statistics."""
+    ts = time.perf_counter()
+    tree = cKDTree(local_points)
+    normals = np.asarray(scan.normals, dtype=np.float64)
+    norm = np.linalg.norm(normals, axis=1)
+    estimated = not (np.isfinite(norm).all() and (norm > 0.5).all())
+    knn = None
+    if estimated or scan.faces is None:
+        _, knn = tree.query(local_points, k=16, workers=-1)
+    if estimated:
+        assert knn is not None  # queried above whenever the normals are estimated
+        normals = _estimate_normals(local_points, knn)
+        _, near = cKDTree(template.vertices).query(local_points, workers=-1)
+        normals[np.einsum("ij,ij->i", normals, template.vertex_normals[near]) < 0] *= -1
     else:
-        paths = [Path(p) for p in scans]
-    if not paths:
-        raise ValueError("no scans to register")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for i, path in enumerate(paths):
-        mesh_path = out / (path.stem + suffix)
-        log_path = out / (path.stem + ".registration.json")
-        if log_path.is_file():
-            written.append(mesh_path)
-            if on_progress:
-                on_progress(i + 1, len(paths), f"{path.name}: done before")
-            continue
-        try:
-            res = register(template, path, model=model, settings=settings, units=units)
-        except ValueError as err:
-            record = {"scan": str(path), "success": False, "message": str(err)}
+        normals = (normals / norm[:, None]) @ r
+    boundary = _boundary_points(local_points, normals, scan.faces, knn, settings.boundary_threshold)
+    stats = {
+        "stage": "scan",
+        "points": len(local_points),
+        "boundary_points": int(boundary.sum()),
+        "estimated_normals": bool(estimated),
+        "seconds": time.perf_counter() - ts,
+    }
+    return _PreparedScan(local_points, normals, boundary, tree), stats
+
+
+def _rigid_icp(
+    template: Template, local: "_PreparedScan", settings: RegistrationSettings, eligible: np.ndarray
+) -> np.ndarray:
+    """Without markers: the template after a few rigid ICP steps onto the scan."""
+    x = template.vertices.astype(np.float64)
+    for _ in range(5):
+        c, _n, w, _ = _correspond(x, template.vertex_normals, local, settings, eligible, 0.1)
+        if w.sum() < 3:
+            break
+        _s, r1, t1 = _umeyama(x[w > 0], c[w > 0], with_scale=False)
+        x = x @ r1.T + t1
+    return x
+
+
+def _coarse_fit(
+    template: Template,
+    model,
+    local: "_PreparedScan",
+    marker_idx: np.ndarray,
+    marker_pos: np.ndarray,
+    settings: RegistrationSettings,
+) -> tuple[np.ndarray, dict]:
+    """Stage 2: the shape model's whitened PCA coefficients and a rigid motion fitted by
+    Gauss–Newton, first to the markers alone, then in ICP iterations with a shrinking cut-off;
+    the fitted body and the stage's statistics."""
+    ts = time.perf_counter()
+    f32 = jnp.float32
+    faces = template.faces
+    sub = _coarse_subset(template, settings.coarse_vertices, marker_idx)
+    cols = (3 * sub[:, None] + np.arange(3)).ravel()
+    full_basis = jnp.asarray(model.pca_basis, dtype=f32)
+    full_offset = jnp.asarray(model.pca_offset, dtype=f32)
+    basis, offset = full_basis[:, cols], full_offset[cols]
+    std = jnp.asarray(model.pca_std, dtype=f32)
+    origin = jnp.asarray(template.vertices.mean(0), dtype=f32)
+    sub_markers = jnp.asarray(np.searchsorted(sub, marker_idx).astype(np.int32))
+    # Unknowns: whitened PCA coefficients, rotation vector, translation (the PCA offset is
+    # the mean training body, standing in the template's frame).
+    unknowns = (jnp.zeros(basis.shape[0], f32), jnp.zeros(3, f32), jnp.zeros(3, f32))
+    x = np.asarray(full_offset.reshape(-1, 3), dtype=np.float64)
+    steps = 0
+    everywhere = np.ones(template.n_vertices, dtype=bool)
+    n_it = settings.coarse_iterations
+    w = np.zeros(template.n_vertices)
+    for it in range(n_it + 1):
+        if it == 0:  # markers only: stature, limb lengths and pose before any closest point
+            c, n, w = x, mesh.vertex_normals(x, faces), np.zeros(template.n_vertices)
         else:
-            write_mesh(mesh_path, res.vertices, template.faces)
-            written.append(mesh_path)
-            record = {
-                "scan": str(path),
-                "mesh": str(mesh_path),
-                "success": res.success,
-                "message": res.message,
-                "seconds": res.seconds,
-                "mean_residual_m": float(res.residuals.mean()),
-                "stats": res.stats,
+            frac = (it - 1) / max(n_it - 1, 1)
+            cut = settings.max_distance * (1 - frac) + settings.final_max_distance * frac
+            c, n, w, _ = _correspond(x, mesh.vertex_normals(x, faces), local, settings, everywhere, cut)
+        terms = _CoarseTerms(
+            basis, offset, std, origin, jnp.asarray(c[sub], f32), jnp.asarray(n[sub], f32),
+            jnp.asarray(w[sub], f32), sub_markers, jnp.asarray(marker_pos, f32), _scalar(settings.point_weight),
+            _scalar(settings.coarse_marker_weight), _scalar(settings.prior_weight),
+        )  # fmt: skip
+        unknowns, xj, k = _coarse_solve(unknowns, terms, full_basis, full_offset)
+        x = np.asarray(xj, dtype=np.float64)
+        steps += int(k)
+    stats = {
+        "stage": "coarse",
+        "iterations": settings.coarse_iterations,
+        "gauss_newton_steps": steps,
+        "data_fraction": float(w.mean()),
+        "seconds": time.perf_counter() - ts,
+    }
+    return x, stats
+
+
+def _free_form(
+    template: Template,
+    base: np.ndarray,
+    local: "_PreparedScan",
+    marker_idx: np.ndarray,
+    marker_pos: np.ndarray,
+    settings: RegistrationSettings,
+    eligible: np.ndarray,
+    say: Callable[[str], None],
+) -> tuple[np.ndarray, list[dict]]:
+    """Stage 3: Allen-style per-vertex affine rounds from ``base``, stiff to loose (one
+    Gauss–Newton solve each, closest points recomputed per round); the body and the rounds'
+    statistics."""
+    f32 = jnp.float32
+    faces = template.faces
+    e = mesh.edges(faces)
+    degree = jnp.asarray(np.bincount(e.ravel(), minlength=template.n_vertices), f32)
+    vt = np.concatenate([base - base.mean(0), np.ones((len(base), 1))], axis=1)
+    d = jnp.zeros((template.n_vertices, 3, 4), f32)
+    g = jnp.asarray([1.0, 1.0, 1.0, settings.translation_weight], f32)
+    base_j, vt_j = jnp.asarray(base, f32), jnp.asarray(vt, f32)
+    e0, e1 = jnp.asarray(e[:, 0]), jnp.asarray(e[:, 1])
+    marker_idx_j = jnp.asarray(marker_idx)
+    x = base
+    n_rounds = len(settings.stiffness)
+    stats = []
+    for k, alpha in enumerate(settings.stiffness):
+        ts = time.perf_counter()
+        frac = k / max(n_rounds - 1, 1)
+        cut = settings.max_distance * (1 - frac) + settings.final_max_distance * frac
+        c, n, w, _ = _correspond(x, mesh.vertex_normals(x, faces), local, settings, eligible, cut)
+        free_terms = _FreeTerms(
+            base_j, vt_j, e0, e1, g, _scalar(alpha), _scalar(settings.identity_weight), jnp.asarray(c, f32),
+            jnp.asarray(n, f32), jnp.asarray(w, f32), _scalar(settings.point_weight), marker_idx_j,
+            jnp.asarray(marker_pos, f32), _scalar(settings.marker_weight),
+        )  # fmt: skip
+        d, xj, steps = _free_solve(d, free_terms, degree, settings.cg_rtol, settings.cg_max_steps)
+        x = np.asarray(xj, dtype=np.float64)
+        stats.append(
+            {
+                "stage": "free",
+                "round": k,
+                "stiffness": float(alpha),
+                "cut_off": cut,
+                "data_fraction": float(w.mean()),
+                "gauss_newton_steps": int(steps),
+                "seconds": time.perf_counter() - ts,
             }
-        atomic_write_bytes(log_path, json.dumps(record, indent=1).encode())
-        if on_progress:
-            on_progress(i + 1, len(paths), f"{path.name}: {'ok' if record['success'] else record['message']}")
-    return written
+        )
+        say(f"free-form round {k + 1}/{n_rounds}")
+    return x, stats
+
+
+def _diagnose(
+    template: Template,
+    x: np.ndarray,
+    local: "_PreparedScan",
+    settings: RegistrationSettings,
+    eligible: np.ndarray,
+    scale: float,
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """Does this look like a registered body? Each vertex's residual |nᵀ(x − c)| (scan units
+    × ``scale``), which vertices had data in the last round, and a message when too few found
+    scan surface (< 60%) or the median residual is over 5 mm ("" otherwise)."""
+    c, n, w, _ = _correspond(
+        x, mesh.vertex_normals(x, template.faces), local, settings, eligible, settings.final_max_distance
+    )
+    residuals = scale * np.abs(np.einsum("ij,ij->i", n, x - c))
+    data = w > 0
+    frac = float(data[eligible].mean())
+    med = float(np.median(residuals[eligible]))
+    message = ""
+    if frac < 0.6:
+        message = (
+            f"only {frac:.0%} of the template found scan surface within "
+            f"{settings.final_max_distance * 100:.1f} cm: is this a body scan, in metres, with markers that match?"
+        )
+    elif med > 0.005:
+        message = f"the median vertex is {med * 1000:.1f} mm from the scan: the registration did not converge"
+    return residuals, data, message
+
+
+def _scalar(value) -> jax.Array:
+    return jnp.asarray(value, jnp.float32)

@@ -4,6 +4,7 @@ Flat-shaded triangles drawn with a painter's sort; no OpenGL, so it works headle
 """
 
 import numpy as np
+from matplotlib.collections import PolyCollection
 
 __all__ = ["PART_COLOURS", "render_views"]
 
@@ -50,8 +51,6 @@ def render_views(
             ``"back"``.
         offset_x: horizontal shift of the drawing (to place several bodies on one axis).
     """
-    from matplotlib.collections import PolyCollection
-
     v = np.asarray(vertices, dtype=np.float64)
     if face_colours is None:
         face_colours = np.tile([0.93, 0.78, 0.67], (len(faces), 1))

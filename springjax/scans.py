@@ -30,9 +30,12 @@ import os
 from pathlib import Path
 
 import numpy as np
+import trimesh
+from jaxtyping import Float
 
 from . import mesh
-from .io import atomic_write_bytes
+from ._typing import AnyArray
+from .store import atomic_write_bytes, npz_bytes, read_npz
 from .template import Template, load_template
 
 __all__ = ["DEFAULT_HOLES", "Scan", "ScanTruth", "read_scan", "simulate_scan", "write_scan"]
@@ -115,8 +118,6 @@ def _sample_surface(v, f, n, rng):
 def _subdivide(v, f, max_edge):
     """Re-triangulate by edge subdivision; returns new vertices, faces, and each vertex's
     (source face, barycentric) origin."""
-    import trimesh
-
     nv, nf, index = trimesh.remesh.subdivide_to_size(v, f, max_edge=max_edge, return_index=True)
     owner = np.full(len(nv), -1)
     owner[nf.reshape(-1)] = np.repeat(index, 3)
@@ -125,54 +126,102 @@ def _subdivide(v, f, max_edge):
     return nv, nf, owner, np.clip(bary, 0, 1)
 
 
+@dataclasses.dataclass(frozen=True)
+class ScanSettings:
+    """What :func:`simulate_scan` simulates (the module docstring says what each one does).
+
+    Attributes:
+        kind: ``"points"`` (a point cloud with normals) or ``"mesh"`` (a re-triangulated mesh).
+        n_points: samples of a point cloud (at least 1,000).
+        mesh_edge: longest edge of a mesh scan, metres.
+        noise: sd of the isotropic Gaussian noise, metres.
+        holes: ``{name: (centre landmark, radius in metres)}`` (default :data:`DEFAULT_HOLES`).
+        sole_holes: remove the soles (samples below ``sole_height`` facing down).
+        sole_height: metres above the floor that count as sole.
+        boundary_band: samples this close to a hole boundary are marked ``near_hole``, metres.
+        max_hole_fraction: the most of the surface the holes may remove.
+        marker_noise: sd of each marker's Gaussian noise, metres.
+        max_rotation_deg: the rigid motion's largest rotation, degrees.
+        max_translation: its largest translation per axis, metres.
+        outlier_fraction: extra points uniform in the bounding box, as a share of the samples.
+    """
+
+    kind: str = "points"
+    n_points: int = 150_000
+    mesh_edge: float = 0.012
+    noise: float = 0.001
+    holes: dict[str, tuple[str, float]] | None = None
+    sole_holes: bool = True
+    sole_height: float = 0.012
+    boundary_band: float = 0.01
+    max_hole_fraction: float = 0.2
+    marker_noise: float = 0.002
+    max_rotation_deg: float = 5.0
+    max_translation: float = 0.05
+    outlier_fraction: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in ("points", "mesh"):
+            raise ValueError(f"kind must be 'points' or 'mesh', got {self.kind!r}")
+        if self.n_points < 1000:
+            raise ValueError(f"n_points must be at least 1000, got {self.n_points}")
+        for name in ("noise", "marker_noise", "outlier_fraction"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name, (_, radius) in (self.holes or {}).items():
+            if radius <= 0:
+                raise ValueError(f"hole {name!r} has radius {radius}; it must be > 0")
+
+
 def simulate_scan(
-    vertices: np.ndarray,
+    vertices: Float[AnyArray, "V 3"],
     *,
     seed: int = 0,
-    kind: str = "points",
-    n_points: int = 150_000,
-    mesh_edge: float = 0.012,
-    noise: float = 0.001,
-    holes: dict[str, tuple[str, float]] | None = None,
-    sole_holes: bool = True,
-    sole_height: float = 0.012,
-    boundary_band: float = 0.01,
-    max_hole_fraction: float = 0.2,
-    marker_noise: float = 0.002,
-    max_rotation_deg: float = 5.0,
-    max_translation: float = 0.05,
-    outlier_fraction: float = 0.0,
+    settings: ScanSettings | None = None,
     template: Template | None = None,
 ) -> Scan:
     """Simulate a raw body scan of ``vertices`` (V, 3), in correspondence with the template.
 
-    See the module docstring for what each setting does. Returns a :class:`Scan` whose
-    ``truth`` holds the ground truth.
+    See the module docstring for what is simulated, and :class:`ScanSettings` for the
+    settings. Returns a :class:`Scan` whose ``truth`` holds the ground truth.
+
+    Args:
+        vertices: (V, 3) the body, metres.
+        seed: the scan's random stream (noise, holes' samples, rigid motion, markers).
+        settings: a :class:`ScanSettings` (default: ``ScanSettings()``).
+        template: the template the body corresponds to (the default template).
 
     Example:
-        >>> scan = simulate_scan(pop.vertices[0], seed=1)
-        >>> scan.points.shape, sorted(scan.markers)[:2]
-        ((143…, 3), ['acromion_l', 'acromion_r'])
+        >>> from springjax.population import sample_population
+        >>> body = sample_population(1, seed=0).vertices[0]
+        >>> scan = simulate_scan(body, seed=1, settings=ScanSettings(n_points=20_000))
+        >>> scan.points.shape[1], sorted(scan.markers)[:2]
+        (3, ['acromion_l', 'acromion_r'])
     """
     t = template or load_template()
+    s = settings or ScanSettings()
+    kind, n_points, mesh_edge, noise = s.kind, s.n_points, s.mesh_edge, s.noise
+    sole_holes, sole_height, boundary_band, max_hole_fraction = (
+        s.sole_holes,
+        s.sole_height,
+        s.boundary_band,
+        s.max_hole_fraction,
+    )
+    marker_noise, max_rotation_deg, max_translation, outlier_fraction = (
+        s.marker_noise,
+        s.max_rotation_deg,
+        s.max_translation,
+        s.outlier_fraction,
+    )
     v = np.asarray(vertices, dtype=np.float64)
     if v.shape != (t.n_vertices, 3):
         raise ValueError(f"vertices must have shape ({t.n_vertices}, 3), got {v.shape}")
     if not np.isfinite(v).all():
         raise ValueError("vertices contain NaN or Inf")
-    if kind not in ("points", "mesh"):
-        raise ValueError(f"kind must be 'points' or 'mesh', got {kind!r}")
-    if n_points < 1000:
-        raise ValueError(f"n_points must be at least 1000, got {n_points}")
-    for name, val in (("noise", noise), ("marker_noise", marker_noise), ("outlier_fraction", outlier_fraction)):
-        if val < 0:
-            raise ValueError(f"{name} must be >= 0, got {val}")
-    holes = DEFAULT_HOLES if holes is None else holes
-    for name, (lm, radius) in holes.items():
+    holes = DEFAULT_HOLES if s.holes is None else s.holes
+    for name, (lm, _) in holes.items():
         if lm not in t.landmarks:
             raise ValueError(f"hole {name!r} is centred on unknown landmark {lm!r}")
-        if radius <= 0:
-            raise ValueError(f"hole {name!r} has radius {radius}; it must be > 0")
     rng = np.random.default_rng(seed)
     f = t.faces
     vn = mesh.vertex_normals(v, f)
@@ -310,16 +359,15 @@ def write_scan(path: str | os.PathLike, scan: Scan) -> Path:
     path = Path(path)
     if path.suffix.lower() != ".ply":
         raise ValueError(f"scans are written as .ply, got {path}")
-    atomic_write_bytes(path, _ply_bytes(scan.points, scan.normals, scan.faces))
     mj, tz = _sidecars(path)
     side = {"markers": {k: [float(x) for x in m] for k, m in scan.markers.items()}, "meta": scan.meta, "units": "m"}
+    # The sidecars first, the scan last: a scan file on disk always has its sidecars.
     atomic_write_bytes(mj, json.dumps(side, indent=1).encode())
     if scan.truth is not None:
-        import io as _io
-
-        buf = _io.BytesIO()
-        np.savez(buf, **dataclasses.asdict(scan.truth))
-        atomic_write_bytes(tz, buf.getvalue())
+        atomic_write_bytes(tz, npz_bytes(dataclasses.asdict(scan.truth)))
+    else:
+        tz.unlink(missing_ok=True)  # not the truth of another scan written here before
+    atomic_write_bytes(path, _ply_bytes(scan.points, scan.normals, scan.faces))
     return path
 
 
@@ -329,8 +377,6 @@ def read_scan(path: str | os.PathLike) -> Scan:
     Normals come from the file when it has them; otherwise ``normals`` are estimated later by
     whoever needs them (registration), and are returned here as zeros.
     """
-    import trimesh
-
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"no scan file at {path}")
@@ -338,10 +384,12 @@ def read_scan(path: str | os.PathLike) -> Scan:
         loaded = trimesh.load(path, process=False)
     except Exception as err:  # trimesh raises many types for unreadable files
         raise ValueError(f"could not read {path} as a mesh or point cloud: {err}") from err
-    faces = None
+    faces, mesh_normals = None, None
     if isinstance(loaded, trimesh.Trimesh):
         points = np.asarray(loaded.vertices, dtype=np.float32)
-        faces = np.asarray(loaded.faces, dtype=np.int32) if len(loaded.faces) else None
+        if len(loaded.faces):
+            faces = np.asarray(loaded.faces, dtype=np.int32)
+            mesh_normals = loaded.vertex_normals
     elif isinstance(loaded, trimesh.PointCloud):
         points = np.asarray(loaded.vertices, dtype=np.float32)
     else:
@@ -350,8 +398,8 @@ def read_scan(path: str | os.PathLike) -> Scan:
     ply = loaded.metadata.get("_ply_raw", {}).get("vertex", {}).get("data") if hasattr(loaded, "metadata") else None
     if ply is not None and all(k in ply.dtype.names for k in ("nx", "ny", "nz")):
         normals = np.stack([ply["nx"], ply["ny"], ply["nz"]], axis=1).astype(np.float32)
-    elif faces is not None:
-        normals = np.asarray(loaded.vertex_normals, dtype=np.float32)
+    elif mesh_normals is not None:
+        normals = np.asarray(mesh_normals, dtype=np.float32)
     mj, tz = _sidecars(path)
     markers, meta = {}, {}
     if mj.is_file():
@@ -360,6 +408,5 @@ def read_scan(path: str | os.PathLike) -> Scan:
         meta = side.get("meta", {})
     truth = None
     if tz.is_file():
-        with np.load(tz) as z:
-            truth = ScanTruth(**{k: z[k] for k in z.files})
+        truth = ScanTruth(**read_npz(tz))
     return Scan(points=points, normals=normals, faces=faces, markers=markers, truth=truth, meta=meta)

@@ -25,6 +25,7 @@ from functools import cache, cached_property
 
 import numpy as np
 import scipy.sparse as sp
+import trimesh
 
 from . import mesh, mpfb
 
@@ -162,6 +163,14 @@ class Template:
         return len(self.faces)
 
     @cached_property
+    def floor_vertices(self) -> np.ndarray:
+        """(n,) int64 the vertices that can be a body's lowest: the feet's vertices within 3 cm
+        of the template's floor (the soles and the toes). A body standing in correspondence
+        touches the floor with some of them, so its floor height is their lowest y."""
+        feet = np.flatnonzero(np.isin(self.vertex_parts, [self.part_index("foot_l"), self.part_index("foot_r")]))
+        return feet[self.vertices[feet, 1] < 0.03]
+
+    @cached_property
     def edges(self) -> np.ndarray:
         """(E, 2) unique undirected edges."""
         return mesh.edges(self.faces)
@@ -213,8 +222,6 @@ class Template:
 
     def to_trimesh(self, vertices: np.ndarray | None = None):
         """A ``trimesh.Trimesh`` of the template (or of ``vertices`` in correspondence)."""
-        import trimesh
-
         v = self.vertices if vertices is None else np.asarray(vertices, dtype=np.float64)
         return trimesh.Trimesh(v, self.faces, process=False)
 

@@ -6,9 +6,10 @@ data and plotly.js are embedded in the cell output), with rotate/zoom in both. p
 k3d need a live kernel or a widget-state export to show anything. Install with
 ``pip install springjax[notebooks]``.
 
-Example:
-    >>> fig = body_figure({"mean": model.generate(model.mean_parameters)}, model.template.faces)
-    >>> fig.show()
+Example::
+
+    fig = body_figure({"mean": model.generate(model.mean_parameters)}, model.template.faces)
+    fig.show()
 """
 
 from collections.abc import Mapping
@@ -44,7 +45,7 @@ def body_figure(
         a ``plotly.graph_objects.Figure``.
     """
     try:
-        import plotly.graph_objects as go
+        import plotly.graph_objects as go  # noqa: PLC0415 (optional: the [notebooks] extra)
     except ImportError as err:  # pragma: no cover - depends on the environment
         raise ImportError("the 3D viewer needs plotly: pip install 'springjax[notebooks]'") from err
     if not isinstance(bodies, Mapping):

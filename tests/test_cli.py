@@ -1,5 +1,7 @@
 """The command line, run as a user would."""
 
+import json
+import os
 import subprocess
 import sys
 
@@ -7,7 +9,10 @@ import numpy as np
 import trimesh
 from typer.testing import CliRunner
 
-from springjax.cli import app
+from springjax import store
+from springjax.cli import _prune_compile_cache, app
+from springjax.population import sample_population
+from springjax.scans import ScanSettings, simulate_scan, write_scan
 
 runner = CliRunner()
 
@@ -49,13 +54,9 @@ def test_console_script_entry_point():
 
 
 def test_written_files_have_normal_permissions(tmp_path):
-    import os
-
-    from springjax import io
-
     umask = os.umask(0)
     os.umask(umask)
-    out = io.atomic_write_bytes(tmp_path / "x.bin", b"abc")
+    out = store.atomic_write_bytes(tmp_path / "x.bin", b"abc")
     assert out.read_bytes() == b"abc"
     assert (out.stat().st_mode & 0o777) == (0o666 & ~umask)
     assert [p.name for p in tmp_path.iterdir()] == ["x.bin"]  # no temp file left behind
@@ -79,8 +80,6 @@ def test_dataset_and_scan_commands(tmp_path):
 
 
 def test_measure_command(tmp_path, template):
-    import json
-
     res = runner.invoke(app, ["template", "--out", str(tmp_path / "t.obj")])
     assert res.exit_code == 0
     res = runner.invoke(app, ["measure", str(tmp_path / "t.obj"), "--names", "stature", "--names", "waist", "--json"])
@@ -106,11 +105,8 @@ def test_train_and_reshape_commands(tmp_path):
     assert res.exit_code == 1 and "give a unit" in res.output
 
 
-def test_fit_and_demo_commands(tmp_path):
-    from springjax.model import SpringModel
-    from springjax.population import sample_population
-
-    model = SpringModel.train(sample_population(20, seed=1), n_components=8).save(tmp_path / "m.npz")
+def test_fit_and_demo_commands(tmp_path, small_model_file):
+    model = small_model_file
     out = tmp_path / "me.obj"
     res = runner.invoke(app, ["fit", "--model", str(model), "--stature", "172cm", "--out", str(out)])
     assert res.exit_code == 0, res.output
@@ -123,16 +119,12 @@ def test_fit_and_demo_commands(tmp_path):
     assert {"demo.png", "fitted_body.obj", "mean_body.obj", "fit_table.txt"} <= names
 
 
-def test_register_command(tmp_path):
-    from springjax.model import SpringModel
-    from springjax.population import sample_population
-    from springjax.scans import simulate_scan, write_scan
-
-    model = SpringModel.train(sample_population(20, seed=1), n_components=10).save(tmp_path / "m.npz")
+def test_register_command(tmp_path, small_model_file):
+    model = small_model_file
     scans = tmp_path / "scans"
     scans.mkdir()
     body = np.asarray(sample_population(1, seed=99).vertices[0])
-    write_scan(scans / "a.ply", simulate_scan(body, seed=1, n_points=30_000))
+    write_scan(scans / "a.ply", simulate_scan(body, seed=1, settings=ScanSettings(n_points=30_000)))
     out = tmp_path / "a.obj"
     res = runner.invoke(app, ["register", str(scans / "a.ply"), "--model", str(model), "--out", str(out)])
     assert res.exit_code == 0, res.output
@@ -145,10 +137,6 @@ def test_register_command(tmp_path):
 
 
 def test_compile_cache_is_trimmed_oldest_first(tmp_path):
-    import os
-
-    from springjax.cli import _prune_compile_cache
-
     for i in range(5):  # five 1000-byte programs, used one after the other
         path = tmp_path / f"prog{i}"
         path.write_bytes(b"x" * 1000)

@@ -18,7 +18,8 @@ from springjax.population import sample_population
 def test_round_trip(tmp_path):
     pop = sample_population(4, seed=2)
     path = D.save_dataset(tmp_path / "d.npz", pop)
-    back, meta = D.load_dataset(path)
+    back = D.load_dataset(path)
+    meta = back.meta
     np.testing.assert_array_equal(back.vertices, pop.vertices)
     np.testing.assert_array_equal(back.phenotypes, pop.phenotypes)
     assert back.edit_names == pop.edit_names and back.seed == 2
@@ -82,8 +83,8 @@ def test_interrupted_build_resumes_to_the_same_result(tmp_path):
     seen = []
     D.build_dataset(out, 30, seed=5, chunk=10, on_progress=lambda d, n: seen.append(d))
     assert seen == [0, 10, 20, 30] and not partial.exists()
-    a, _ = D.load_dataset(ref)
-    b, _ = D.load_dataset(out)
+    a = D.load_dataset(ref)
+    b = D.load_dataset(out)
     np.testing.assert_array_equal(a.vertices, b.vertices)
     np.testing.assert_array_equal(a.edits, b.edits)
     assert stamp  # the first chunk was reused, not rebuilt (checked via the progress above)
@@ -104,7 +105,7 @@ def test_killed_build_resumes(tmp_path):
     assert 2 <= done_before < 12 and not out.exists()
     subprocess.run(cmd, check=True, capture_output=True)
     ref = D.build_dataset(tmp_path / "ref.npz", 60, seed=0, chunk=5)
-    np.testing.assert_array_equal(D.load_dataset(out)[0].vertices, D.load_dataset(ref)[0].vertices)
+    np.testing.assert_array_equal(D.load_dataset(out).vertices, D.load_dataset(ref).vertices)
 
 
 def test_partial_with_other_arguments_is_refused(tmp_path):

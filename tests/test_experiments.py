@@ -3,18 +3,19 @@
 import matplotlib
 
 matplotlib.use("Agg")
+import jax
+import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
 from springjax import experiments
-from springjax.model import SpringModel
-from springjax.population import sample_population
+from springjax.viewer import body_figure
 
 
 @pytest.fixture(scope="module")
-def model():
-    return SpringModel.train(sample_population(30, seed=2), n_components=12)
+def model(small_model):
+    return small_model
 
 
 def test_table2_edits_the_calf_by_five_centimetres(model):
@@ -26,20 +27,26 @@ def test_table2_edits_the_calf_by_five_centimetres(model):
     assert len(experiments.PAPER_TABLE2["local"]) == len(experiments.TABLE2_COLUMNS) == len(experiments.TABLE2_SHORT)
 
 
-def test_edit_offsets_is_the_difference_of_two_measured_bodies(model):
-    d = experiments.edit_offsets(model, "thigh_length", 0.02, "global")
+def test_edit_offsets_follow_the_derivative_of_measure_after_generate(model):
+    # Independent of edit_offsets' own steps: a central difference of the offsets against the
+    # forward-mode derivative of measure(generate(f)) along the edited parameter.
+    i = model.parameter_names.index("thigh_length")
     f = model.mean_parameters
-    direct = model.measure(model.reshape(f, {"thigh_length": 0.02}, mapping="global")) - model.measure(
-        model.generate(f, mapping="global")
-    )
-    np.testing.assert_allclose(d, np.asarray(direct), atol=1e-7)
+    e = jnp.zeros_like(f).at[i].set(1.0)
+    _, tangent = jax.jvp(lambda g: model.measure(model.generate(g, mapping="local")), (f,), (e,))
+    h = 2e-3
+    plus = experiments.edit_offsets(model, "thigh_length", h, "local")
+    minus = experiments.edit_offsets(model, "thigh_length", -h, "local")
+    np.testing.assert_allclose((plus - minus) / (2 * h), np.asarray(tangent), atol=2e-3)
+    assert float(tangent[i]) == pytest.approx(1.0, abs=0.05)  # calibrated: the edit re-measures as itself
+    np.testing.assert_array_equal(experiments.edit_offsets(model, "thigh_length", 0.0, "local"), 0.0)
 
 
 def test_leakage_matrix_is_near_identity_for_the_local_mapping(model):
     m = experiments.leakage_matrix(model, "local")
     assert m.shape == (23, 23)
     # calibration makes the Jacobian the identity at the mean; a 1-sd edit adds second-order
-    # terms (up to ~8% on this 30-body model)
+    # terms (up to ~6% on the 50-body test model)
     np.testing.assert_allclose(np.diag(m), 1.0, atol=0.1)
     far = [
         m[i, j]
@@ -65,7 +72,6 @@ def test_render_edits_draws_one_body_per_edit(model):
 
 def test_body_figure(model):
     pytest.importorskip("plotly")
-    from springjax.viewer import body_figure
 
     v = np.asarray(model.generate(model.mean_parameters))
     fig = body_figure({"a": v, "b": v + 0.01}, model.template.faces, title="two")

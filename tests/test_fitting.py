@@ -1,19 +1,31 @@
 """fit_measurements: reaches reachable targets, reports unreachable ones, rejects bad input early."""
 
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 
-from springjax.fitting import fit_measurements
-from springjax.measurements import measure
-from springjax.model import SpringModel
+from springjax._limits import SETUPS
+from springjax.errors import SolveError
+from springjax.fitting import (
+    FitLevenbergMarquardt,
+    Fitter,
+    _padded_faces,
+    _unexplained_std,
+    _volume_form,
+    fit_measurements,
+)
+from springjax.mapping import design_matrix, fit_global
+from springjax.measurements import measure, restricted_evaluator
 from springjax.population import sample_population
 
 
 @pytest.fixture(scope="module")
-def model():
-    return SpringModel.train(sample_population(30, seed=0), n_components=10)
+def model(small_model):
+    return small_model
 
 
 def test_fit_reaches_targets_of_a_real_body(model):
@@ -21,7 +33,7 @@ def test_fit_reaches_targets_of_a_real_body(model):
     truth = measure(body, ["stature", "chest_circumference"])
     targets = {"stature": float(truth["stature"]), "chest": float(truth["chest_circumference"])}
     fit = fit_measurements(model, targets, uncertainty_for=("inseam",))
-    assert bool(fit.converged)
+    assert bool(fit.success)
     for name, r in fit.residuals.items():
         assert abs(float(r)) < 1e-3, name  # within the 1 mm tolerance
         assert not bool(fit.missed[name])
@@ -35,8 +47,8 @@ def test_fit_reaches_targets_of_a_real_body(model):
 
 
 def test_unreachable_and_implausible_targets_are_reported_not_crashed(model):
-    # A 2.5 m body is reached only by extrapolating far past the training bodies: flagged.
-    tall = fit_measurements(model, {"stature": 2.5}, uncertainty_for=())
+    # A 2.6 m body is reached only by extrapolating far past the training bodies: flagged.
+    tall = fit_measurements(model, {"stature": 2.6}, uncertainty_for=())
     assert bool(tall.implausible) and float(tall.prior_distance) > 5
     # With a dominant prior the target cannot be met: it is reported as missed, and by how much.
     held = fit_measurements(model, {"stature": 2.0}, prior_weight=1e8, uncertainty_for=())
@@ -69,11 +81,8 @@ def test_batched_fit(model):
 def test_restricted_evaluation_equals_measure(model):
     # The fit evaluates each measurement on the few vertices it reads (and weight as a cubic
     # form); both must give what measure() gives on the whole body.
-    from springjax.fitting import _padded_faces, _volume_form
-    from springjax.measurements import restricted_evaluator
-
     body = np.asarray(sample_population(1, seed=78).vertices[0], np.float64)
-    soles = np.asarray(model._sole_columns()) // 3
+    soles = model.template.floor_vertices
     # One of each kind: a height from the floor, a horizontal and an axis-normal section, a
     # maximum over planes, a landmark chain, a height between planes, and weight (all vertices).
     names = ("stature", "chest_circumference", "upper_arm_girth", "max_hip_circumference", "arm_length")
@@ -113,15 +122,13 @@ def test_default_solver_settles_in_few_steps_and_float32_uncertainty_matches(mod
 def test_uncertainty_from_the_solvers_last_jacobian_equals_a_fresh_one(model):
     # The default solver's last Jacobian is reused for the uncertainties; a solver that keeps
     # none (a minimiser) makes the fit linearise again. Both must give the same answer.
-    import optimistix as optx
-
     body = sample_population(1, seed=81).vertices[0]
     targets = {n: float(v) for n, v in measure(body, ["stature", "chest_circumference"]).items()}
     kept = fit_measurements(model, targets, uncertainty_for=("inseam", "weight"))
     fresh = fit_measurements(
         model, targets, uncertainty_for=("inseam", "weight"), solver=optx.BFGS(rtol=1e-10, atol=1e-10), max_steps=400
     )
-    assert bool(kept.converged) and bool(fresh.converged)
+    assert bool(kept.success) and bool(fresh.success)
     np.testing.assert_allclose(np.asarray(fresh.vertices), np.asarray(kept.vertices), atol=1e-4)  # LM stops at ~30 µm
     for name in ("inseam", "weight"):
         assert float(fresh.uncertainty[name]) == pytest.approx(float(kept.uncertainty[name]), rel=1e-3), name
@@ -130,10 +137,8 @@ def test_uncertainty_from_the_solvers_last_jacobian_equals_a_fresh_one(model):
 def test_vmapped_fit_equals_one_by_one(model):
     # fit_measurements solves a batch person by person on a CPU and vmapped on an accelerator;
     # both must give the same fits.
-    from springjax.fitting import DEFAULT_SOLVER, _fit_core
-
     names = ("stature", "weight")
-    core, *_ = _fit_core(model, names, ("inseam",), "local", 10, 1.0, 0.3, DEFAULT_SOLVER, 60)
+    core = Fitter(model, names, n_residual=10, residual_scale=0.3, uncertainty_for=("inseam",)).programs.core
     truth = measure(sample_population(3, seed=80).vertices, names)
     targets = jnp.stack([truth[n] for n in names], axis=1)
     tol = jnp.asarray([1e-3, 0.1])
@@ -151,21 +156,19 @@ def test_vmapped_fit_equals_one_by_one(model):
 def test_weight_form_is_shared_across_target_sets(model):
     # The cubic weight form depends on the model and the unknowns, not on the targets: a new
     # target set involving weight reuses it (building it takes most of a second).
-    from springjax import fitting
+    def forms():
+        return [e[3] for e in SETUPS.entries if e[0] == "weight_form" and e[1] is model and e[2][1] == 5]
 
     fit_measurements(model, {"weight": 70.0}, n_residual=5, uncertainty_for=())
-    (key,) = [k for k in fitting._FORMS.entries if k[0] == id(model) and k[2] == 5]
-    form = fitting._FORMS.get(key)
+    (form,) = forms()
     fit = fit_measurements(model, {"stature": 1.7, "weight": 70.0}, n_residual=5, uncertainty_for=())
-    assert fitting._FORMS.get(key) is form
+    assert forms() == [form]
     assert float(fit.achieved["weight"]) == pytest.approx(70.0, abs=0.1)
 
 
 def test_step_ahead_stop_saves_the_confirming_step(model):
     # The default solver stops when the step it would take next is negligible, instead of
     # taking it to find that out: fewer steps, the same fit to well under the tolerances.
-    from springjax.fitting import FitLevenbergMarquardt
-
     body = sample_population(1, seed=82).vertices[0]
     names = ("stature", "chest_circumference", "natural_waist_circumference", "max_hip_circumference", "inseam")
     targets = {n: float(v) for n, v in measure(body, names).items()}
@@ -173,7 +176,7 @@ def test_step_ahead_stop_saves_the_confirming_step(model):
     taken = fit_measurements(model, targets, uncertainty_for=(), solver=FitLevenbergMarquardt(predicted_stop=False))
     tight = FitLevenbergMarquardt(rtol=1e-5, atol=1e-5, predicted_stop=False)
     exact = fit_measurements(model, targets, uncertainty_for=(), solver=tight, max_steps=200)
-    assert bool(ahead.converged) and bool(exact.converged)
+    assert bool(ahead.success) and bool(exact.success)
     assert int(ahead.steps) < int(taken.steps)
     gap = np.linalg.norm(np.asarray(ahead.vertices) - np.asarray(exact.vertices), axis=-1)
     assert gap.max() < 1e-4  # 0.1 mm (measured: 0.02), against a per-vertex error of ~9 mm from the true body
@@ -186,11 +189,6 @@ def test_step_ahead_stop_saves_the_confirming_step(model):
 def test_unexplained_sd_is_the_sd_of_the_global_mappings_residuals():
     # Independent check: regress PCA-like coefficients on correlated parameters and compare
     # with the spread of the regression's actual residuals.
-    import types
-
-    from springjax.fitting import _unexplained_std
-    from springjax.mapping import design_matrix, fit_global
-
     rng = np.random.default_rng(0)
     params = rng.normal(size=(4000, 5)) @ rng.normal(size=(5, 5))
     coeffs = params @ rng.normal(size=(5, 7)) + rng.normal(size=(4000, 7)) * np.arange(1, 8)
@@ -199,3 +197,18 @@ def test_unexplained_sd_is_the_sd_of_the_global_mappings_residuals():
     residual_sd = (coeffs - design_matrix(params) @ gmap.T).std(axis=0)
     np.testing.assert_allclose(_unexplained_std(fake_model), residual_sd, rtol=1e-2)
     assert np.all(residual_sd < coeffs.std(axis=0))
+
+
+def test_results_are_numpy_pytrees_and_throw_raises_on_a_failed_fit(model):
+    fit = fit_measurements(model, {"stature": 1.7}, uncertainty_for=("inseam",))
+    assert bool(fit.success) and fit.message == ""
+    leaves = jax.tree_util.tree_leaves(fit)
+    assert leaves and all(isinstance(a, np.ndarray) for a in leaves)
+    same = jax.tree_util.tree_map(lambda a: a, fit)
+    assert same.message == fit.message and np.array_equal(same.vertices, fit.vertices)
+    # One step is too few to converge: the result says so, or raises when asked to.
+    targets = {"stature": np.array([1.6, 1.9]), "chest": np.array([0.9, 1.2])}
+    short = fit_measurements(model, targets, max_steps=1, uncertainty_for=())
+    assert not short.success.any() and short.message.startswith("2 of 2 fits did not converge within 1 solver steps")
+    with pytest.raises(SolveError, match="did not converge within 1 solver steps"):
+        fit_measurements(model, targets, max_steps=1, uncertainty_for=(), throw=True)

@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import trimesh
+from scipy.spatial import ConvexHull
 
 from springjax import measurements as M
 from springjax import mesh
@@ -119,7 +121,6 @@ def test_concave_section_reads_like_a_tape():
         np.linalg.norm(np.diff(np.stack([rad * np.cos(th), rad * np.sin(th)], 1), axis=0, append=[[0.18, 0]]), axis=1)
     )
     assert per < outline - 0.05
-    from scipy.spatial import ConvexHull
 
     assert per == pytest.approx(ConvexHull(np.stack([rad * np.cos(th), rad * np.sin(th)], 1)).area, abs=TOL_ANALYTIC)
 
@@ -156,8 +157,6 @@ def test_template_values_are_sensible(template):
 
 
 def test_weight_is_volume_times_density(template):
-    import trimesh
-
     vol = trimesh.Trimesh(template.vertices, template.faces).volume
     assert float(M.measure(template.vertices, "weight")["weight"]) == pytest.approx(1000 * vol, rel=1e-9)
     assert float(M.measure(template.vertices, "weight", density=1050)["weight"]) == pytest.approx(1050 * vol, rel=1e-9)
@@ -337,14 +336,17 @@ def test_any_batch_size_reuses_a_few_programs(bodies, monkeypatch):
     """Bodies go through in chunks, the last padded to a power of two: 3 and 4 bodies share a
     program, 10 bodies with a chunk of 4 reuse the 4-body one, and the padding changes nothing."""
     monkeypatch.setattr(M, "MEASURE_CHUNK", 4)
-    names = ["wrist_circumference", "stature", "chest_circumference"]  # a set no other test measures
-    one_by_one = np.stack([np.stack([np.asarray(M.measure(b, names)[n]) for n in names]) for b in bodies])
-    fn = M._measure_fn(tuple(names), M.load_template())
+    names = ["wrist_circumference", "stature", "chest_circumference"]
+    measurer = M.Measurer(M.load_template(), names)
+    one_by_one = np.stack([np.stack([np.asarray(measurer(b)[n]) for n in names]) for b in bodies])
+    fn = measurer.program
     before = fn._cache_size()
     for n in (3, 4, 8):
-        got = M.measure(bodies[:n], names)
+        got = measurer(bodies[:n])
         np.testing.assert_allclose(np.stack([got[k] for k in names], 1), one_by_one[:n], rtol=1e-6)
     assert fn._cache_size() - before == 1  # the 4-body program (1 body was compiled above)
-    many = M.measure(np.concatenate([bodies, bodies[:2]]), names)  # 10 = 4 + 4 + 2
+    many = measurer(np.concatenate([bodies, bodies[:2]]))  # 10 = 4 + 4 + 2
     np.testing.assert_allclose(many["stature"], np.concatenate([one_by_one[:, 1], one_by_one[:2, 1]]), rtol=1e-6)
     assert fn._cache_size() - before == 2  # and the 2-body one
+    # The one-shot form gives the same values.
+    np.testing.assert_allclose(M.measure(bodies[:3], names)["stature"], one_by_one[:3, 1], rtol=1e-6)

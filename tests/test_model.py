@@ -11,19 +11,19 @@ from springjax.population import sample_population
 
 
 @pytest.fixture(scope="module")
-def pop():
-    return sample_population(40, seed=3)
+def pop(small_population):
+    return small_population
 
 
 @pytest.fixture(scope="module")
-def model(pop):
-    return SpringModel.train(pop, n_components=15)
+def model(small_model):
+    return small_model
 
 
 def test_shapes_and_info(model):
     assert model.parameter_names[0] == "forearm_length" and len(model.parameter_names) == 23
-    assert model.local_basis.shape == (23, 3 * 13380) and model.pca_basis.shape == (15, 3 * 13380)
-    assert model.info["n_bodies"] == 40 and 0 < model.info["mask_density"] < 1
+    assert model.local_basis.shape == (23, 3 * 13380) and model.pca_basis.shape == (20, 3 * 13380)
+    assert model.info["n_bodies"] == 50 and 0 < model.info["mask_density"] < 1
 
 
 def test_generate_reproduces_training_bodies(model, pop):
@@ -35,7 +35,7 @@ def test_generate_reproduces_training_bodies(model, pop):
         err = jnp.linalg.norm(
             v - v.mean(1, keepdims=True) - (pop.vertices[:5] - pop.vertices[:5].mean(1, keepdims=True)), axis=-1
         )
-        assert float(err.mean()) < 0.03, mp  # a 23-parameter linear model, 40 bodies: cm-level
+        assert float(err.mean()) < 0.03, mp  # a 23-parameter linear model, 50 bodies: cm-level
 
 
 def test_local_edit_stays_local(model):
@@ -82,7 +82,7 @@ def test_save_load_round_trip(tmp_path, model):
     path = model.save(tmp_path / "m.npz")
     back = SpringModel.load(path)
     np.testing.assert_array_equal(back.local_basis, model.local_basis)
-    assert back.parameter_names == model.parameter_names and back.info["n_bodies"] == 40
+    assert back.parameter_names == model.parameter_names and back.info["n_bodies"] == 50
     bad = tmp_path / "bad.npz"
     bad.write_bytes(path.read_bytes()[:1000])
     with pytest.raises(ModelError, match="not a readable springjax model"):
@@ -114,7 +114,7 @@ def test_bad_inputs(model):
 
 
 def test_uncalibrated_is_the_plain_least_squares_model(pop, model):
-    raw = SpringModel.train(pop, n_components=15, calibrate=False)
+    raw = SpringModel.train(pop, n_components=20, calibrate=False)
     assert not raw.info.get("calibrated") and model.info["calibrated"]
     np.testing.assert_allclose(raw.pca_basis, model.pca_basis, atol=1e-6)  # calibration leaves PCA alone
     v_raw, v_cal = raw.generate(raw.mean_parameters), model.generate(model.mean_parameters)

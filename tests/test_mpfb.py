@@ -40,7 +40,7 @@ def test_real_target_against_hand_checked_rows():
 
 
 def test_unknown_target_suggests_names():
-    with pytest.raises(KeyError, match="Did you mean legs/measure-calf-circ-incr"):
+    with pytest.raises(ValueError, match="Did you mean legs/measure-calf-circ-incr"):
         mpfb.load_target("legs/measure-calf-circ-inc")
 
 

@@ -1,10 +1,11 @@
 """The notebooks: stored without outputs, paired with their plain-Python copies, and
 executed top to bottom (with a small model, so the run stays short)."""
 
-import os
 from pathlib import Path
 
 import pytest
+
+from springjax.model import MODEL_FORMAT_VERSION
 
 nbformat = pytest.importorskip("nbformat")
 jupytext = pytest.importorskip("jupytext")
@@ -31,8 +32,8 @@ def test_stored_without_outputs_and_in_sync_with_the_python_copy(path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs_top_to_bottom(path, tmp_path, monkeypatch):
-    from nbclient import NotebookClient
+def test_notebook_runs_top_to_bottom(path, tmp_path, monkeypatch, own_cache):
+    from nbclient import NotebookClient  # noqa: PLC0415 (optional: the [notebooks] extra)
 
     monkeypatch.setenv("SPRINGJAX_NOTEBOOK_BODIES", SMALL_MODEL_BODIES)
     monkeypatch.delenv("MPLBACKEND", raising=False)  # the kernel draws inline, as in Jupyter
@@ -50,4 +51,7 @@ def test_notebook_runs_top_to_bottom(path, tmp_path, monkeypatch):
         assert images >= 8  # leakage, six figure rows, small vs large
     else:
         assert "plotly" in html.lower()  # the 3D view was rendered into the output
-    assert os.environ["SPRINGJAX_NOTEBOOK_BODIES"] == SMALL_MODEL_BODIES
+    # The kernel ran with this test's cache and built the small default model there, not the
+    # 3,000-body one (it inherits the environment, so the setting reached it).
+    built = sorted(p.name for p in own_cache.glob("model-default-*.npz"))
+    assert built == [f"model-default-n{SMALL_MODEL_BODIES}-s0-v{MODEL_FORMAT_VERSION}.npz"], built

@@ -129,12 +129,12 @@ def test_symmetric_by_default_and_optional_asymmetry():
     li, ri = names.index("legs/upperleg-scale-horiz-l"), names.index("legs/upperleg-scale-horiz-r")
     sym = P.sample_population(3, seed=1)
     np.testing.assert_array_equal(sym.edits[:, li], sym.edits[:, ri])
-    asym = P.sample_population(3, seed=1, asymmetry_sd=0.2)
+    asym = P.sample_population(3, seed=1, settings=P.SamplerSettings(asymmetry_sd=0.2))
     assert np.abs(asym.edits[:, li] - asym.edits[:, ri]).max() > 0.01
 
 
 def test_one_sex():
-    pop = P.sample_population(5, seed=0, sex="female")
+    pop = P.sample_population(5, seed=0, settings=P.SamplerSettings(sex="female"))
     assert set(pop.sex) == {"female"} and (pop.phenotypes[:, 0] < 0.5).all()
 
 
@@ -150,6 +150,6 @@ def test_bad_inputs(gen):
     with pytest.raises(ValueError, match="Did you mean legs/measure-calf-circ"):
         gen.edits_from_dict({"legs/measure-calf-cir": 0.1})
     with pytest.raises(ValueError, match="sex must be"):
-        P.sample_population(2, sex="robot")
+        P.SamplerSettings(sex="robot")
     with pytest.raises(ValueError, match=r"lie in \[-1, 1\]"):
         gen.weights(NEUTRAL, gen.edits_from_dict({"legs/measure-calf-circ": 2.0}))

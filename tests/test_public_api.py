@@ -1,5 +1,7 @@
 """The public surface is small and pinned: a change to it is a deliberate, reviewed change."""
 
+import pytest
+
 import springjax as sj
 
 EXPECTED = {
@@ -8,15 +10,21 @@ EXPECTED = {
     "SEMANTIC_PARAMETERS",
     "TAPE_MEASURES",
     "AssetError",
+    "Dataset",
     "DatasetError",
     "FitResult",
+    "Fitter",
+    "Measurer",
+    "ModelError",
     "PoissonSolver",
     "Population",
     "RegistrationResult",
     "RegistrationSettings",
     "SamplerSettings",
     "Scan",
+    "SolveError",
     "SpringModel",
+    "SpringjaxError",
     "Template",
     "__version__",
     "build_dataset",
@@ -52,3 +60,14 @@ def test_every_public_name_is_documented():
 
 def test_version():
     assert sj.__version__.count(".") >= 2
+
+
+def test_errors_share_one_base():
+    for name in ("AssetError", "DatasetError", "ModelError", "SolveError"):
+        assert issubclass(getattr(sj, name), sj.SpringjaxError), name
+
+
+def test_unknown_names_fail_like_a_module():
+    with pytest.raises(AttributeError, match="no attribute 'Nonsense'"):
+        sj.Nonsense  # noqa: B018
+    assert set(dir(sj)) == EXPECTED

@@ -10,15 +10,16 @@ import numpy as np
 import pytest
 
 from springjax import mesh, registration
-from springjax.model import SpringModel
+from springjax.batch import register_many
+from springjax.errors import SolveError
 from springjax.population import sample_population
-from springjax.registration import RegistrationSettings, register, register_many
-from springjax.scans import Scan, simulate_scan, write_scan
+from springjax.registration import RegistrationSettings, register
+from springjax.scans import Scan, ScanSettings, simulate_scan, write_scan
 
 
 @pytest.fixture(scope="module")
-def model():
-    return SpringModel.train(sample_population(30, seed=0), n_components=20)
+def model(small_model):
+    return small_model
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +98,7 @@ def test_point_cloud_hole_boundary_is_found():
 @pytest.mark.parametrize("kind", ["points", "mesh"])
 def test_registration_reaches_the_truth(template, model, body, kind):
     """Point clouds and meshes (this one non-manifold) of a body no model was trained on."""
-    scan = simulate_scan(body, seed=3, kind=kind, n_points=60_000)
+    scan = simulate_scan(body, seed=3, settings=ScanSettings(kind=kind, n_points=60_000))
     if kind == "mesh":  # make it non-manifold: a fin of two extra faces on one edge
         f = scan.faces
         fin = np.array([[f[0, 0], f[0, 1], f[1, 2]], [f[0, 1], f[0, 0], f[1, 2]]], dtype=f.dtype)
@@ -105,7 +106,7 @@ def test_registration_reaches_the_truth(template, model, body, kind):
     res = register(template, scan, model=model)
     err, in_hole = _errors(res, scan)
     assert res.success and not res.message
-    # A 30-body model fits a new body less well than the default 3,000-body one; the free-form
+    # A 50-body model fits a new body less well than the default 3,000-body one; the free-form
     # rounds still bring every figure within a few millimetres of the truth.
     assert err.mean() < 0.004 and np.percentile(err, 95) < 0.010 and err[in_hole].mean() < 0.008, (
         err.mean(), np.percentile(err, 95), err[in_hole].mean(),
@@ -119,7 +120,7 @@ def test_registration_reaches_the_truth(template, model, body, kind):
 
 @pytest.mark.slow
 def test_free_form_rounds_improve_on_the_coarse_fit(template, model, body):
-    scan = simulate_scan(body, seed=5, n_points=60_000)
+    scan = simulate_scan(body, seed=5, settings=ScanSettings(n_points=60_000))
     res = register(template, scan, model=model)
     truth = scan.truth.source_vertices @ scan.truth.rotation.T + scan.truth.translation
     final = np.linalg.norm(res.vertices - truth, axis=1).mean()
@@ -129,7 +130,7 @@ def test_free_form_rounds_improve_on_the_coarse_fit(template, model, body):
 
 @pytest.mark.slow
 def test_millimetre_scans_and_missing_normals(template, model, body):
-    scan = simulate_scan(body, seed=6, n_points=60_000)
+    scan = simulate_scan(body, seed=6, settings=ScanSettings(n_points=60_000))
     mm = Scan(points=scan.points * 1000, normals=np.zeros_like(scan.points), faces=None,
               markers={k: m * 1000 for k, m in scan.markers.items()})  # fmt: skip
     with pytest.raises(ValueError, match="millimetres"):
@@ -142,7 +143,7 @@ def test_millimetre_scans_and_missing_normals(template, model, body):
 
 
 def test_bad_input_is_rejected_before_solving(template, body):
-    scan = simulate_scan(body, seed=7, n_points=20_000)
+    scan = simulate_scan(body, seed=7, settings=ScanSettings(n_points=20_000))
     with pytest.raises(ValueError, match="at least 2,000"):
         register(template, scan.points[:100])
     bad = scan.points.copy()
@@ -165,8 +166,14 @@ def test_something_that_is_not_a_body_is_flagged(template):
     u = rng.normal(size=(30000, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     pts = u * [0.25, 0.85, 0.2] + [0, 0.85, 0]
-    res = register(template, pts, settings=RegistrationSettings(stiffness=(10.0,)))
+    settings = RegistrationSettings(stiffness=(10.0,))
+    res = register(template, pts, settings=settings)
     assert not res.success and "body" in res.message
+    # A result is a pytree of NumPy arrays, as a fit's is.
+    leaves = jax.tree_util.tree_leaves(res)
+    assert len(leaves) == 6 and all(isinstance(a, np.ndarray) for a in leaves)
+    with pytest.raises(SolveError, match="is this a body scan"):
+        register(template, pts, settings=settings, throw=True)
 
 
 @pytest.mark.slow
@@ -174,16 +181,21 @@ def test_register_many_resumes(template, model, body, tmp_path):
     scans = tmp_path / "scans"
     scans.mkdir()
     for i in range(2):
-        write_scan(scans / f"s{i}.ply", simulate_scan(body, seed=i, n_points=30_000))
+        write_scan(scans / f"s{i}.ply", simulate_scan(body, seed=i, settings=ScanSettings(n_points=30_000)))
     (scans / "broken.ply").write_bytes(b"not a ply")
+    # A readable scan with a damaged sidecar (a truncated truth.npz: BadZipFile, not ValueError).
+    write_scan(scans / "bad_sidecar.ply", simulate_scan(body, seed=9, settings=ScanSettings(n_points=5_000)))
+    (scans / "bad_sidecar.truth.npz").write_bytes(b"PK\x03\x04 truncated")
     out = tmp_path / "out"
     seen = []
     paths = register_many(template, scans, out, model=model, on_progress=lambda i, n, msg: seen.append(msg))
-    assert sorted(p.name for p in paths) == ["s0.obj", "s1.obj"] and len(seen) == 3
+    assert sorted(p.name for p in paths) == ["s0.obj", "s1.obj"] and len(seen) == 4
     assert json.loads((out / "broken.registration.json").read_text())["success"] is False
+    damaged = json.loads((out / "bad_sidecar.registration.json").read_text())
+    assert damaged["success"] is False and damaged["message"].startswith("BadZipFile")
     assert json.loads((out / "s0.registration.json").read_text())["success"] is True
     # an interrupted run: one result lost; the rerun redoes only that one
     (out / "s1.registration.json").unlink()
     seen.clear()
     register_many(template, scans, out, model=model, on_progress=lambda i, n, msg: seen.append(msg))
-    assert sum("done before" in m for m in seen) == 2 and any(m.startswith("s1.ply: ok") for m in seen)
+    assert sum("done before" in m for m in seen) == 3 and any(m.startswith("s1.ply: ok") for m in seen)

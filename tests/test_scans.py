@@ -15,7 +15,7 @@ def body():
 
 @pytest.fixture(scope="module")
 def scan(body):
-    return S.simulate_scan(body, seed=1, n_points=60_000)
+    return S.simulate_scan(body, seed=1, settings=S.ScanSettings(n_points=60_000))
 
 
 def _unmove(scan, pts):
@@ -53,27 +53,27 @@ def test_markers_are_near_the_landmarks(template, body, scan):
 
 
 def test_mesh_scan_has_new_topology_and_real_holes(body):
-    s = S.simulate_scan(body, seed=2, kind="mesh")
+    s = S.simulate_scan(body, seed=2, settings=S.ScanSettings(kind="mesh"))
     assert s.faces is not None and len(s.points) != len(body)
     assert len(mesh.boundary_loops(s.faces)) >= 5  # two armpits, crotch, head top, soles
     assert s.faces.max() < len(s.points)
 
 
 def test_outliers(body):
-    s = S.simulate_scan(body, seed=3, n_points=20_000, outlier_fraction=0.02)
+    s = S.simulate_scan(body, seed=3, settings=S.ScanSettings(n_points=20_000, outlier_fraction=0.02))
     assert s.truth.is_outlier.sum() == pytest.approx(0.02 * (~s.truth.is_outlier).sum(), abs=2)
     assert (s.truth.face_index[s.truth.is_outlier] == -1).all()
 
 
 def test_deterministic(body):
-    a = S.simulate_scan(body, seed=4, n_points=5000)
-    b = S.simulate_scan(body, seed=4, n_points=5000)
+    a = S.simulate_scan(body, seed=4, settings=S.ScanSettings(n_points=5000))
+    b = S.simulate_scan(body, seed=4, settings=S.ScanSettings(n_points=5000))
     np.testing.assert_array_equal(a.points, b.points)
 
 
 def test_files_round_trip(tmp_path, body):
     for kind in ("points", "mesh"):
-        s = S.simulate_scan(body, seed=5, n_points=5000, kind=kind)
+        s = S.simulate_scan(body, seed=5, settings=S.ScanSettings(n_points=5000, kind=kind))
         path = S.write_scan(tmp_path / f"{kind}.ply", s)
         r = S.read_scan(path)
         np.testing.assert_array_equal(r.points, s.points)
@@ -89,11 +89,11 @@ def test_files_round_trip(tmp_path, body):
 
 def test_bad_inputs(body):
     with pytest.raises(ValueError, match=r"cover .* of the body surface"):
-        S.simulate_scan(body, holes={"huge": ("crotch", 0.6)}, n_points=5000)
+        S.simulate_scan(body, settings=S.ScanSettings(holes={"huge": ("crotch", 0.6)}, n_points=5000))
     with pytest.raises(ValueError, match="unknown landmark 'navel'"):
-        S.simulate_scan(body, holes={"x": ("navel", 0.05)}, n_points=5000)
+        S.simulate_scan(body, settings=S.ScanSettings(holes={"x": ("navel", 0.05)}, n_points=5000))
     with pytest.raises(ValueError, match="kind must be"):
-        S.simulate_scan(body, kind="voxels")
+        S.simulate_scan(body, settings=S.ScanSettings(kind="voxels"))
     with pytest.raises(ValueError, match=r"shape \(13380, 3\)"):
         S.simulate_scan(body[:10])
     bad = body.copy()

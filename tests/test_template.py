@@ -1,7 +1,10 @@
 """Template invariants: counts, orientation, connectivity, parts, landmarks, regions."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
+import scipy.sparse as sp
 import trimesh
 
 import springjax as sj
@@ -89,7 +92,6 @@ def test_parts_connected_and_complete(template):
         comp = mesh.connected_components(t.vertex_adjacency, t.vertex_parts == p)
         assert comp.max() == 0, f"{name} vertices in {comp.max() + 1} pieces"
         inside = (t.face_parts[fadj[:, 0]] == p) & (t.face_parts[fadj[:, 1]] == p)
-        import scipy.sparse as sp
 
         sel = fadj[inside]
         g = sp.coo_matrix((np.ones(len(sel)), (sel[:, 0], sel[:, 1])), shape=(t.n_faces,) * 2)
@@ -182,8 +184,6 @@ def test_template_is_read_only(template):
 
 
 def test_docs_list_every_landmark(template):
-    from pathlib import Path
-
     doc = (Path(__file__).parents[1] / "docs" / "template.md").read_text()
     for name, i in template.landmarks.items():
         assert f"| {name} | {i} |" in doc, f"docs/template.md is stale for {name}"

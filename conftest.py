@@ -1,0 +1,52 @@
+"""Set-up shared by the tests and the doctests: the real data, and never the user's cache.
+
+The MakeHuman data is resolved once, as a user's first run would (from ``SPRINGJAX_DATA`` or the
+user cache, downloading and verifying it if needed). Then every test, and every process a test
+starts, reads that verified data through ``SPRINGJAX_DATA`` and writes into a cache folder of
+its own (``SPRINGJAX_CACHE_DIR``): no test sees what another wrote to its cache, and none
+touches the user's (the CLI trims its compile cache there, for one). The caches derived from
+the data alone (the parsed targets, the template's geodesics, a default model of a given size)
+are built once per run and hard-linked into each test's folder.
+"""
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from springjax import assets
+
+# Cache files that depend on the data (and this code) only, not on what a test does.
+_SHARED = ("targets-*.npz", "geodesics-*.npz", "model-default-*.npz")
+
+
+@pytest.fixture(scope="session")
+def data_files(tmp_path_factory) -> dict[str, Path | None]:
+    """``{"data": the verified data folder, "wheel": the verified wheel or None, "shared": the
+    run's folder of shared derived caches}``."""
+    override = os.environ.get(assets.ENV_DATA)
+    data = assets.data_dir()
+    wheel = Path(override) if override and Path(override).is_file() else assets.wheel_path()
+    return {"data": data, "wheel": wheel if wheel.is_file() else None, "shared": tmp_path_factory.mktemp("shared")}
+
+
+def _link(src: Path, dst: Path) -> None:
+    for pattern in _SHARED:
+        for f in src.glob(pattern):
+            if not (dst / f.name).exists():
+                try:
+                    os.link(f, dst / f.name)
+                except OSError:  # another file system
+                    shutil.copy2(f, dst / f.name)
+
+
+@pytest.fixture(autouse=True)
+def own_cache(data_files, tmp_path_factory, monkeypatch) -> Path:
+    """This test's own cache folder, set as ``SPRINGJAX_CACHE_DIR``, with the data at ``SPRINGJAX_DATA``."""
+    cache = tmp_path_factory.mktemp("cache")
+    _link(data_files["shared"], cache)
+    monkeypatch.setenv(assets.ENV_DATA, str(data_files["data"]))
+    monkeypatch.setenv(assets.ENV_CACHE, str(cache))
+    yield cache
+    _link(cache, data_files["shared"])
