@@ -240,7 +240,7 @@ class Fitter:
             float(residual_scale),
             solver or _DEFAULT_SOLVER,
             int(max_steps),
-            jnp.zeros(()).dtype,  # the solve runs in JAX's default float dtype (see _FitProblem)
+            jax.dtypes.canonicalize_dtype(jnp.float64),  # the default float dtype: the solve's (_FitProblem)
         )
         self.programs: _Programs = SETUPS.get(
             "fit", model, (names, self.unstated, settings), lambda: _programs(model, names, self.unstated, settings)
@@ -262,10 +262,14 @@ class Fitter:
             met are met as well as the tolerances and prior allow; ``missed`` says which, and
             ``residuals`` by how much.
         """
-        names, target_vec = _check_targets(targets)
-        if sorted(names) != sorted(self.names):
-            raise ValueError(f"this Fitter fits {list(self.names)}; the targets given are {list(names)}")
-        target_vec = target_vec[..., [names.index(n) for n in self.names]]
+        return self._fit(*_check_targets(targets), throw=throw)
+
+    def _fit(self, names: tuple[str, ...], target_vec: jax.Array, *, throw: bool) -> "FitResult":
+        """The fits of checked targets (:func:`_check_targets`), columns named by ``names``."""
+        if names != self.names:
+            if sorted(names) != sorted(self.names):
+                raise ValueError(f"this Fitter fits {list(self.names)}; the targets given are {list(names)}")
+            target_vec = target_vec[..., [names.index(n) for n in self.names]]
         tol_vec = jnp.asarray([self.tolerances[n] for n in self.names], jnp.float32)
         lead = target_vec.shape[:-1]
         flat = target_vec.reshape(-1, len(self.names))
@@ -311,10 +315,10 @@ def fit_measurements(
         fit = fit_measurements(model, {"stature": 1.78, "chest": 1.00, "waist": 0.86})
         print(fit.table({"stature": 1.78, "chest": 1.00, "waist": 0.86}))
     """
-    _check_targets(targets)  # bad names and values fail before any set-up
+    names, target_vec = _check_targets(targets)  # bad names and values fail before any set-up
     fitter = Fitter(
         model,
-        list(targets),
+        names,
         tolerances=tolerances,
         prior_weight=prior_weight,
         n_residual=n_residual,
@@ -324,7 +328,7 @@ def fit_measurements(
         max_steps=max_steps,
         uncertainty_for=uncertainty_for,
     )
-    return fitter(targets, throw=throw)
+    return fitter._fit(names, target_vec, throw=throw)
 
 
 def _failures(success: np.ndarray, max_steps: int) -> str:

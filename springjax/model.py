@@ -101,14 +101,14 @@ class SpringModel(eqx.Module):
         The lowest vertex is a sole vertex, so the floor height comes from a small product over
         those columns first. For a batch the floor shift rides in the same product,
         [f, −floor] @ [B; e_y] + c (e_y: 1 at every y coordinate), writing the (… × 3V) result
-        once instead of twice; a single body takes the plain product and a shift.
+        once instead of twice; a single body shifts the offset instead, f @ B + (c − floor·e_y).
         """
         f = f.astype(basis.dtype)  # the model is float32; mixing dtypes is an error under strict promotion
         soles = self.floor_columns
         floor = jnp.min(f @ basis[:, soles] + offset[soles], axis=-1)
         ey = jnp.zeros_like(offset).at[1::3].set(1.0)
         if f.ndim == 1:  # one body: building the augmented matrix would cost more than it saves
-            return evaluate_collapsed(basis, offset, f) - (floor * ey).reshape(-1, 3)
+            return evaluate_collapsed(basis, offset - floor * ey, f)
         return evaluate_collapsed(
             jnp.concatenate([basis, ey[None]]), offset, jnp.concatenate([f, -floor[..., None]], -1)
         )
