@@ -200,19 +200,6 @@ def simulate_scan(
     """
     t = template or load_template()
     s = settings or ScanSettings()
-    kind, n_points, mesh_edge, noise = s.kind, s.n_points, s.mesh_edge, s.noise
-    sole_holes, sole_height, boundary_band, max_hole_fraction = (
-        s.sole_holes,
-        s.sole_height,
-        s.boundary_band,
-        s.max_hole_fraction,
-    )
-    marker_noise, max_rotation_deg, max_translation, outlier_fraction = (
-        s.marker_noise,
-        s.max_rotation_deg,
-        s.max_translation,
-        s.outlier_fraction,
-    )
     v = np.asarray(vertices, dtype=np.float64)
     if v.shape != (t.n_vertices, 3):
         raise ValueError(f"vertices must have shape ({t.n_vertices}, 3), got {v.shape}")
@@ -225,13 +212,13 @@ def simulate_scan(
     rng = np.random.default_rng(seed)
     f = t.faces
     vn = mesh.vertex_normals(v, f)
-    if kind == "points":
-        face, bary = _sample_surface(v, f, n_points, rng)
+    if s.kind == "points":
+        face, bary = _sample_surface(v, f, s.n_points, rng)
         clean = np.einsum("pk,pkj->pj", bary, v[f[face]])
         normals = np.einsum("pk,pkj->pj", bary, vn[f[face]])
         faces_out = None
     else:
-        clean, faces_out, face, bary = _subdivide(v, f, mesh_edge)
+        clean, faces_out, face, bary = _subdivide(v, f, s.mesh_edge)
         normals = np.einsum("pk,pkj->pj", bary, vn[f[face]])
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
 
@@ -243,23 +230,23 @@ def simulate_scan(
         c = v[t.landmarks[lm]]
         d = np.linalg.norm(clean - c, axis=1)
         removed |= d < radius
-        near |= np.abs(d - radius) < boundary_band
+        near |= np.abs(d - radius) < s.boundary_band
         vertex_in_hole |= np.linalg.norm(v - c, axis=1) < radius
-    if sole_holes:
+    if s.sole_holes:
         floor = v[:, 1].min()
-        sole = (clean[:, 1] < floor + sole_height) & (normals[:, 1] < -0.5)
-        sole_v = (v[:, 1] < floor + sole_height) & (vn[:, 1] < -0.5)
-        ring = (clean[:, 1] < floor + sole_height + boundary_band) & ~sole
+        sole = (clean[:, 1] < floor + s.sole_height) & (normals[:, 1] < -0.5)
+        sole_v = (v[:, 1] < floor + s.sole_height) & (vn[:, 1] < -0.5)
+        ring = (clean[:, 1] < floor + s.sole_height + s.boundary_band) & ~sole
         removed |= sole
         near |= ring & (normals[:, 1] < 0.3)
         vertex_in_hole |= sole_v
     areas = mesh.face_areas(v, f)
     hole_faces = vertex_in_hole[f].all(axis=1)
     fraction = areas[hole_faces].sum() / areas.sum()
-    if fraction > max_hole_fraction:
+    if fraction > s.max_hole_fraction:
         raise ValueError(
             f"the holes cover {fraction:.0%} of the body surface (more than max_hole_fraction="
-            f"{max_hole_fraction:.0%}); use smaller radii"
+            f"{s.max_hole_fraction:.0%}); use smaller radii"
         )
     keep = ~removed
     if faces_out is not None:
@@ -271,9 +258,9 @@ def simulate_scan(
         remap = np.cumsum(keep) - 1
         faces_out = remap[faces_out].astype(np.int32)
     clean, normals, face, bary, near = clean[keep], normals[keep], face[keep], bary[keep], near[keep]
-    pts = clean + rng.normal(scale=noise, size=clean.shape) if noise > 0 else clean.copy()
+    pts = clean + rng.normal(scale=s.noise, size=clean.shape) if s.noise > 0 else clean.copy()
 
-    n_out = round(outlier_fraction * len(pts)) if faces_out is None else 0
+    n_out = round(s.outlier_fraction * len(pts)) if faces_out is None else 0
     is_out = np.zeros(len(pts) + n_out, dtype=bool)
     if n_out:
         lo, hi = v.min(0) - 0.1, v.max(0) + 0.1
@@ -286,11 +273,13 @@ def simulate_scan(
         near = np.concatenate([near, np.zeros(n_out, dtype=bool)])
         is_out[-n_out:] = True
 
-    rot = _random_rotation(rng, max_rotation_deg)
-    trans = rng.uniform(-max_translation, max_translation, size=3)
+    rot = _random_rotation(rng, s.max_rotation_deg)
+    trans = rng.uniform(-s.max_translation, s.max_translation, size=3)
     pts = pts @ rot.T + trans
     normals = normals @ rot.T
-    markers = {name: (v[i] + rng.normal(scale=marker_noise, size=3)) @ rot.T + trans for name, i in t.landmarks.items()}
+    markers = {
+        name: (v[i] + rng.normal(scale=s.marker_noise, size=3)) @ rot.T + trans for name, i in t.landmarks.items()
+    }
     truth = ScanTruth(
         source_vertices=v.astype(np.float32),
         rotation=rot,
@@ -303,16 +292,16 @@ def simulate_scan(
     )
     meta = {
         "seed": seed,
-        "kind": kind,
-        "n_points": n_points,
-        "mesh_edge": mesh_edge,
-        "noise": noise,
+        "kind": s.kind,
+        "n_points": s.n_points,
+        "mesh_edge": s.mesh_edge,
+        "noise": s.noise,
         "holes": {k: list(val) for k, val in holes.items()},
-        "sole_holes": sole_holes,
-        "marker_noise": marker_noise,
-        "max_rotation_deg": max_rotation_deg,
-        "max_translation": max_translation,
-        "outlier_fraction": outlier_fraction,
+        "sole_holes": s.sole_holes,
+        "marker_noise": s.marker_noise,
+        "max_rotation_deg": s.max_rotation_deg,
+        "max_translation": s.max_translation,
+        "outlier_fraction": s.outlier_fraction,
         "hole_fraction_of_surface": float(fraction),
     }
     return Scan(
