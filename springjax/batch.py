@@ -8,7 +8,8 @@ interrupted resumes where it stopped.
 
 import json
 import os
-from collections.abc import Callable, Iterable
+from collections import Counter
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 from .meshfiles import write_mesh
@@ -16,7 +17,23 @@ from .registration import RegistrationSettings, register
 from .store import atomic_write_bytes
 from .template import Template
 
-__all__ = ["register_many"]
+__all__ = ["output_names", "register_many"]
+
+
+def output_names(paths: Sequence[Path]) -> list[str]:
+    """One output name per input scan, distinct even where scans share a stem.
+
+    A scan's name is its stem (``NAME.ply`` → ``NAME``) when no other input has that stem;
+    else its file name (``NAME.ply``, ``NAME.obj``); else, where even those repeat (the same
+    file name in two folders), the file name and its position among the inputs.
+
+    >>> output_names([Path("a.ply"), Path("b.ply"), Path("b.obj"), Path("x/c.ply"), Path("y/c.ply")])
+    ['a', 'b.ply', 'b.obj', 'c.ply-3', 'c.ply-4']
+    """
+    stems = Counter(p.stem for p in paths)
+    names = [p.stem if stems[p.stem] == 1 else p.name for p in paths]
+    repeated = Counter(names)
+    return [n if repeated[n] == 1 else f"{n}-{i}" for i, n in enumerate(names)]
 
 
 def register_many(
@@ -28,18 +45,22 @@ def register_many(
     settings: RegistrationSettings | None = None,
     units: str | None = None,
     suffix: str = ".obj",
+    retry_failed: bool = False,
     on_progress: Callable[[int, int, str], None] | None = None,
 ) -> list[Path]:
     """Register every scan (a folder's ``*.ply``/``*.obj``, or a list of files) into ``out_dir``.
 
-    Each scan ``NAME`` gives ``out_dir/NAME{suffix}`` (the mesh) and ``NAME.registration.json``
-    (success, message, stats), both written atomically, the JSON last: a scan whose JSON
-    exists is skipped, so an interrupted run resumes where it stopped. A scan that fails to
-    load or register, for whatever reason (a damaged file or sidecar, bad values), is recorded
-    in its JSON (``success: false`` and the error) and the run goes on; an interruption
-    (Ctrl-C) stops it.
+    Each scan gives ``out_dir/NAME{suffix}`` (the mesh) and ``NAME.registration.json``
+    (success, message, stats), with ``NAME`` from :func:`output_names`, so that every scan has
+    its own outputs. Both are written atomically, the JSON last: a scan whose JSON and mesh
+    exist is skipped, so an interrupted run resumes where it stopped. A scan that fails to load
+    or register, for whatever reason (a damaged file or sidecar, bad values), is recorded in
+    its JSON (``success: false`` and the error) and the run goes on; an interruption (Ctrl-C)
+    stops it. A rerun tries a recorded failure again only with ``retry_failed=True``.
 
-    Returns the list of mesh paths written or found.
+    Returns:
+        The mesh paths of this run and of earlier ones, one per scan that has a mesh (a scan
+        that failed to load or register has none).
     """
     if isinstance(scans, str | os.PathLike):
         folder = Path(scans)
@@ -55,17 +76,23 @@ def register_many(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    for i, path in enumerate(paths):
-        mesh_path = out / (path.stem + suffix)
-        log_path = out / (path.stem + ".registration.json")
-        if log_path.is_file():
-            written.append(mesh_path)
+    for i, (path, name) in enumerate(zip(paths, output_names(paths), strict=True)):
+        mesh_path = out / (name + suffix)
+        log_path = out / (name + ".registration.json")
+        before = _earlier_record(log_path)
+        lost = before is not None and "mesh" in before and not mesh_path.is_file()  # its mesh is gone
+        retry = before is not None and retry_failed and not before["success"]
+        if before is not None and not lost and not retry:
+            if mesh_path.is_file():
+                written.append(mesh_path)
             if on_progress:
-                on_progress(i + 1, len(paths), f"{path.name}: done before")
+                status = "done before" if before["success"] else f"failed before: {before['message']}"
+                on_progress(i + 1, len(paths), f"{path.name}: {status}")
             continue
         try:
             res = register(template, path, model=model, settings=settings, units=units)
         except Exception as err:  # a broken scan is recorded, whatever broke, and the run goes on
+            mesh_path.unlink(missing_ok=True)  # no mesh of an earlier try stands for this failure
             record = {"scan": str(path), "success": False, "message": f"{type(err).__name__}: {err}"}
         else:
             write_mesh(mesh_path, res.vertices, template.faces)
@@ -83,3 +110,15 @@ def register_many(
         if on_progress:
             on_progress(i + 1, len(paths), f"{path.name}: {'ok' if record['success'] else record['message']}")
     return written
+
+
+def _earlier_record(log_path: Path) -> dict | None:
+    """The record an earlier run left for a scan, or ``None`` where there is none or it cannot
+    be read (then the scan is registered again)."""
+    try:
+        record = json.loads(log_path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or not isinstance(record.get("success"), bool):
+        return None
+    return record

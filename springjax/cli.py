@@ -334,6 +334,9 @@ def register(
     ] = None,
     no_model: Annotated[bool, typer.Option("--no-model", help="Free-form rounds from the template only.")] = False,
     units: Annotated[str | None, typer.Option(help="The scan's units if not metres: mm or cm.")] = None,
+    retry_failed: Annotated[
+        bool, typer.Option("--retry-failed", help="For a folder: register again the scans an earlier run failed on.")
+    ] = False,
 ) -> None:
     """Register the template to a raw scan (or every scan in a folder, resumably)."""
     import json
@@ -369,7 +372,9 @@ def register(
                 bar.update(task, completed=i, total=n, description=msg)
 
             try:
-                paths = register_many(t, scan, out, model=model, units=units, on_progress=show)
+                paths = register_many(
+                    t, scan, out, model=model, units=units, retry_failed=retry_failed, on_progress=show
+                )
             except (ValueError, OSError) as err:
                 _fail(str(err))
         failed = [p.name for p in sorted(out.glob("*.registration.json")) if not json.loads(p.read_text())["success"]]

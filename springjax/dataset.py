@@ -140,13 +140,16 @@ def build_dataset(
         on_progress: called as ``on_progress(done, n)`` after each chunk (and once at start).
 
     Raises:
-        DatasetError: ``PATH.partial`` holds a build with other arguments (delete it or
-            use the same ones).
+        DatasetError: ``PATH.partial`` holds finished chunks of a build with other arguments
+            (delete it or use the same ones). An unfinished build with no finished chunk is
+            replaced, so a command that failed early does not block the corrected one.
     """
     if not isinstance(n, int) or n <= 0:
         raise ValueError(f"n must be a positive integer, got {n!r}")
     if chunk <= 0:
         raise ValueError(f"chunk must be positive, got {chunk}")
+    if not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     path = Path(path)
     settings = settings or SamplerSettings()
     partial = path.with_name(path.name + ".partial")
@@ -158,7 +161,8 @@ def build_dataset(
             old = json.loads(mpath.read_text())
         except ValueError:
             old = None
-        if old is not None and old != manifest:
+        finished = any(partial.glob("chunk-*.npz"))
+        if old is not None and old != manifest and finished:  # a build with nothing finished is simply replaced
             raise DatasetError(
                 f"{partial} holds an unfinished build with other arguments ({old}); delete it to start over"
             )

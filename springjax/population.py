@@ -467,6 +467,8 @@ def sample_population(
         raise ValueError(f"n must be a positive integer, got {n!r}")
     if start < 0:
         raise ValueError(f"start must be >= 0, got {start}")
+    if not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     settings = settings or SamplerSettings()
     gen = load_generator()
     idx = np.arange(start, start + n)

@@ -108,12 +108,29 @@ def test_killed_build_resumes(tmp_path):
     np.testing.assert_array_equal(D.load_dataset(out).vertices, D.load_dataset(ref).vertices)
 
 
+def _interrupt_after_first_chunk(done, n):
+    if done > 0:
+        raise KeyboardInterrupt
+
+
 def test_partial_with_other_arguments_is_refused(tmp_path):
     out = tmp_path / "x.npz"
     with pytest.raises(KeyboardInterrupt):
-        D.build_dataset(out, 20, seed=1, chunk=10, on_progress=lambda d, n: (_ for _ in ()).throw(KeyboardInterrupt))
+        D.build_dataset(out, 20, seed=1, chunk=10, on_progress=_interrupt_after_first_chunk)
     with pytest.raises(D.DatasetError, match="unfinished build with other arguments"):
         D.build_dataset(out, 20, seed=2, chunk=10)
+
+
+def test_a_build_that_failed_before_any_chunk_does_not_block_the_corrected_one(tmp_path):
+    out = tmp_path / "x.npz"
+    with pytest.raises(KeyboardInterrupt):  # stopped before its first chunk was written
+        D.build_dataset(out, 20, seed=1, chunk=10, on_progress=lambda d, n: _interrupt_after_first_chunk(1, n))
+    assert (tmp_path / "x.npz.partial").is_dir() and not any((tmp_path / "x.npz.partial").glob("chunk-*"))
+    D.build_dataset(out, 20, seed=2, chunk=10)
+    assert D.load_dataset(out).seed == 2 and not (tmp_path / "x.npz.partial").exists()
+    with pytest.raises(ValueError, match="seed must be a non-negative integer"):
+        D.build_dataset(tmp_path / "y.npz", 20, seed=-1)
+    assert not (tmp_path / "y.npz.partial").exists()  # checked before anything is written
 
 
 def test_bad_build_arguments(tmp_path):

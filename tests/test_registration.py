@@ -3,11 +3,13 @@
 
 import dataclasses
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import trimesh
 
 from springjax import mesh, registration
 from springjax.batch import register_many
@@ -197,5 +199,26 @@ def test_register_many_resumes(template, model, body, tmp_path):
     # an interrupted run: one result lost; the rerun redoes only that one
     (out / "s1.registration.json").unlink()
     seen.clear()
-    register_many(template, scans, out, model=model, on_progress=lambda i, n, msg: seen.append(msg))
-    assert sum("done before" in m for m in seen) == 3 and any(m.startswith("s1.ply: ok") for m in seen)
+    again = register_many(template, scans, out, model=model, on_progress=lambda i, n, msg: seen.append(msg))
+    assert sum("done before" in m for m in seen) == 1 and any(m.startswith("s1.ply: ok") for m in seen)
+    assert sum("failed before" in m for m in seen) == 2  # failures are not reported as done ...
+    assert sorted(p.name for p in again) == ["s0.obj", "s1.obj"]  # ... nor their (missing) meshes returned
+    # Asked to, a rerun tries the failures again (they fail again) and leaves the rest.
+    seen.clear()
+    register_many(template, scans, out, model=model, retry_failed=True, on_progress=lambda i, n, msg: seen.append(msg))
+    assert sum("done before" in m for m in seen) == 2 and not any("failed before" in m for m in seen)
+
+
+def test_register_many_gives_scans_that_share_a_stem_their_own_outputs(template, model, body, tmp_path):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    write_scan(scans / "p.ply", simulate_scan(body, seed=1, settings=ScanSettings(n_points=30_000)))
+    mesh_scan = simulate_scan(body, seed=2, settings=ScanSettings(kind="mesh"))
+    trimesh.Trimesh(mesh_scan.points, mesh_scan.faces, process=False).export(scans / "p.obj")
+    out = tmp_path / "out"
+    paths = register_many(template, scans, out, model=model)
+    assert sorted(p.name for p in paths) == ["p.obj.obj", "p.ply.obj"] and all(p.is_file() for p in paths)
+    records = {p.name: json.loads(p.read_text()) for p in out.glob("*.registration.json")}
+    assert sorted(records) == ["p.obj.registration.json", "p.ply.registration.json"]
+    assert {Path(r["scan"]).name for r in records.values()} == {"p.ply", "p.obj"}
+    assert all(r["success"] for r in records.values())
