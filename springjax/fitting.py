@@ -208,7 +208,7 @@ class Fitter:
         mapping: str = "local",
         solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
         max_steps: int = 60,
-        uncertainty_for: tuple[str, ...] | list[str] | None = None,
+        uncertainty_for: str | tuple[str, ...] | list[str] | None = None,
     ):
         requested = [target_names] if isinstance(target_names, str) else list(target_names)
         if not requested:
@@ -224,11 +224,23 @@ class Fitter:
             if not v > 0:
                 raise ValueError(f"tolerance of {k!r} must be > 0, got {v}")
             tol[canon] = float(v)
-        if prior_weight <= 0:
-            raise ValueError(f"prior_weight must be > 0, got {prior_weight}")
+        if not isinstance(model, SpringModel):
+            raise ValueError(
+                f"model must be a SpringModel (springjax.load_default_model()), got {type(model).__name__}"
+            )
+        if not (np.isfinite(prior_weight) and prior_weight > 0):
+            raise ValueError(f"prior_weight must be a finite number > 0, got {prior_weight}")
+        if not (np.isfinite(residual_scale) and residual_scale > 0):
+            raise ValueError(f"residual_scale must be a finite number > 0, got {residual_scale}")
+        if not isinstance(n_residual, int | np.integer) or n_residual < 0:
+            raise ValueError(f"n_residual must be an integer >= 0, got {n_residual!r}")
+        if not isinstance(max_steps, int | np.integer) or max_steps < 1:
+            raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
         model.linear_map(mapping)  # a clear error for an unknown mapping
         if uncertainty_for is None:
             uncertainty_for = tuple(n for n in TAPE_MEASURES if n not in names)
+        elif isinstance(uncertainty_for, str):  # one name, not its letters
+            uncertainty_for = (uncertainty_for,)
         self.model = model
         self.names = names
         self.unstated = tuple(n for n in resolve_names(list(uncertainty_for)) if n not in names)
@@ -296,7 +308,7 @@ def fit_measurements(
     mapping: str = "local",
     solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
     max_steps: int = 60,
-    uncertainty_for: tuple[str, ...] | list[str] | None = None,
+    uncertainty_for: str | tuple[str, ...] | list[str] | None = None,
     throw: bool = False,
 ) -> "FitResult":
     """Fit a body to any subset of the measurements: the one-shot form of :class:`Fitter`.

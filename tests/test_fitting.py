@@ -70,6 +70,18 @@ def test_bad_targets_fail_before_solving(model):
         fit_measurements(model, {"stature": 1.7}, tolerances={"weight": 0.1})
     with pytest.raises(ValueError, match="grams or pounds"):
         fit_measurements(model, {"weight": 70000.0})
+    # Settings that would give a wrong result quietly are refused by name.
+    for bad, match in (
+        ({"prior_weight": float("nan")}, "prior_weight must be a finite number"),
+        ({"prior_weight": float("inf")}, "prior_weight must be a finite number"),
+        ({"residual_scale": 0.0}, "residual_scale must be a finite number"),
+        ({"n_residual": -1}, "n_residual must be an integer >= 0"),
+        ({"max_steps": 0}, "max_steps must be an integer >= 1"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            fit_measurements(model, {"stature": 1.7}, **bad)
+    # One unstated name is one name, not its letters.
+    assert Fitter(model, ["stature"], uncertainty_for="waist").unstated == ("natural_waist_circumference",)
 
 
 def test_batched_fit(model):
@@ -212,3 +224,17 @@ def test_results_are_numpy_pytrees_and_throw_raises_on_a_failed_fit(model):
     assert not short.success.any() and short.message.startswith("2 of 2 fits did not converge within 1 solver steps")
     with pytest.raises(SolveError, match="did not converge within 1 solver steps"):
         fit_measurements(model, targets, max_steps=1, uncertainty_for=(), throw=True)
+
+
+def test_a_fitter_fits_its_own_targets_only(model):
+    fitter = Fitter(model, ["stature", "waist"], uncertainty_for=())
+    assert fitter.names == ("stature", "natural_waist_circumference")
+    with pytest.raises(ValueError, match=r"this Fitter fits \['stature', 'natural_waist_circumference'\]"):
+        fitter({"stature": 1.7})
+    with pytest.raises(ValueError, match="no targets given"):
+        Fitter(model, [])
+    with pytest.raises(ValueError, match="mapping must be 'local' or 'global'"):
+        Fitter(model, ["stature"], mapping="pca")
+    # The same model and settings share one set of compiled programs.
+    assert Fitter(model, ["waist", "stature"], uncertainty_for=()).programs is not None
+    assert Fitter(model, ["stature", "waist"], uncertainty_for=()).programs is fitter.programs
