@@ -1,30 +1,53 @@
 """The ``springjax`` command line: ``springjax --help`` lists the commands."""
 
+import os
 import sys
 import time
 from pathlib import Path
 from typing import Annotated, NoReturn
 
 import typer
+from typer.core import TyperGroup
+
+from springjax.errors import SpringjaxError
+
+# What a user's mistake or bad file raises; anything else is a bug and keeps its traceback.
+_USER_ERRORS = (SpringjaxError, ValueError, OSError)
+
+
+class _Commands(TyperGroup):
+    """The commands, with user errors shown as one line (exit code 1) instead of a traceback;
+    ``--debug`` (or ``SPRINGJAX_DEBUG=1``) shows the traceback."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except _USER_ERRORS as err:
+            if ctx.params.get("debug") or os.environ.get("SPRINGJAX_DEBUG"):
+                raise
+            typer.secho(f"error: {err} (--debug shows where)", fg=typer.colors.RED, err=True)
+            raise typer.Exit(code=1) from None
+
 
 app = typer.Typer(
     name="springjax",
     help="Differentiable SPRING human body shape model on free CC0 MakeHuman data.",
     no_args_is_help=True,
     add_completion=False,
+    cls=_Commands,
 )
 
 
 @app.callback()
-def _setup() -> None:
+def _setup(
+    debug: Annotated[bool, typer.Option("--debug", help="Show the traceback of an error.")] = False,
+) -> None:
     """Keep XLA's compiled programs between runs, in the springjax cache (``jax/``).
 
-    A fit compiles its solve on first use (15-35 s on 2 cores); every later ``springjax fit``
-    or ``demo`` in a new process then loads it from disk instead. ``JAX_COMPILATION_CACHE_DIR``
-    set by the user takes precedence.
+    A fit compiles its solve on first use; every later ``springjax fit`` or ``demo`` in a new
+    process then loads it from disk instead. ``JAX_COMPILATION_CACHE_DIR`` set by the user
+    takes precedence.
     """
-    import os
-
     import jax
 
     from springjax import assets
@@ -240,10 +263,11 @@ def measure_cmd(
         _fail(f"--units must be one of {', '.join(LENGTH_UNITS)}, got {units!r}")
     try:
         loaded = trimesh.load(mesh_file, process=False)
-        vertices = np.asarray(loaded.vertices, dtype=np.float64)  # type: ignore[attr-defined]
-        values = measure(vertices, names or None)
     except (ValueError, OSError) as err:
-        _fail(str(err))
+        _fail(f"could not read {mesh_file} as a mesh: {err}")
+    if not isinstance(loaded, trimesh.Trimesh):
+        _fail(f"{mesh_file} holds a {type(loaded).__name__}, not one body mesh: export the body alone")
+    values = measure(np.asarray(loaded.vertices, dtype=np.float64), names or None)
     scale = 1.0 / LENGTH_UNITS[units]
     out = {k: round(float(v) * (scale if MEASUREMENTS[k].unit == "m" else 1.0), 3) for k, v in values.items()}
     if json_out:

@@ -146,3 +146,25 @@ def test_compile_cache_is_trimmed_oldest_first(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["prog3", "prog4"]
     assert _prune_compile_cache(tmp_path, 2500) == []  # already within the budget
     assert _prune_compile_cache(tmp_path / "missing", 2500) == []
+
+
+def test_user_errors_are_one_line_not_a_traceback(tmp_path, template):
+    # Data that cannot be found (an AssetError from deep inside), in a fresh process.
+    body = tmp_path / "body.obj"
+    template.to_trimesh().export(body)
+    env = {**os.environ, "SPRINGJAX_DATA": str(tmp_path / "nope")}
+    proc = subprocess.run(
+        [sys.executable, "-m", "springjax", "measure", str(body)], env=env, capture_output=True, text=True
+    )
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines() == [proc.stderr.strip()] and "SPRINGJAX_DATA" in proc.stderr
+    # An unknown name: one line; --debug shows where it came from.
+    res = runner.invoke(app, ["measure", str(body), "--names", "statue"])
+    assert res.exit_code == 1 and "Did you mean stature" in res.output and "--debug shows where" in res.output
+    res = runner.invoke(app, ["--debug", "measure", str(body), "--names", "statue"])
+    assert res.exit_code == 1 and isinstance(res.exception, ValueError)
+    # A file that holds several meshes is not a body.
+    scene = tmp_path / "two.glb"
+    trimesh.Scene([trimesh.creation.box(), trimesh.creation.icosphere()]).export(scene)
+    res = runner.invoke(app, ["measure", str(scene)])
+    assert res.exit_code == 1 and "holds a Scene, not one body mesh" in res.output
