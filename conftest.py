@@ -11,6 +11,7 @@ are built once per run and hard-linked into each test's folder.
 
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -42,7 +43,7 @@ def _link(src: Path, dst: Path) -> None:
 
 
 @pytest.fixture(autouse=True)
-def own_cache(data_files, tmp_path_factory, monkeypatch) -> Path:
+def own_cache(data_files, tmp_path_factory, monkeypatch) -> Iterator[Path]:
     """This test's own cache folder, set as ``SPRINGJAX_CACHE_DIR``, with the data at ``SPRINGJAX_DATA``."""
     cache = tmp_path_factory.mktemp("cache")
     _link(data_files["shared"], cache)

@@ -107,13 +107,10 @@ def info() -> None:
         except md.PackageNotFoundError:
             typer.echo(f"  {pkg:<11} not installed")
     typer.echo(f"cache folder: {assets.cache_dir()}")
-    try:
-        t0 = time.perf_counter()
-        folder = assets.data_dir()
-        t = springjax.load_template()
-        dt = time.perf_counter() - t0
-    except assets.AssetError as err:
-        _fail(str(err))
+    t0 = time.perf_counter()
+    folder = assets.data_dir()
+    t = springjax.load_template()
+    dt = time.perf_counter() - t0
     typer.echo(f"data folder:  {folder}  ({assets.WHEEL_FILENAME}, sha256 {assets.WHEEL_SHA256[:12]}…)")
     typer.echo(
         f"template:     {t.n_vertices} vertices, {t.n_faces} triangles, {len(t.quads)} quads, "
@@ -136,12 +133,9 @@ def template(
     from springjax import meshfiles
     from springjax.render import PART_COLOURS
 
-    try:
-        t = springjax.load_template()
-        colours = PART_COLOURS[t.face_parts] if out.suffix.lower() == ".ply" else None  # one colour per part
-        meshfiles.write_mesh(out, t.vertices, t.faces, face_colours=colours)
-    except (ValueError, OSError, springjax.AssetError) as err:
-        _fail(str(err))
+    t = springjax.load_template()
+    colours = PART_COLOURS[t.face_parts] if out.suffix.lower() == ".ply" else None  # one colour per part
+    meshfiles.write_mesh(out, t.vertices, t.faces, face_colours=colours)
     typer.echo(f"wrote {out}")
 
 
@@ -163,28 +157,22 @@ def dataset_build(
     """Sample a population and write it; an interrupted build resumes where it stopped."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from springjax.dataset import DatasetError, build_dataset
+    from springjax.dataset import build_dataset
     from springjax.population import SamplerSettings
 
-    try:
-        settings = SamplerSettings(sex=sex, asymmetry_sd=asymmetry)
-    except ValueError as err:
-        _fail(str(err))
+    settings = SamplerSettings(sex=sex, asymmetry_sd=asymmetry)
     t0 = time.perf_counter()
     columns = (TextColumn("bodies"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*columns, transient=False) as bar:
         task = bar.add_task("build", total=n)
-        try:
-            build_dataset(
-                out,
-                n,
-                seed=seed,
-                settings=settings,
-                chunk=chunk,
-                on_progress=lambda d, _: bar.update(task, completed=d),
-            )
-        except (DatasetError, ValueError, OSError) as err:
-            _fail(str(err))
+        build_dataset(
+            out,
+            n,
+            seed=seed,
+            settings=settings,
+            chunk=chunk,
+            on_progress=lambda d, _: bar.update(task, completed=d),
+        )
     dt = time.perf_counter() - t0
     typer.echo(f"wrote {out}: {n} bodies in {dt:.1f} s ({n / dt:.0f} bodies/s)")
 
@@ -194,13 +182,10 @@ def dataset_info(path: Annotated[Path, typer.Argument(help="A dataset file.")]) 
     """Print a dataset's provenance and a short summary."""
     import json
 
-    from springjax.dataset import DatasetError, load_dataset
+    from springjax.dataset import load_dataset
 
-    try:
-        pop = load_dataset(path)
-        meta = pop.meta
-    except DatasetError as err:
-        _fail(str(err))
+    pop = load_dataset(path)
+    meta = pop.meta
     typer.echo(json.dumps({k: v for k, v in meta.items() if k != "settings"}, indent=1))
     stature = pop.vertices[:, :, 1].max(axis=1)
     for s in ("female", "male"):
@@ -221,19 +206,16 @@ def scan_simulate(
     outliers: Annotated[float, typer.Option(help="Fraction of outlier points.")] = 0.0,
 ) -> None:
     """Simulate a raw scan of one dataset body, with ground truth in the sidecars."""
-    from springjax.dataset import DatasetError, load_dataset
+    from springjax.dataset import load_dataset
     from springjax.scans import ScanSettings, simulate_scan, write_scan
 
-    try:
-        pop = load_dataset(dataset)
-        if not 0 <= index < len(pop):
-            _fail(f"--index {index} is out of range: the dataset has {len(pop)} bodies (0..{len(pop) - 1})")
-        t0 = time.perf_counter()
-        settings = ScanSettings(kind=kind, n_points=n_points, noise=noise_mm / 1000, outlier_fraction=outliers)
-        scan = simulate_scan(pop.vertices[index], seed=seed, settings=settings)
-        write_scan(out, scan)
-    except (DatasetError, ValueError, OSError) as err:
-        _fail(str(err))
+    pop = load_dataset(dataset)
+    if not 0 <= index < len(pop):
+        _fail(f"--index {index} is out of range: the dataset has {len(pop)} bodies (0..{len(pop) - 1})")
+    t0 = time.perf_counter()
+    settings = ScanSettings(kind=kind, n_points=n_points, noise=noise_mm / 1000, outlier_fraction=outliers)
+    scan = simulate_scan(pop.vertices[index], seed=seed, settings=settings)
+    write_scan(out, scan)
     typer.echo(
         f"wrote {out}: {len(scan.points)} points{'' if scan.faces is None else f', {len(scan.faces)} faces'}, "
         f"{len(scan.markers)} markers, holes {scan.meta['hole_fraction_of_surface']:.1%} of the surface "
@@ -290,15 +272,11 @@ def train(
     epsilon: Annotated[float, typer.Option(help="Geodesic threshold of the local mapping, metres.")] = 0.25,
 ) -> None:
     """Train a SPRING model (PCA, global and local mapping) on a dataset."""
-    from springjax.dataset import DatasetError
     from springjax.model import SpringModel
 
     t0 = time.perf_counter()
-    try:
-        model = SpringModel.train(dataset, n_components=components, epsilon=epsilon, on_progress=_say)
-        model.save(out)
-    except (DatasetError, ValueError, OSError) as err:
-        _fail(str(err))
+    model = SpringModel.train(dataset, n_components=components, epsilon=epsilon, on_progress=_say)
+    model.save(out)
     typer.echo(
         f"wrote {out}: {model.info['n_bodies']} bodies, {model.info['n_components']} components "
         f"({time.perf_counter() - t0:.1f} s)"
@@ -333,16 +311,13 @@ def reshape(
     import numpy as np
 
     from springjax import meshfiles
-    from springjax.model import ModelError, SpringModel, load_default_model
+    from springjax.model import SpringModel, load_default_model
 
     changes = dict(_parse_change(s) for s in set_)
-    try:
-        model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
-        v0 = model.generate(model.mean_parameters, mapping=mapping)
-        v = model.reshape(None, changes, mapping=mapping)
-        meshfiles.write_mesh(out, np.asarray(v), model.template.faces)
-    except (ModelError, ValueError, OSError) as err:
-        _fail(str(err))
+    model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
+    v0 = model.generate(model.mean_parameters, mapping=mapping)
+    v = model.reshape(None, changes, mapping=mapping)
+    meshfiles.write_mesh(out, np.asarray(v), model.template.faces)
     d = model.measure(v) - model.measure(v0)
     typer.echo(f"wrote {out} ({mapping} mapping). Change in each semantic parameter (cm):")
     for name, x in zip(model.parameter_names, d, strict=True):
@@ -370,17 +345,12 @@ def register(
 
     from springjax import meshfiles
     from springjax.batch import register_many
-    from springjax.model import ModelError, SpringModel, load_default_model
+    from springjax.model import SpringModel, load_default_model
     from springjax.registration import register as register_scan
     from springjax.template import load_template
 
-    try:
-        t = load_template()
-        model = (
-            None if no_model else (SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say))
-        )
-    except (ModelError, ValueError, OSError) as err:
-        _fail(str(err))
+    t = load_template()
+    model = None if no_model else (SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say))
     if scan.is_dir():
         columns = (
             TextColumn("scans"),
@@ -395,20 +365,12 @@ def register(
             def show(i: int, n: int, msg: str) -> None:
                 bar.update(task, completed=i, total=n, description=msg)
 
-            try:
-                paths = register_many(
-                    t, scan, out, model=model, units=units, retry_failed=retry_failed, on_progress=show
-                )
-            except (ValueError, OSError) as err:
-                _fail(str(err))
+            paths = register_many(t, scan, out, model=model, units=units, retry_failed=retry_failed, on_progress=show)
         failed = [p.name for p in sorted(out.glob("*.registration.json")) if not json.loads(p.read_text())["success"]]
         typer.echo(f"{len(paths)} meshes in {out}" + (f"; failed: {', '.join(failed)}" if failed else ""))
         return
-    try:
-        res = register_scan(t, scan, model=model, units=units, on_progress=_say)
-        meshfiles.write_mesh(out, res.vertices, t.faces)
-    except (ValueError, OSError) as err:
-        _fail(str(err))
+    res = register_scan(t, scan, model=model, units=units, on_progress=_say)
+    meshfiles.write_mesh(out, res.vertices, t.faces)
     fit = res.residuals[res.data_driven] * (1000 if units is None else 1)
     typer.echo(
         f"wrote {out} in {res.seconds:.1f} s: {res.data_driven.mean():.0%} of the vertices on data, "
@@ -489,7 +451,7 @@ def fit(
 
     from springjax import meshfiles
     from springjax.fitting import fit_measurements
-    from springjax.model import ModelError, SpringModel, load_default_model
+    from springjax.model import SpringModel, load_default_model
 
     given = dict(
         zip(
@@ -516,13 +478,10 @@ def fit(
     targets = {k: _parse_value(k, v) for k, v in given.items() if v is not None}
     if not targets:
         _fail("give at least one measurement, e.g. --stature 178cm --waist 86cm")
-    try:
-        model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
-        result = fit_measurements(model, targets)
-        meshfiles.write_mesh(out, np.asarray(result.vertices), model.template.faces)
-        _render_png(out.with_suffix(".png"), [result.vertices], model.template.faces, ["fitted body"])
-    except (ModelError, ValueError, OSError) as err:
-        _fail(str(err))
+    model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
+    result = fit_measurements(model, targets)
+    meshfiles.write_mesh(out, np.asarray(result.vertices), model.template.faces)
+    _render_png(out.with_suffix(".png"), [result.vertices], model.template.faces, ["fitted body"])
     typer.echo(result.table(targets))
     if bool(result.implausible):
         typer.secho(f"warning: the fit is {float(result.prior_distance):.1f} sd from the training population", err=True)
