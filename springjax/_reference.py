@@ -1,4 +1,4 @@
-"""An independent NumPy/trimesh reference for the section measurements (tests and benchmarks only).
+"""An independent NumPy/trimesh reference for the section and tape measurements (tests, benchmarks, docs).
 
 The same plane (placed by the same landmark rule) cuts the sub-mesh of the measurement's
 parts with ``trimesh.intersections.mesh_plane``; the girth is the perimeter of
@@ -15,19 +15,22 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, cKDTree
 
-from .measurements import MEASUREMENTS, _planes
+from .measure_plan import _bulge, links, planes
+from .measure_table import MEASUREMENTS
 from .template import Template
 
 
 def reference_section(vertices: np.ndarray, name: str, template: Template) -> tuple[float, float, float]:
-    """(perimeter, breadth, depth) of a section measurement by slicing and ``ConvexHull``."""
+    """(perimeter, breadth, depth) of a section measurement by slicing and ``ConvexHull``; for a
+    sweep, of the plane with the largest (or smallest) perimeter."""
     m = MEASUREMENTS[name]
     v = np.asarray(vertices, dtype=np.float64)
     faces = template.faces[np.isin(template.face_parts, [template.part_index(p) for p in m.parts])]
     sub = trimesh.Trimesh(v, faces, process=False)
-    best = (-1.0, 0.0, 0.0)
+    sign = 1.0 if m.extremum == "max" else -1.0
+    best = (-np.inf, 0.0, 0.0)
     # The plane rule is the measurement's definition, shared; the slicing and hull are not.
-    for origin, normal, ref in _planes([v[template.landmarks[n]] for n in m.landmarks], m, np):
+    for origin, normal, ref in planes([v[template.landmarks[n]] for n in m.landmarks], m, np):
         n = normal / np.linalg.norm(normal)
         e1 = ref - (ref @ n) * n
         e1 /= np.linalg.norm(e1)
@@ -41,9 +44,9 @@ def reference_section(vertices: np.ndarray, name: str, template: Template) -> tu
         q = np.stack([pts @ e1, pts @ e2], axis=1)
         hull = ConvexHull(q)
         per = float(hull.area)  # the perimeter, for a 2-D hull
-        if per > best[0]:
-            best = (per, float(np.ptp(q[:, 0])), float(np.ptp(q[:, 1])))
-    return best
+        if sign * per > best[0]:
+            best = (sign * per, float(np.ptp(q[:, 0])), float(np.ptp(q[:, 1])))
+    return (sign * best[0] if np.isfinite(best[0]) else -1.0, best[1], best[2])
 
 
 def _longest_piece(seg: np.ndarray) -> np.ndarray:
@@ -61,3 +64,59 @@ def _longest_piece(seg: np.ndarray) -> np.ndarray:
     shared = np.zeros(len(ends), dtype=bool)
     shared[pairs.ravel()] = True
     return seg if not shared[np.repeat(label == best, 2)].all() else seg[label == best]
+
+
+def reference_tape(vertices: np.ndarray, name: str, template: Template) -> tuple[float, list[np.ndarray]]:
+    """A tape length along the skin (a ``surface`` measurement) by slicing and ``ConvexHull``.
+
+    Each link's plane (the same rule as :mod:`springjax.measure_plan`: through both ends,
+    holding the bulge direction) slices the parts with ``trimesh.intersections.mesh_plane`` (and
+    the parallel planes of the tape's width); the tape is the hull of the slice points on the
+    bulge side of the chord, between its ends, less the chord.
+
+    Returns:
+        ``(length, paths)``: metres, and per link the (k, 3) polyline of the tape (for drawing).
+    """
+    m = MEASUREMENTS[name]
+    v = np.asarray(vertices, dtype=np.float64)
+    faces = template.faces[np.isin(template.face_parts, [template.part_index(p) for p in m.parts])]
+    sub = trimesh.Trimesh(v, faces, process=False)
+    pos = {n: v[template.landmarks[n]] for n in m.landmarks}
+    total, paths = 0.0, []
+    for link in links(m):
+        a, b = pos[link[0]], pos[link[1]]
+        bulge = _bulge(np, m, link, pos, lambda n: _vertex_normal(v, template.faces, template.landmarks[n]))
+        chord = b - a
+        length = float(np.linalg.norm(chord))
+        e1 = chord / length
+        n = np.cross(chord, bulge)
+        n /= np.linalg.norm(n)
+        e2 = np.cross(n, e1)
+        pts = [np.zeros((0, 3))]
+        for s in (-m.bridge, 0.0, m.bridge) if m.bridge else (0.0,):
+            pts.append(trimesh.intersections.mesh_plane(sub, n, a + s * n).reshape(-1, 3))
+        p = np.concatenate(pts) - a
+        q = np.stack([p @ e1, p @ e2], axis=1)
+        q = q[(q[:, 0] >= 0) & (q[:, 0] <= length) & (q[:, 1] > 1e-9)]  # above round-off: a flat hull
+        q = np.concatenate([q, [[0.0, 0.0], [length, 0.0]]])
+        if len(q) < 3:  # a straight tape
+            total += length
+            paths.append(np.stack([a, b]))
+            continue
+        hull = ConvexHull(q)
+        total += float(hull.area) - length
+        # The tape is the hull's upper chain over the chord: a graph over q₁ from one end to the other.
+        top = [i for i in hull.vertices if i < len(q) - 2]
+        top.sort(key=lambda i: (q[i, 0], q[i, 1] if q[i, 0] < length / 2 else -q[i, 1]))
+        arc = [len(q) - 2, *top, len(q) - 1]
+        paths.append(a + q[arc, :1] * e1 + q[arc, 1:] * e2)
+    if m.to_floor:
+        last = pos[m.landmarks[-1]]
+        total += float(last[1] - v[:, 1].min())
+        paths.append(np.stack([last, last * [1, 0, 1] + [0, v[:, 1].min(), 0]]))
+    return total, paths
+
+
+def _vertex_normal(v: np.ndarray, faces: np.ndarray, vertex: int) -> np.ndarray:
+    ring = faces[(faces == vertex).any(axis=1)]
+    return np.cross(v[ring[:, 1]] - v[ring[:, 0]], v[ring[:, 2]] - v[ring[:, 0]]).sum(axis=0)

@@ -525,8 +525,8 @@ def demo(
         titles.append(f"+5 cm calf, {mp}")
     meshfiles.write_mesh(out / "mean_body.obj", np.asarray(mean_body), faces)
     targets = {"stature": 1.78, "chest_circumference": 1.00, "natural_waist_circumference": 0.86,
-               "max_hip_circumference": 1.02}  # fmt: skip
-    unstated = ("weight", "inseam", "arm_length")  # a few predictions, not all (each compiles)
+               "hip_circumference": 1.02}  # fmt: skip
+    unstated = ("weight", "inside_leg_length", "arm_length")  # a few predictions, not all (each compiles)
     fitted = fit_measurements(model, targets, uncertainty_for=unstated)
     meshfiles.write_mesh(out / "fitted_body.obj", np.asarray(fitted.vertices), faces)
     bodies.append(fitted.vertices)

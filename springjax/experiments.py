@@ -12,7 +12,7 @@ Example::
 
 import numpy as np
 
-from .mapping import PARAMETER_PARTS
+from .measure_table import PARAMETER_PARTS
 from .model import SpringModel
 from .render import render_views
 

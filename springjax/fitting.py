@@ -50,7 +50,15 @@ from ._limits import SETUPS
 from ._threads import run_calls
 from .errors import SolveError
 from .fit_solver import FitLevenbergMarquardt, last_jacobian
-from .measurements import DEFAULT_DENSITY, MEASUREMENTS, TAPE_MEASURES, resolve_names, restricted_evaluator
+from .measurements import (
+    DEFAULT_DENSITY,
+    MEASUREMENTS,
+    TAPE_MEASURES,
+    ByName,
+    check_one_name_per_quantity,
+    resolve_names,
+    restricted_evaluator,
+)
 from .model import SpringModel
 from .units import PLAUSIBLE, unit_hint
 
@@ -137,9 +145,8 @@ def _check_targets(targets: Mapping[str, object]) -> tuple[tuple[str, ...], jax.
     is finite, positive and plausible for a body in metres / kilograms (:mod:`springjax.units`)."""
     if not targets:
         raise ValueError("no targets given: pass at least one measurement, e.g. {'stature': 1.78}")
+    check_one_name_per_quantity(list(targets))
     names = resolve_names(list(targets))
-    if len(names) != len(targets):
-        raise ValueError(f"two targets name the same measurement: {list(targets)}")
     vals = [np.asarray(v, dtype=np.float32) for v in targets.values()]
     try:
         stacked = np.stack(np.broadcast_arrays(*vals), axis=-1)
@@ -213,9 +220,8 @@ class Fitter:
         requested = [target_names] if isinstance(target_names, str) else list(target_names)
         if not requested:
             raise ValueError("no targets given: pass at least one measurement, e.g. {'stature': 1.78}")
+        check_one_name_per_quantity(requested)
         names = resolve_names(requested)
-        if len(set(names)) != len(names):
-            raise ValueError(f"two targets name the same measurement: {requested}")
         tol = {n: (0.1 if MEASUREMENTS[n].unit == "kg" else 1e-3) for n in names}
         for k, v in (tolerances or {}).items():
             canon = resolve_names(k)[0]
@@ -291,6 +297,8 @@ class Fitter:
         *out, x, jac = _in_chunks(p.one, p.chunk, (flat,), (tol_vec,))
         pred, sd = _in_chunks(p.spread_one, p.spread_chunk, (x, jac)) if self.unstated else (x[:, :0],) * 2
         fields = jax.device_get(_assemble(tuple(out), pred, sd, target_vec, tol_vec, self.names, self.unstated, lead))
+        # Name-keyed results answer to aliases too: fit.predicted["inseam"].
+        fields = {k: ByName(x) if isinstance(x, dict) else x for k, x in fields.items()}
         message = _failures(np.asarray(fields["success"]), self.programs.max_steps)
         if throw and message:
             raise SolveError(message)

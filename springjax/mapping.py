@@ -16,7 +16,8 @@ major 3×3 per face), fᵢ ∈ R^L its semantic parameters, x = [f; 1] ∈ R^{L+
   of Nᵢ come out exactly 0.
 * **φ (the masks)**: φᵢ,ₗ = 1 when the exact geodesic distance (libigl) from Vᵢ, the vertex
   nearest face i's centroid, to C_j, the vertex nearest the centroid of part j, is below ε
-  for a part j bound to parameter l (:data:`PARAMETER_PARTS`); φᵢ,L (the constant) is 1.
+  for a part j bound to parameter l (:data:`springjax.measure_table.PARAMETER_PARTS`, the table's
+  ``binds``); φᵢ,L (the constant) is 1.
   Exact, not the heat method: on the template the heat method is off by up to 9.3 cm
   (mean 1.8 cm) against exact distances, comparable to the ε-scale decisions it would make.
 """
@@ -30,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import assets
-from .measurements import SEMANTIC_PARAMETERS
+from .measure_table import PARAMETER_PARTS, SEMANTIC_PARAMETERS
 from .store import FileCache
 from .template import Template
 
@@ -42,44 +43,6 @@ __all__ = [
     "part_centre_distances",
     "randomized_pca",
 ]
-
-_BOTH = {
-    "forearm": ("forearm_l", "forearm_r"),
-    "upper_arm": ("upper_arm_l", "upper_arm_r"),
-    "thigh": ("thigh_l", "thigh_r"),
-    "calf": ("calf_l", "calf_r"),
-    "foot": ("foot_l", "foot_r"),
-}
-
-# Which rigid parts each of the 23 semantic parameters belongs to (paper §IV-B: "forearm
-# length and circumference belong to the forearm part"). Limb parameters bind both sides:
-# the training bodies are left/right symmetric, and a reshaped body should stay so.
-PARAMETER_PARTS: dict[str, tuple[str, ...]] = {
-    "forearm_length": _BOTH["forearm"],
-    "upper_arm_length": _BOTH["upper_arm"],
-    "head_height": ("head",),
-    "neck_height": ("neck",),
-    "thigh_length": _BOTH["thigh"],
-    "calf_length": _BOTH["calf"],
-    "foot_length": _BOTH["foot"],
-    "head_circumference": ("head",),
-    "upper_arm_circumference": _BOTH["upper_arm"],
-    "forearm_circumference": _BOTH["forearm"],
-    "chest_breadth": ("upper_torso",),
-    "chest_thickness": ("upper_torso",),
-    "waist_breadth": ("lower_torso",),
-    "waist_thickness": ("lower_torso",),
-    "hip_breadth": ("lower_torso",),
-    "hip_thickness": ("lower_torso",),
-    "thigh_circumference": _BOTH["thigh"],
-    "knee_circumference": _BOTH["calf"],
-    "calf_circumference": _BOTH["calf"],
-    "ankle_circumference": _BOTH["calf"],
-    "neck_circumference": ("neck",),
-    "shoulder_breadth": ("upper_torso",),
-    "upper_body_height": ("upper_torso", "lower_torso"),
-}
-assert tuple(PARAMETER_PARTS) == SEMANTIC_PARAMETERS  # a module invariant, not user input
 
 
 def randomized_pca(

@@ -39,7 +39,10 @@ __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_mo
 # 3: the upper-arm and underbust circumferences count only the section's longest closed piece
 # (measurements.Measurement.pieces), so the semantic parameters a model was trained on changed.
 # 4: the neck circumference is cut across the neck's middle, no longer horizontally (same reason).
-MODEL_FORMAT_VERSION = 4
+# 5: the measurement table follows ISO 8559-1 / ISO 7250-1: the thigh circumference is the largest
+# girth below the crotch and the ankle circumference the smallest above the malleolus (sweeps), so
+# the semantic parameters changed again.
+MODEL_FORMAT_VERSION = 5
 
 
 class SpringModel(eqx.Module):

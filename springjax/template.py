@@ -124,6 +124,18 @@ LANDMARK_RULES: dict[str, str] = {
     "medial_malleolus_{s}": "most medial vertex of the calf / foot ring",
     "heel_{s}": "most backward foot vertex",
     "toe_tip_{s}": "most forward foot vertex",
+    "side_neck_point_{s}": (
+        "neck or upper-torso vertex at the neck's mid-depth (within 1.2 cm), above the acromion less 2 cm, whose "
+        "normal is nearest 45° between lateral and up (where the side of the neck turns into the shoulder)"
+    ),
+    "back_armpit_fold_{s}": (
+        "vertex of the upper-arm / upper-torso ring behind the armpit, nearest the height a quarter of the way "
+        "armpit to acromion (posterior axillary fold)"
+    ),
+    "side_waist_{s}": "most lateral torso vertex within 1 cm of the natural waist height",
+    "front_waist": "mid-sagittal front torso vertex nearest the natural waist height (15% of the way navel to bust)",
+    "back_waist": "mid-sagittal back torso vertex nearest the natural waist height",
+    "buttock_back": "mid-sagittal back lower-torso vertex nearest the height of the buttock points",
 }
 
 
@@ -278,7 +290,9 @@ def _ring(vertex_parts: np.ndarray, adjacency: sp.csr_matrix, a: int, b: int) ->
     return np.unique(coo.row[hit])
 
 
-def _compute_landmarks(v: np.ndarray, parts: np.ndarray, bones: list[str], adjacency: sp.csr_matrix) -> dict[str, int]:
+def _compute_landmarks(
+    v: np.ndarray, parts: np.ndarray, bones: list[str], adjacency: sp.csr_matrix, normals: np.ndarray
+) -> dict[str, int]:
     """Apply :data:`LANDMARK_RULES` to the template (see the table there)."""
     pi = PART_NAMES.index
     x, y, z = v[:, 0], v[:, 1], v[:, 2]
@@ -378,6 +392,24 @@ def _compute_landmarks(v: np.ndarray, parts: np.ndarray, bones: list[str], adjac
         foot = part("foot")
         lm[f"heel_{s}"] = argbest(foot, -z)
         lm[f"toe_tip_{s}"] = argbest(foot, z)
+        neck_z = z[parts == pi("neck")].mean()
+        base = allv[
+            ((parts == pi("neck")) | (parts == pi("upper_torso")))
+            & side
+            & (np.abs(z - neck_z) < 0.012)
+            & (y > y[lm[f"acromion_{s}"]] - 0.02)
+        ]
+        lm[f"side_neck_point_{s}"] = argbest(base, normals @ np.array([sign, 1.0, 0.0]))
+        ax, ac = v[lm[f"axilla_{s}"]], v[lm[f"acromion_{s}"]]
+        behind = shoulder[z[shoulder] < ax[2]]
+        lm[f"back_armpit_fold_{s}"] = argbest(behind, -np.abs(y - (ax[1] + 0.25 * (ac[1] - ax[1]))))
+    waist_y = y[lm["omphalion"]] + 0.15 * (y[lm["nipple_l"]] - y[lm["omphalion"]])
+    lm["front_waist"] = argbest(allv[torso & mid & (z > 0)], -np.abs(y - waist_y))
+    lm["back_waist"] = argbest(allv[torso & mid & (z < 0)], -np.abs(y - waist_y))
+    for s, sign in (("l", 1.0), ("r", -1.0)):
+        lm[f"side_waist_{s}"] = argbest(allv[torso & (np.abs(y - waist_y) < 0.01)], sign * x)
+    seat_y = y[lm["gluteal_l"]]
+    lm["buttock_back"] = argbest(allv[(parts == pi("lower_torso")) & mid & (z < 0)], -np.abs(y - seat_y))
     return lm
 
 
@@ -429,8 +461,9 @@ def load_template() -> Template:
     vparts, bones = _vertex_parts_from_weights(len(v), adjacency)
     vparts = vparts.astype(np.int32)
     fparts = _face_parts(faces, vparts)
-    landmarks = _compute_landmarks(v, vparts, bones, adjacency)
-    regions = _compute_regions(v, vparts, mesh.vertex_normals(v, faces), landmarks)
+    normals = mesh.vertex_normals(v, faces)
+    landmarks = _compute_landmarks(v, vparts, bones, adjacency, normals)
+    regions = _compute_regions(v, vparts, normals, landmarks)
     for arr in (v, faces, quads, vparts, fparts, *regions.values()):
         arr.setflags(write=False)
     return Template(

@@ -64,7 +64,7 @@ def test_bad_targets_fail_before_solving(model):
         fit_measurements(model, {"stature": -1.7})
     with pytest.raises(ValueError, match="no targets given"):
         fit_measurements(model, {})
-    with pytest.raises(ValueError, match="same measurement"):
+    with pytest.raises(ValueError, match="names of one measurement"):
         fit_measurements(model, {"waist": 0.8, "natural_waist_circumference": 0.8})
     with pytest.raises(ValueError, match="not a target"):
         fit_measurements(model, {"stature": 1.7}, tolerances={"weight": 0.1})
@@ -98,7 +98,7 @@ def test_restricted_evaluation_equals_measure(model):
     # One of each kind: a height from the floor, a horizontal and an axis-normal section, a
     # maximum over planes, a landmark chain, a height between planes, and weight (all vertices).
     names = ("stature", "chest_circumference", "upper_arm_girth", "max_hip_circumference", "arm_length")
-    names += ("natural_waist_rise", "across_back", "weight")
+    names += ("waist_height", "across_back", "total_crotch_length", "weight")
     full = measure(body, names)
     for name in names:
         index, one = restricted_evaluator([name], model.template, soles)

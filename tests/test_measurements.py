@@ -7,15 +7,17 @@ import pytest
 import trimesh
 from scipy.spatial import ConvexHull
 
+from springjax import measure_plan as plan
 from springjax import measurements as M
 from springjax import mesh
+from springjax import sections as S
 from springjax._reference import reference_section
 from springjax.population import sample_population
 
 TOL_ANALYTIC = 5e-4  # 0.5 mm, the bound for analytic shapes
 TOL_REFERENCE = 1e-3  # 1 mm against the trimesh/ConvexHull reference
 
-SECTIONS = [n for n, m in M.MEASUREMENTS.items() if m.plane is not None]
+SECTIONS = [n for n, m in M.MEASUREMENTS.items() if m.section_like]
 
 
 def _tube(profile, heights):
@@ -68,7 +70,7 @@ def test_first_crossings_are_the_crossing_edges_in_order():
     rng = np.random.default_rng(3)
     for n, slots, p in ((1000, 64, 0.0), (1000, 64, 0.03), (97, 16, 0.5), (2021, 192, 0.2), (48, 48, 1.0)):
         crosses = rng.random(n) < p
-        got = np.asarray(M._first_crossings(jnp.asarray(crosses), slots))
+        got = np.asarray(S._first_crossings(jnp.asarray(crosses), slots))
         want = np.flatnonzero(crosses)[:slots]
         assert got.shape == (slots,) and got.dtype == np.int32
         np.testing.assert_array_equal(got[: len(want)], want)
@@ -150,9 +152,13 @@ def test_template_values_are_sensible(template):
     assert 45 < m["weight"] < 70
     assert 0.5 < m["head_circumference"] < 0.62
     assert m["chest_circumference"] > m["natural_waist_circumference"]
-    assert m["max_hip_circumference"] >= m["gluteal_hip_circumference"] - 1e-9
+    assert m["hip_circumference"] >= m["gluteal_hip_circumference"] - 1e-9
     assert m["calf_circumference"] > m["ankle_circumference"]
-    assert 0.4 < m["inseam"] / m["stature"] < 0.5
+    assert 0.4 < m["crotch_height"] / m["stature"] < 0.5
+    # A tape along the skin is never shorter than the straight line or the height it spans.
+    assert m["inside_leg_length"] > m["crotch_height"] and m["outside_leg_length"] > m["iliac_crest_height"]
+    assert m["arm_length"] >= m["upper_arm_length"] + m["forearm_length"] - 1e-9
+    assert m["across_back_width"] > 0.25 and m["neck_base_circumference"] > m["neck_circumference"]
     assert all(v > 0 for v in m.values())
 
 
@@ -300,7 +306,7 @@ def test_an_open_longest_piece_keeps_every_piece():
     assert [float(a) for a in _cut_pieces(v, e, f, True)] == [float(a) for a in _cut_pieces(v, e, f, False)]
 
 
-@pytest.mark.parametrize(("index", "name"), [(3009, "upper_arm_girth"), (3122, "underbust_circumference")])
+@pytest.mark.parametrize(("index", "name"), [(3009, "upper_arm_circumference"), (3122, "underbust_circumference")])
 def test_pieces_off_the_tape_are_left_out_on_population_bodies(template, index, name):
     # Found over 200 population bodies: an armpit sliver beside the upper-arm ring, and hanging
     # breasts cut as loops of their own below the underbust ring.
@@ -308,9 +314,10 @@ def test_pieces_off_the_tape_are_left_out_on_population_bodies(template, index, 
     got = float(M.measure(v, name)[name])
     assert got == pytest.approx(reference_section(v, name, template)[0], abs=TOL_REFERENCE)
     m = M.MEASUREMENTS[name]
-    c = M._compiled(template)
+    c = M._plan(template)
     lm = [jnp.asarray(v[c.landmark_index[n]]) for n in m.landmarks]
-    every = float(M.section_extents(jnp.asarray(v), c.section_edges[M._section_key(m)], *M._planes(lm, m, jnp)[0])[0])
+    edges = c.section_edges[plan.section_key(m)]
+    every = float(M.section_extents(jnp.asarray(v), edges, *plan.planes(lm, m, jnp)[0])[0])
     assert got < every - 0.01
 
 
@@ -319,17 +326,19 @@ def test_neck_is_cut_across_the_neck_not_through_the_shoulders(template):
     # the cervicale, through the trapezius, and read 54.6 cm. The neck plane goes through the
     # front and back mid-neck points and contains the left-right axis.
     v = np.asarray(sample_population(1, seed=0, start=3072).vertices[0], np.float64)
-    got = float(M.measure(v, "neck")["neck_girth_tape"])
+    got = float(M.measure(v, "neck")["neck_circumference"])
     assert 0.30 < got < 0.45
-    assert got == pytest.approx(reference_section(v, "neck_girth_tape", template)[0], abs=TOL_REFERENCE)
+    assert got == pytest.approx(reference_section(v, "neck_circumference", template)[0], abs=TOL_REFERENCE)
     lm = {n: v[template.landmarks[n]] for n in ("suprasternale", "chin", "cervicale", "nuchale")}
-    ((origin, normal, ref),) = M._planes(list(lm.values()), M.MEASUREMENTS["neck_girth_tape"], np)
+    ((origin, normal, ref),) = plan.planes(list(lm.values()), M.MEASUREMENTS["neck_circumference"], np)
     back = 0.5 * (lm["cervicale"] + lm["nuchale"])
     assert np.dot(back - origin, normal) == pytest.approx(0.0, abs=1e-12)
     assert np.dot(ref, normal) == 0.0 and np.allclose(origin, 0.5 * (lm["suprasternale"] + lm["chin"]))
     # A front-back plane needs its four landmarks.
     with pytest.raises(ValueError, match="four landmarks"):
-        M._m("bad", "circumference", ["neck"], "", ["chin", "nuchale"], ("front_back", 0.5))
+        M.Measurement(
+            "bad", "circumference", "m", ("neck",), "", landmarks=("chin", "nuchale"), plane=("front_back", 0.5)
+        )
 
 
 def test_any_batch_size_reuses_a_few_programs(bodies, monkeypatch):

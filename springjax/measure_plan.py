@@ -1,0 +1,351 @@
+"""From the measurement table to geometry on a body: planes, tape paths, compiled index arrays.
+
+For each :class:`~springjax.measure_table.Measurement` this module places its planes by its
+landmarks on the current body (:func:`planes`), picks on the template, once, the candidate
+edges each plane or tape link can cross (:class:`Plan`), and evaluates one body
+(:func:`evaluator`), calling the pure geometry of :mod:`springjax.sections`:
+
+* **height**: y(landmark) − y_floor, with y_floor the lowest vertex (of the floor vertices in a
+  fit); y(l₁) − y(l₀) between two landmarks; or the plane's level y(l₀) + frac·(y(l₁) − y(l₀))
+  above the floor (the waist height is the waist girth's level);
+* **length**: Σ ‖l_{i+1} − l_i‖ along the chain (in the floor plane where ``horizontal``; the last
+  link times ``last_fraction``);
+* **surface**: Σ arc(l_i, l_{i+1}) of :func:`~springjax.sections.hull_arc` over the links (and
+  back to l₀ where ``closed``), plus y(l_last) − y_floor where ``to_floor``. A link bulges to a
+  body axis, to the sum of the unit surface normals at its ends n̂(l_i) + n̂(l_{i+1}) (each the
+  area-weighted normal of the vertex's faces), or level away from the centroid of the path's
+  landmarks;
+* **circumference / breadth / depth**: :func:`~springjax.sections.section_extents` of the plane;
+  an extremum girth sections every plane of its sweep without derivatives, picks the largest (or
+  smallest) by Cauchy's estimate P ≈ (2π/K) Σ_k h(θ_k), and sections that plane again with them;
+* **weight**: density × V, V = Σ_f a·(b × c)/6 (the divergence theorem; outward faces).
+
+Horizontal planes sit :data:`PLANE_OFFSET` above their level: a plane through a landmark also
+passes through its mirror vertex, and a section is not differentiable where a vertex lies on
+the plane; half a millimetre away it is smooth, and a girth changes by far less than that.
+"""
+
+import dataclasses
+import functools
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import mesh
+from .measure_table import BULGES, MEASUREMENTS, Measurement, resolve_names
+from .sections import (
+    MAX_CROSSINGS,
+    N_DIRECTIONS,
+    _cauchy_perimeter,
+    _crossings,
+    _fewer_slots_first,
+    edge_neighbours,
+    hull_arc,
+    section_extents,
+)
+from .template import Template
+
+__all__ = ["PLANE_OFFSET", "SECTION_BAND", "Plan", "evaluator", "planes", "restricted_plan"]
+
+PLANE_OFFSET = 5e-4
+# Candidate edges of a section are those of its parts within this distance of the plane(s) on
+# the template (or crossing them). Planes are placed by landmarks, so on a body in
+# correspondence they cut close to the same ring of edges; 12 cm is several rings of slack.
+# The trimesh reference, which slices the whole parts, checks that nothing is lost.
+SECTION_BAND = 0.12
+# A tape link's candidates: also within this distance of the strip between its ends.
+LINK_MARGIN = 0.06
+
+
+def section_key(m: Measurement) -> tuple:
+    """Measurements with one key are one section (a girth, its breadth and depth)."""
+    return (m.parts, m.landmarks, m.plane, m.sweep, m.extremum, m.pieces)
+
+
+def links(m: Measurement) -> list[tuple[str, str, str]]:
+    """The (from, to, bulge) links of a surface path."""
+    ends = [*m.landmarks, m.landmarks[0]] if m.closed else list(m.landmarks)
+    return [(ends[i], ends[i + 1], m.bulges[i]) for i in range(len(ends) - 1)]
+
+
+def link_key(m: Measurement, link: tuple[str, str, str]) -> tuple:
+    return (m.parts, *link, m.bridge, m.landmarks if link[2] == "outward" else ())
+
+
+def planes(lm: list, m: Measurement, xp) -> list[tuple]:
+    """(origin, normal, in-plane reference) of each plane of a section measurement.
+
+    ``lm`` holds the positions of ``m.landmarks``; ``xp`` is ``numpy`` or ``jax.numpy``.
+    """
+    if m.plane is None:
+        raise ValueError(f"{m.name} is not a section measurement: it has no plane")
+    mode, frac = m.plane
+    fracs = [frac] if m.sweep is None else [float(x) for x in np.linspace(*m.sweep)]  # weak-typed scalars
+    dtype = lm[0].dtype
+    out = []
+    for fr in fracs:
+        if mode == "horizontal":
+            y = _level(lm, fr) + PLANE_OFFSET
+            # Perimeter, breadth and depth do not depend on where in the plane the origin is.
+            origin = xp.zeros(3, dtype=dtype).at[1].set(y) if xp is jnp else np.array([0.0, y, 0.0])
+            out.append((origin, xp.array([0.0, 1.0, 0.0], dtype=dtype), xp.array([1.0, 0.0, 0.0], dtype=dtype)))
+        elif mode == "front_back":
+            # Through the front and back points, level across: the neck's axis leans ~20°
+            # forward, and a horizontal plane half-way up the front of the neck ran below the
+            # cervicale on 89% of 300 population bodies, through the trapezius on 12% (a
+            # 48-57 cm "neck"); this plane is within 4.5° of normal to the neck's axis on average.
+            front = lm[0] + fr * (lm[1] - lm[0])
+            back = lm[2] + fr * (lm[3] - lm[2])
+            across = xp.array([1.0, 0.0, 0.0], dtype=dtype)
+            out.append((front, xp.cross(back - front, across), across))
+        else:
+            axis = lm[1] - lm[0]
+            # e₁ across the limb, in the plane spanned by the limb axis and the vertical.
+            out.append((lm[0] + fr * axis, axis, xp.cross(axis, xp.array([0.0, 0.0, 1.0], dtype=dtype))))
+    return out
+
+
+def _level(lm, frac):
+    """y(l₀) + frac·(y(l₁) − y(l₀)), or y(l₀) with one landmark or frac 0."""
+    return lm[0][1] if len(lm) == 1 or frac == 0 else lm[0][1] + frac * (lm[1][1] - lm[0][1])
+
+
+def _bulge(xp, m: Measurement, link, pos: dict, normal_of: Callable):
+    """The direction a tape link bulges to (see the module docstring)."""
+    a, b, kind = link
+    if BULGES[kind] is not None:
+        return xp.asarray(BULGES[kind], dtype=pos[a].dtype)
+    if kind == "normal":
+        na, nb = normal_of(a), normal_of(b)
+        return na / xp.linalg.norm(na) + nb / xp.linalg.norm(nb)
+    centre = sum(pos[n] for n in m.landmarks) / len(m.landmarks)
+    out = 0.5 * (pos[a] + pos[b]) - centre
+    return out * xp.asarray([1.0, 0.0, 1.0], dtype=out.dtype)
+
+
+def _ring_normal(xp, v, ring: np.ndarray):
+    """Area-weighted normal Σ (b − a) × (c − a) of the faces ``ring`` (k, 3) round a vertex."""
+    a, b, c = v[ring[:, 0]], v[ring[:, 1]], v[ring[:, 2]]
+    return xp.sum(xp.cross(b - a, c - a), axis=0)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Plan:
+    """Index arrays of every measurement on one template (built once), or on a vertex subset.
+
+    Attributes:
+        landmark_index: landmark → vertex (in the indexed vertices).
+        section_edges: per :func:`section_key`, the candidate edges of its planes.
+        link_edges: per :func:`link_key`, the candidate edges of a tape link.
+        ring_faces: landmark → the (k, 3) faces round it (for links that bulge along normals).
+        faces: the faces (for the volume); empty where the subset lacks them.
+        floor_index: vertices that can be lowest; ``None``: all of them.
+        section_slots: crossing slots to try first per section: twice the template's crossings,
+            rounded up to 32 (over 400 population bodies a section crossed at most 1.64× the
+            template's). Only used with ``try_fewer_slots`` (fits, one body at a time); under
+            ``vmap`` both tries would run.
+        section_neighbours: per section, :func:`~springjax.sections.edge_neighbours` of its
+            candidates where only the longest piece counts.
+    """
+
+    landmark_index: dict[str, int]
+    section_edges: dict[tuple, np.ndarray]
+    link_edges: dict[tuple, np.ndarray]
+    ring_faces: dict[str, np.ndarray]
+    faces: np.ndarray
+    floor_index: np.ndarray | None = None
+    section_slots: dict[tuple, int] = dataclasses.field(default_factory=dict)
+    try_fewer_slots: bool = False
+    section_neighbours: dict[tuple, np.ndarray | None] = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def build(cls, template: Template) -> "Plan":
+        """The plan of every measurement of :data:`~springjax.measure_table.MEASUREMENTS` on ``template``."""
+        v = np.asarray(template.vertices, dtype=np.float64)
+        edges: dict[tuple, np.ndarray] = {}
+        link_edges: dict[tuple, np.ndarray] = {}
+        rings: dict[str, np.ndarray] = {}
+        slots: dict[tuple, int] = {}
+        neighbours: dict[tuple, np.ndarray | None] = {}
+        faces = np.asarray(template.faces)
+        for m in MEASUREMENTS.values():
+            sel = np.isin(template.face_parts, [template.part_index(p) for p in m.parts])
+            f = faces[sel]
+            if m.section_like and section_key(m) not in edges:
+                key = section_key(m)
+                e = mesh.edges(f)
+                keep = np.zeros(len(e), dtype=bool)
+                most = 0
+                for origin, normal, _ in planes([v[template.landmarks[n]] for n in m.landmarks], m, np):
+                    da, db = _distances(v, e, origin, normal)
+                    keep |= (np.minimum(np.abs(da), np.abs(db)) < SECTION_BAND) | ((da > 0) != (db > 0))
+                    most = max(most, int(((da > 0) != (db > 0)).sum()))
+                edges[key] = e[keep].astype(np.int32)
+                slots[key] = -(-2 * most // 32) * 32
+                neighbours[key] = edge_neighbours(edges[key], f) if m.pieces == "largest" else None
+            if m.kind == "surface":
+                pos = {n: v[template.landmarks[n]] for n in m.landmarks}
+                for n in m.landmarks:
+                    rings.setdefault(n, _faces_round(faces, template.landmarks[n]))
+                for link in links(m):
+                    key = link_key(m, link)
+                    if key not in link_edges:
+                        bulge = _bulge(np, m, link, pos, lambda n: _ring_normal(np, v, rings[n]))
+                        link_edges[key] = _link_candidates(v, mesh.edges(f), pos[link[0]], pos[link[1]], bulge)
+        return cls(
+            dict(template.landmarks),
+            edges,
+            link_edges,
+            rings,
+            faces,
+            section_slots=slots,
+            section_neighbours=neighbours,
+        )
+
+
+def _distances(v, e, origin, normal):
+    d = (v - origin) @ (normal / np.linalg.norm(normal))
+    return d[e[:, 0]], d[e[:, 1]]
+
+
+def _faces_round(faces: np.ndarray, vertex: int) -> np.ndarray:
+    return faces[(faces == vertex).any(axis=1)].astype(np.int32)
+
+
+def _link_candidates(v, e, a, b, bulge) -> np.ndarray:
+    """Edges within :data:`SECTION_BAND` of a link's plane and :data:`LINK_MARGIN` of its strip."""
+    chord = b - a
+    length = np.linalg.norm(chord)
+    e1 = chord / length
+    n = np.cross(chord, bulge)
+    n /= np.linalg.norm(n)
+    e2 = np.cross(n, e1)
+    da, db = _distances(v, e, a, n)
+    near = (np.minimum(np.abs(da), np.abs(db)) < SECTION_BAND) | ((da > 0) != (db > 0))
+    q1 = (v - a) @ e1
+    q2 = (v - a) @ e2
+    lo, hi = np.minimum(q1[e[:, 0]], q1[e[:, 1]]), np.maximum(q1[e[:, 0]], q1[e[:, 1]])
+    in_strip = (hi > -LINK_MARGIN) & (lo < length + LINK_MARGIN)
+    outside = np.maximum(q2[e[:, 0]], q2[e[:, 1]]) > -LINK_MARGIN
+    return e[near & in_strip & outside].astype(np.int32)
+
+
+def _section(v, m: Measurement, c: Plan):
+    """(perimeter, breadth, depth) of a section measurement; the extremum girth's for sweeps."""
+    key = section_key(m)
+    lm = [v[c.landmark_index[n]] for n in m.landmarks]
+    edges = c.section_edges[key]
+    slots = c.section_slots[key] if c.try_fewer_slots else MAX_CROSSINGS
+    nbrs = c.section_neighbours[key]
+    extents = functools.partial(section_extents, expected_crossings=slots, neighbours=nbrs)
+    placed = planes(lm, m, jnp)
+    if len(placed) == 1:
+        return extents(v, edges, *placed[0])
+    # The derivative of the extremum girth is that of the winning plane: find it without
+    # derivatives, then section that plane again with them: a gradient pass through one plane
+    # instead of all of them. The winner is the plane of extreme Cauchy estimate (one pass over
+    # the directions instead of the hull walk's two), the planes sectioned together (vmapped)
+    # with one test of whether they all fit the first slot count.
+    stacked = [jnp.stack([p[i] for p in placed]) for i in range(3)]
+    still_v, (origins, normals, refs) = jax.lax.stop_gradient((v, stacked))
+    crossing = jax.vmap(lambda o, n: _crossings(still_v, edges, o, n))(origins, normals)
+    counts = crossing[-1]
+
+    def perimeters(slots):
+        return jax.vmap(lambda c, o, n, r: _cauchy_perimeter(c, len(edges), o, n, r, N_DIRECTIONS, slots, nbrs))(
+            crossing, origins, normals, refs
+        )
+
+    per = _fewer_slots_first(perimeters, counts, slots, MAX_CROSSINGS, len(edges))
+    sign = 1.0 if m.extremum == "max" else -1.0
+    best = jnp.argmax(jnp.where(counts > MAX_CROSSINGS, jnp.inf, sign * per))  # an overflow wins: NaN
+    origin, normal, reference = (x[best] for x in stacked)
+    return extents(v, edges, origin, normal, reference)
+
+
+def _surface(v, m: Measurement, c: Plan, floor):
+    pos = {n: v[c.landmark_index[n]] for n in m.landmarks}
+    offsets = (-m.bridge, 0.0, m.bridge) if m.bridge else (0.0,)
+    total = jnp.zeros((), v.dtype)
+    for link in links(m):
+        bulge = _bulge(jnp, m, link, pos, lambda n: _ring_normal(jnp, v, c.ring_faces[n]))
+        total = total + hull_arc(v, c.link_edges[link_key(m, link)], pos[link[0]], pos[link[1]], bulge, offsets)
+    if m.to_floor:
+        total = total + pos[m.landmarks[-1]][1] - floor
+    return total
+
+
+def _evaluate_one(v, m: Measurement, c: Plan, density, sections: dict):
+    floor = jnp.min(v[:, 1] if c.floor_index is None else v[c.floor_index, 1])
+    if m.kind == "weight":
+        f = c.faces
+        a, b, cc = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        return density * jnp.sum(jnp.einsum("ij,ij->i", a, jnp.cross(b, cc))) / 6.0
+    if m.section_like:
+        key = section_key(m)
+        if key not in sections:  # circumference, breadth and depth of one plane: one section
+            sections[key] = _section(v, m, c)
+        per, breadth, depth = sections[key]
+        return {"circumference": per, "breadth": breadth, "depth": depth}[m.kind]
+    if m.kind == "surface":
+        return _surface(v, m, c, floor)
+    pts = [v[c.landmark_index[n]] for n in m.landmarks]
+    if m.kind == "height":
+        if m.plane is not None:
+            return _level(pts, m.plane[1]) - floor
+        return pts[0][1] - floor if len(pts) == 1 else pts[1][1] - pts[0][1]
+    if m.horizontal:
+        pts = [p * jnp.asarray([1.0, 0.0, 1.0], dtype=p.dtype) for p in pts]
+    steps = [jnp.linalg.norm(pts[i + 1] - pts[i]) for i in range(len(pts) - 1)]
+    return sum(steps[:-1]) + m.last_fraction * steps[-1]
+
+
+def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array], jax.Array]:
+    """``one(v, density)`` → (len(names),) measurements of one body, on the vertices ``c`` indexes."""
+    ms = [MEASUREMENTS[n] for n in names]
+
+    def one(v, density):
+        sections: dict = {}
+        return jnp.stack([_evaluate_one(v, m, c, density, sections) for m in ms])
+
+    return one
+
+
+def restricted_plan(names: Sequence[str], plan: Plan, n_vertices: int, floor_vertices: np.ndarray):
+    """The vertices a set of measurements reads, and the plan re-indexed onto just those.
+
+    Returns ``(index, plan)``: sorted vertex indices (all of them if ``weight`` is asked) and a
+    :class:`Plan` whose indices point into ``vertices[index]``.
+    """
+    ms = [MEASUREMENTS[n] for n in resolve_names(list(names))]
+    floor_vertices = np.asarray(floor_vertices, dtype=np.int64)
+    section_keys = [section_key(m) for m in ms if m.section_like]
+    link_keys = [link_key(m, k) for m in ms if m.kind == "surface" for k in links(m)]
+    normals = {n for m in ms if m.kind == "surface" for a, b, k in links(m) if k == "normal" for n in (a, b)}
+    if any(m.kind == "weight" for m in ms):
+        index = np.arange(n_vertices)
+    else:
+        # Only a height above the floor, or a path down to it, reads the floor vertices.
+        from_floor = [(m.kind == "height" and (len(m.landmarks) == 1 or m.plane is not None)) or m.to_floor for m in ms]
+        need = [floor_vertices] if any(from_floor) else []
+        need += [np.asarray([plan.landmark_index[n] for n in m.landmarks], dtype=np.int64) for m in ms]
+        need += [plan.section_edges[k].ravel().astype(np.int64) for k in section_keys]
+        need += [plan.link_edges[k].ravel().astype(np.int64) for k in link_keys]
+        need += [plan.ring_faces[n].ravel().astype(np.int64) for n in normals]
+        index = np.unique(np.concatenate(need)) if need else np.zeros(0, np.int64)
+    position = np.full(n_vertices, -1, dtype=np.int64)
+    position[index] = np.arange(len(index))
+    sub = Plan(
+        landmark_index={n: int(position[i]) for n, i in plan.landmark_index.items() if position[i] >= 0},
+        section_edges={k: position[plan.section_edges[k]].astype(np.int32) for k in section_keys},
+        link_edges={k: position[plan.link_edges[k]].astype(np.int32) for k in link_keys},
+        ring_faces={n: position[plan.ring_faces[n]].astype(np.int32) for n in normals},
+        faces=position[plan.faces] if len(index) == n_vertices else np.zeros((0, 3), np.int64),
+        floor_index=position[floor_vertices] if np.all(position[floor_vertices] >= 0) else None,
+        section_slots=plan.section_slots,
+        try_fewer_slots=True,
+        section_neighbours=plan.section_neighbours,
+    )
+    return index, sub

@@ -1,0 +1,368 @@
+"""Plane sections of a triangle mesh and their convex hulls, in pure JAX (no template knowledge).
+
+What a tape reads, as geometry: the crossings of a plane with a set of edges, the convex hull
+of those points in the plane, its perimeter (a girth), extents (a breadth, a depth) and, for a
+tape laid between two points over the surface, the hull's arc on one side of their chord.
+:mod:`springjax.measure_plan` places the planes on a body; :mod:`springjax.measure_table`
+says which measurement uses which.
+
+A section's points are the crossings of the plane with the candidate edges,
+x_e = a + t (b − a), t = d_a / (d_a − d_b), where d = (x − p₀)·n is the signed distance to the
+plane; only edges whose ends lie on opposite sides count (an end on the plane counts). The
+hull's vertices are found as the points of largest ⟨x_e − p₀, u_k⟩ for K directions
+u_k = cos θ_k e₁ + sin θ_k e₂ at half steps; as u_k turns they follow the hull in order, and
+the perimeter is the length of that closed chain,
+
+    P = Σ_k ‖x_{i(k+1)} − x_{i(k)}‖,    i(k) = argmax_e ⟨x_e − p₀, u_k⟩,
+
+with K = 180: a hull vertex whose exterior angle is under 2° can be stepped over, which
+shortens P by micrometres (0.02 mm at most against an exact hull over 100 population bodies,
+``benchmarks/measurements.py``). Gradients flow through the crossing points that span the hull.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["MAX_CROSSINGS", "N_DIRECTIONS", "edge_neighbours", "hull_arc", "section_extents"]
+
+N_DIRECTIONS = 180
+MAX_CROSSINGS = 256  # crossing edges a section handles (most: 166, chest, over 400 bodies)
+
+
+def section_extents(
+    vertices: jax.Array,
+    edges: np.ndarray,
+    origin: jax.Array,
+    normal: jax.Array,
+    reference: jax.Array,
+    n_directions: int = N_DIRECTIONS,
+    max_crossings: int = MAX_CROSSINGS,
+    expected_crossings: int | None = None,
+    neighbours: np.ndarray | None = None,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Hull perimeter, breadth and depth of the section of ``edges`` by a plane.
+
+    Args:
+        vertices: (V, 3) positions.
+        edges: (E, 2) candidate edges (vertex indices).
+        origin: (3,) a point of the plane; normal: (3,) its normal (any length).
+        reference: (3,) direction of the in-plane axis e₁ (breadth is measured along e₁, depth
+            along e₂ = n × e₁); projected onto the plane and normalised.
+        n_directions: K, the directions that find the hull's vertices (see ``_hull_perimeter``).
+        max_crossings: the most crossing edges handled; more give NaN.
+        expected_crossings: if given, a smaller number of crossing slots tried first (the
+            cost is K × slots); a section with more crossings falls back to ``max_crossings``
+            (under ``vmap`` both are computed). The result is the same either way.
+        neighbours: if given (:func:`edge_neighbours` of ``edges`` and the faces they come
+            from), only the longest connected piece of the section counts; otherwise all of it.
+
+    Returns:
+        ``(perimeter, breadth, depth)`` of the convex hull of the crossing points (metres).
+        With fewer than two crossings the result is 0; with more than ``max_crossings``
+        crossing edges it is NaN (see the comment in the code).
+    """
+    crossing = _crossings(vertices, edges, origin, normal)
+    n_cross = crossing[-1]
+
+    def extents(slots):
+        q, crosses, valid = _section_points(crossing, len(edges), origin, normal, reference, slots, neighbours)
+        perimeter = jnp.where(valid, _hull_perimeter(q, crosses, n_directions), 0.0)
+        # Breadth and depth: the support function in the 4 axis directions. Mirrored points
+        # tie there; the derivative of the max is then their average (what a central
+        # difference measures), which autodiff of the max gives.
+        u_axes = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], dtype=q.dtype)
+        axes = jnp.where(valid, jnp.max(_projections(q, crosses, u_axes), axis=1), 0.0)
+        return perimeter, axes[0] + axes[2], axes[1] + axes[3]
+
+    out = _fewer_slots_first(extents, n_cross, expected_crossings, max_crossings, len(edges))
+    # More crossings than slots would lose hull points, so the result turns NaN instead.
+    nan = jnp.asarray(jnp.nan, dtype=out[0].dtype)
+    perimeter, breadth, depth = (jnp.where(n_cross > max_crossings, nan, x) for x in out)
+    return perimeter, breadth, depth
+
+
+def _crossings(vertices, edges, origin, normal):
+    """The candidate edges' ends, their signed distances to the plane, which cross it, and how many."""
+    n = normal / jnp.linalg.norm(normal)
+    a, b = vertices[edges[:, 0]], vertices[edges[:, 1]]
+    da, db = (a - origin) @ n, (b - origin) @ n
+    # Half-open sides: an end exactly on the plane counts as a crossing. Planes placed at a
+    # landmark's height pass through that landmark's vertex, which is often the extreme point
+    # of the section (the buttock point for the hip depth); a strict test would drop it.
+    crosses = (da > 0) != (db > 0)
+    return a, b, da, db, crosses, jnp.sum(crosses)
+
+
+def _fewer_slots_first(compute, counts, slots, max_slots, n_edges):
+    """``compute(slots)`` where every crossing count fits ``slots``, else ``compute(max_slots)``.
+
+    A ``lax.cond`` (under ``vmap`` both branches run); just ``compute(max_slots)`` where
+    ``slots`` is ``None`` or would not be fewer.
+    """
+    if slots is None or slots >= min(max_slots, n_edges):
+        return compute(max_slots)
+    return jax.lax.cond(jnp.all(counts <= slots), lambda: compute(slots), lambda: compute(max_slots))
+
+
+def _section_points(crossing, n_edges, origin, normal, reference, slots, neighbours=None):
+    """In-plane points of the ``crossing`` of ``n_edges`` candidates (:func:`_crossings`).
+
+    Returns ``(q, crosses, valid)``: (slots, 2) coordinates along e₁, e₂ (``slots`` of the
+    crossing edges: more crossings lose points), which slots hold a crossing that counts
+    (with ``neighbours``, those of the longest piece: :func:`_longest_piece`), and whether
+    there are at least two.
+    """
+    a, b, da, db, crosses, n_cross = crossing
+    n = normal / jnp.linalg.norm(normal)
+    e1 = reference - jnp.dot(reference, n) * n
+    e1 = e1 / jnp.linalg.norm(e1)
+    e2 = jnp.cross(n, e1)
+    keep = jnp.arange(n_edges, dtype=jnp.int32)
+    if n_edges > slots:
+        # Only crossing edges matter, ~40-170 of the 400-12,000 candidates (measured over 400
+        # population bodies): keep `slots` of them before scanning the directions.
+        keep = _first_crossings(crosses, slots)
+        a, b, da, db = a[keep], b[keep], da[keep], db[keep]
+        crosses = jnp.arange(slots) < n_cross  # slot s holds the (s+1)-th crossing edge
+    denom = jnp.where(crosses, da - db, 1.0)
+    t = jnp.where(crosses, da / denom, 0.5)
+    p = a + t[:, None] * (b - a) - origin
+    q = jnp.stack([p @ e1, p @ e2], axis=1)
+    if neighbours is not None:
+        crosses = _longest_piece(q, crosses, keep, neighbours)
+        n_cross = jnp.sum(crosses)
+    return q, crosses, n_cross >= 2
+
+
+def _first_crossings(crosses: jax.Array, slots: int, block: int = 48) -> jax.Array:
+    """The indices of the first ``slots`` crossing edges, in order (the last edge's where fewer cross).
+
+    Each crossing edge's rank among the crossing edges goes to that slot. The ranks are a
+    prefix count by blocks, two small triangular matrix products: XLA's cumulative sum on a
+    CPU is a reduce-window, and ``lax.top_k`` of the crossing flags a partial sort per
+    plane, both slower. Counts are integers below 2²⁴, so exact in float32 at full precision.
+    """
+    n = crosses.shape[0]
+    x = jnp.pad(crosses.astype(jnp.float32), (0, -n % block)).reshape(-1, block)
+    full = jax.lax.Precision.HIGHEST
+    within = jnp.matmul(x, jnp.triu(jnp.ones((block, block), jnp.float32)), precision=full)
+    before = jnp.matmul(within[:, -1], jnp.triu(jnp.ones((len(x), len(x)), jnp.float32), 1), precision=full)
+    rank = (within + before[:, None]).reshape(-1)[:n].astype(jnp.int32) - 1
+    index = jnp.arange(n, dtype=jnp.int32)
+    return jnp.full((slots,), n - 1, jnp.int32).at[jnp.where(crosses, rank, slots)].set(index, mode="drop")
+
+
+def _longest_piece(q, crosses, keep, neighbours):
+    """Which of the crossing slots belong to the section's longest connected piece.
+
+    A plane crosses 0 or 2 edges of a triangle (ends on the plane count on one side), so
+    each crossing edge has one crossing partner in each of its (at most two) faces, and the
+    section is a set of closed loops and open chains (cut by a part's boundary). The pieces
+    are labelled by pointer doubling over the directed chain steps: after r rounds each step
+    knows the smallest slot within 2^r steps ahead, so ⌈log₂ slots⌉ rounds label every piece
+    by its smallest slot. The longest piece (sum of its chords) is kept if it is a closed
+    loop; if it is open (a part boundary cuts it), every piece is. The choice carries no
+    derivative.
+
+    Args:
+        q: (S, 2) crossing points; crosses: (S,) which slots hold one; keep: (S,) each slot's
+            candidate edge; neighbours: (E, 4) from :func:`edge_neighbours`.
+    """
+    n_slots, n_edges = q.shape[0], neighbours.shape[0]
+    slot = jnp.arange(n_slots, dtype=jnp.int32)
+    # Candidate edge -> its slot (-1: not a crossing); index n_edges stands for "none".
+    slot_of = jnp.full((n_edges + 1,), -1, jnp.int32).at[jnp.where(crosses, keep, n_edges)].set(slot)
+    slot_of = slot_of.at[n_edges].set(-1)
+    nb = jnp.asarray(neighbours)[keep]
+    nb_slot = slot_of[jnp.where(nb >= 0, nb, n_edges)]
+    # The crossing partner through each face: exactly one of the face's two other edges.
+    partner = jnp.where(crosses[:, None], jnp.maximum(nb_slot[:, 0::2], nb_slot[:, 1::2]), -1)  # (S, 2)
+    # Directed steps d = 2i + port: from slot i through that face to its partner j, then on
+    # through j's other face. A chain's end (no partner) steps to itself.
+    src = jnp.repeat(slot, 2)
+    dst = partner.reshape(-1)
+    j = jnp.maximum(dst, 0)
+    on = 2 * j + jnp.where(partner[j, 0] == src, 1, 0)
+    nxt = jnp.where(dst >= 0, on, jnp.arange(2 * n_slots, dtype=jnp.int32))
+    low = jnp.where(dst >= 0, jnp.minimum(src, j), src)
+    for _ in range(max(1, int(np.ceil(np.log2(n_slots))))):
+        low = jnp.minimum(low, low[nxt])
+        nxt = nxt[nxt]
+    label = jnp.min(low.reshape(n_slots, 2), axis=1)
+    qs = jax.lax.stop_gradient(q)
+    chord = jnp.sqrt(jnp.sum((qs[:, None, :] - qs[jnp.maximum(partner, 0)]) ** 2, axis=-1))
+    length = jnp.where(crosses, 0.5 * jnp.sum(jnp.where(partner >= 0, chord, 0.0), axis=1), 0.0)
+    best = jnp.argmax(jax.ops.segment_sum(length, label, num_segments=n_slots)).astype(label.dtype)
+    # An open piece (a chain with an end) means a part boundary cuts the section: the ring of
+    # a segment can be broken by a few faces of the neighbouring part, so then every piece counts.
+    open_end = crosses & jnp.any(partner < 0, axis=1) & (label == best)
+    return jnp.where(jnp.any(open_end), crosses, crosses & (label == best))
+
+
+def _cauchy_perimeter(crossing, n_edges, origin, normal, reference, n_directions, slots, neighbours=None):
+    """The section's perimeter by Cauchy's formula P = ∫ h(θ) dθ on K directions (rectangle rule).
+
+    One pass over the (directions × slots) projections instead of the hull walk's two: what
+    picks the plane of a maximum girth. Over 100 population bodies at K = 180 it was within
+    0.04 mm of the hull walk, and picked the same plane as the hull walk on every body
+    (maximum hip, maximum calf).
+    """
+    q, crosses, valid = _section_points(crossing, n_edges, origin, normal, reference, slots, neighbours)
+    h = jnp.max(_projections(q, crosses, _directions(n_directions, q.dtype)), axis=1)
+    return jnp.where(valid, jnp.sum(h) * (2 * jnp.pi / n_directions), 0.0)
+
+
+def _directions(n_directions, dtype):
+    """K unit directions at half steps: (cos θ_k, sin θ_k), θ_k = (k + ½)·2π/K."""
+    theta = (jnp.arange(n_directions, dtype=dtype) + 0.5) * (2 * jnp.pi / n_directions)
+    return jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1)
+
+
+def _projections(q, crosses, u):
+    # (K, E): directions × crossing points, reduced along the minor axis, which XLA vectorises
+    # (the (E, K) column reduction took 1.7× as long). Elementwise, not u @ q.T, so it fuses
+    # into the max and no (K, E) array is stored.
+    return jnp.where(crosses[None, :], u[:, :1] * q[:, 0] + u[:, 1:] * q[:, 1], -jnp.inf)
+
+
+def _hull_perimeter(q, crosses, n_directions):
+    """Perimeter of the convex hull of the crossing points ``q[crosses]``, by walking its vertices.
+
+    The point of largest q·u_k, for K directions u_k around the circle (at half steps), is a
+    hull vertex, and as u_k turns these vertices follow the hull in order. The perimeter is the
+    length of that closed chain, Σ_k ‖q[i_{k+1}] − q[i_k]‖ (repeats add 0). A hull vertex whose
+    exterior angle α is under the step 2π/K can be stepped over; the chord then replaces two
+    edges of lengths a, b, shorter by about ab·α²/(2(a + b)): 3 µm for 1-cm edges at K = 180.
+    The indices carry no derivative: the gradient is that of the chain's edge lengths, the
+    exact derivative of the hull perimeter wherever the hull's vertex set is locally fixed.
+    (Cauchy's formula P = ∫ h(θ) dθ with the same K samples errs by O(P/K²), up to 0.04 mm on
+    population girths at K = 180, and needed four times the directions for the same accuracy.)
+    """
+    p = _projections(jax.lax.stop_gradient(q), crosses, _directions(n_directions, q.dtype))
+    h = jnp.max(p, axis=1)
+    # The largest index attaining the maximum, found with a second max (XLA's argmax, a
+    # variadic reduction, was 6× a max here); -1 only for NaN input.
+    slot = jnp.arange(q.shape[0], dtype=jnp.int32)
+    i = jnp.maximum(jnp.max(jnp.where(p == h[:, None], slot, -1), axis=1), 0)
+    chain = q[i]
+    d = jnp.roll(chain, -1, axis=0) - chain
+    sq = jnp.sum(d * d, axis=1)
+    # Repeated vertices (and distinct crossing points at one position, where the plane meets a
+    # vertex) give zero-length steps: their norm has no derivative, so they are masked out.
+    moving = sq > 0
+    return jnp.sum(jnp.where(moving, jnp.sqrt(jnp.where(moving, sq, 1.0)), 0.0))
+
+
+# Candidate edges of a section are those of its parts within this distance of the plane(s)
+# on the template (or crossing them). Planes are placed by landmarks, so on a body in
+
+
+def edge_neighbours(edges: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """For each edge, the other two edges of each of its faces, as indices into ``edges``.
+
+    What :func:`section_extents` needs to tell the pieces of a section apart.
+
+    Args:
+        edges: (E, 2) vertex indices (either order); faces: (F, 3) the faces they come from.
+
+    Returns:
+        (E, 4) int32: ``[j₀, k₀, j₁, k₁]``, the other edges of the edge's first and second face
+        (−1 where the edge has no such face or the other edge is not in ``edges``; an edge of
+        more than two faces keeps two).
+
+    Example:
+        >>> edge_neighbours(np.array([[0, 1], [1, 2], [0, 2]]), np.array([[0, 1, 2]]))[0]
+        array([ 1,  2, -1, -1], dtype=int32)
+    """
+    e = np.sort(np.asarray(edges, dtype=np.int64), axis=-1)
+    f = np.asarray(faces, dtype=np.int64)
+    if e.ndim != 2 or e.shape[1] != 2 or f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"edge_neighbours needs edges (E, 2) and faces (F, 3), got {e.shape} and {f.shape}")
+    nv = int(max(e.max(initial=0), f.max(initial=0))) + 1
+    code = e[:, 0] * nv + e[:, 1]
+    order = np.argsort(code, kind="stable")
+    sorted_code = code[order]
+    fe = np.sort(np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1), axis=2)
+    fcode = fe[..., 0] * nv + fe[..., 1]  # (F, 3)
+    pos = np.clip(np.searchsorted(sorted_code, fcode), 0, max(len(code) - 1, 0))
+    idx = np.where(sorted_code[pos] == fcode, order[pos], -1) if len(code) else np.full(fcode.shape, -1)
+    # One row per (face, corner edge) in ``edges``: the edge and the face's other two.
+    own = idx.reshape(-1)
+    others = np.stack([idx[:, [1, 2]], idx[:, [2, 0]], idx[:, [0, 1]]], axis=1).reshape(-1, 2)
+    hit = own >= 0
+    own, others = own[hit], others[hit]
+    by = np.argsort(own, kind="stable")
+    own, others = own[by], others[by]
+    rank = np.arange(len(own)) - np.searchsorted(own, own)  # the how-many-th face of its edge
+    two = rank < 2
+    out = np.full((len(e), 4), -1, dtype=np.int32)
+    out[own[two], 2 * rank[two]] = others[two, 0]
+    out[own[two], 2 * rank[two] + 1] = others[two, 1]
+    return out
+
+
+def hull_arc(
+    vertices: jax.Array,
+    edges: np.ndarray,
+    start: jax.Array,
+    end: jax.Array,
+    bulge: jax.Array,
+    offsets: tuple[float, ...] = (0.0,),
+    n_directions: int = N_DIRECTIONS,
+    max_crossings: int = MAX_CROSSINGS,
+) -> jax.Array:
+    """Length of a tape laid over the surface from ``start`` to ``end``, bridging hollows.
+
+    The tape lies in the plane that holds the chord c = end − start and the direction
+    ``bulge`` (its normal n = c × bulge): the section of ``edges`` by that plane, on the
+    ``bulge`` side of the chord and between its ends, is what the tape passes over, and a tape
+    pulled taut spans that section's convex side. In plane coordinates q = (⟨x − start, ĉ⟩,
+    ⟨x − start, e₂⟩), e₂ = n × ĉ (the part of ``bulge`` across the chord), the crossing points
+    with 0 ≤ q₁ ≤ |c| and q₂ > 0, together with the two ends, have a convex hull whose boundary
+    is the chord plus the tape's path, so
+
+        arc = P(hull{start, end, x_e : 0 ≤ q₁(x_e) ≤ |c|, q₂(x_e) > 0}) − |c|.
+
+    ``offsets`` adds parallel planes at start + s·n (their points projected into the middle
+    plane): a tape a few centimetres wide lies on both sides of a narrow groove along its path
+    (the gluteal cleft, the spine), which the middle plane alone would follow into the groove.
+
+    Args:
+        vertices: (V, 3) positions. edges: (E, 2) candidate edges.
+        start, end: (3,) the tape's ends (on the surface). bulge: (3,) the side the tape bulges
+            to (any length, not along the chord).
+        offsets: plane offsets along n, in metres.
+        n_directions: K, directions of the hull walk. max_crossings: crossing slots per plane;
+            more crossings give NaN.
+
+    Returns:
+        The arc length in metres (≥ 0); NaN where a plane crossed more than ``max_crossings``.
+
+    Example:
+        >>> th = np.linspace(0, np.pi, 201)  # a half circle of radius 1 in the x-y plane, as a strip
+        >>> ring = np.stack([np.cos(th), np.sin(th), np.zeros_like(th)], 1)
+        >>> v = jnp.asarray(np.concatenate([ring + [0, 0, -0.1], ring + [0, 0, 0.1]]))
+        >>> e = np.array([[i, i + 201] for i in range(201)])
+        >>> a = hull_arc(v, e, jnp.array([1.0, 0, 0]), jnp.array([-1.0, 0, 0]), jnp.array([0, 1.0, 0]))
+        >>> round(float(a), 3)  # π, less the 200-segment polygon's shortfall
+        3.141
+    """
+    chord = end - start
+    length = jnp.linalg.norm(chord)
+    e1 = chord / length
+    n = jnp.cross(chord, bulge)
+    n = n / jnp.linalg.norm(n)
+    qs, keep, over = [], [], []
+    for s in offsets:
+        crossing = _crossings(vertices, edges, start + s * n, n)
+        # In-plane axes e₁ = ĉ, e₂ = n × ĉ; the offset planes' origins project onto ``start``.
+        q, crosses, _ = _section_points(crossing, len(edges), start + s * n, n, e1, max_crossings)
+        qs.append(q)
+        keep.append(crosses & (q[:, 0] >= 0) & (q[:, 0] <= length) & (q[:, 1] > 0))
+        over.append(crossing[-1] > max_crossings)
+    ends = jnp.stack([jnp.zeros(2, q.dtype), jnp.stack([length, jnp.zeros((), q.dtype)])])
+    points = jnp.concatenate([*qs, ends])
+    counts = jnp.concatenate([*keep, jnp.ones(2, bool)])
+    arc = jnp.maximum(_hull_perimeter(points, counts, n_directions) - length, 0.0)
+    return jnp.where(jnp.any(jnp.stack(over)), jnp.asarray(jnp.nan, arc.dtype), arc)

@@ -1,0 +1,240 @@
+"""Tape lengths along the skin, the measurement table's rules, and per-measurement failure."""
+
+import warnings
+
+import igl
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import ConvexHull
+
+from springjax import measure_plan as plan
+from springjax import measure_table as table
+from springjax import measurements as M
+from springjax import mesh
+from springjax.sections import hull_arc
+
+
+def _arc(v, f, i, j, bulge, **kw):
+    return float(
+        hull_arc(jnp.asarray(v), mesh.edges(f), jnp.asarray(v[i]), jnp.asarray(v[j]), jnp.asarray(bulge), **kw)
+    )
+
+
+def _geodesic(v, f, i, j):
+    f = np.asarray(f, np.int64)
+    return float(igl.exact_geodesic(v, f, VS=np.array([i], np.int64), VT=np.array([j], np.int64))[0])
+
+
+def test_a_tape_over_a_sphere_is_its_great_circle():
+    s = trimesh.creation.icosphere(subdivisions=5, radius=0.1)
+    v, f = np.asarray(s.vertices), np.asarray(s.faces)
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        i, j = rng.choice(len(v), 2, replace=False)
+        great = 0.1 * np.arccos(np.clip(v[i] @ v[j] / 0.01, -1, 1))
+        got = _arc(v, f, i, j, (v[i] + v[j]) / 2, max_crossings=2048)
+        # The mesh's great circle is a polygon inscribed in the sphere: 0.02% short.
+        assert got == pytest.approx(great, rel=5e-4)
+        assert got == pytest.approx(_geodesic(v, f, i, j), rel=5e-4)
+
+
+def test_a_tape_round_a_cylinder_is_close_to_its_helix():
+    # The helix is the geodesic; the tape's plane holds the chord and the radial direction, an
+    # ellipse arc through the same ends: within 0.05% for turns up to 90 degrees.
+    r, k, n = 0.05, 256, 200
+    th = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    ys = np.linspace(0, 0.4, n)
+    v = np.array([[r * np.cos(t), y, r * np.sin(t)] for y in ys for t in th])
+    f = np.array([
+        face for row in range(n - 1) for i in range(k)
+        for face in ([row * k + i, (row + 1) * k + (i + 1) % k, row * k + (i + 1) % k],
+                     [row * k + i, (row + 1) * k + i, (row + 1) * k + (i + 1) % k])
+    ])  # fmt: skip
+    for turn, rise in ((0.5, 0.3), (1.0, 0.3), (1.5, 0.2)):
+        i, j = 10 * k, int(10 + rise / 0.4 * (n - 1)) * k + int(turn / (2 * np.pi) * k)
+        mid = (v[i] + v[j]) / 2 * np.array([1, 0, 1])
+        dth = np.arctan2(v[j, 2], v[j, 0]) - np.arctan2(v[i, 2], v[i, 0])
+        helix = np.hypot(r * dth, v[j, 1] - v[i, 1])
+        assert _arc(v, f, i, j, mid, max_crossings=2048) == pytest.approx(helix, rel=5e-4)
+
+
+def _grooved_strip(depth):
+    """A flat strip (x along, z up) with a V groove of ``depth`` across it at x = 0 (1 cm wide)."""
+    xs = np.linspace(-0.1, 0.1, 201)
+    zs = np.where(np.abs(xs) < 0.005, -depth * (1 - np.abs(xs) / 0.005), 0.0)
+    v = np.array([[x, y, z] for y in (-0.05, 0.05) for x, z in zip(xs, zs, strict=True)])
+    f = np.array([face for i in range(200) for face in ([i, i + 1, 202 + i], [i, 202 + i, 201 + i])])
+    return v, f
+
+
+def test_a_tape_bridges_a_groove_as_a_taut_tape_does():
+    v, f = _grooved_strip(0.02)
+    ends = (0, 200)
+    # Over the groove the tape stays straight: 20 cm, not 20 cm + the groove's two 2-cm walls.
+    assert _arc(v, f, *ends, (0, 0, 1.0)) == pytest.approx(0.2, abs=1e-9)
+    flat, _ = _grooved_strip(0.0)
+    assert _arc(flat, f, *ends, (0, 0, 1.0)) == pytest.approx(0.2, abs=1e-9)
+
+
+def test_a_groove_along_the_path_is_bridged_by_the_tapes_width():
+    # A trough running along the path (a spine, a gluteal cleft): the middle plane follows its
+    # floor, planes either side (``offsets``) lie on its rims, and the tape spans the rims.
+    ys = np.linspace(-0.2, 0.2, 81)  # along the path
+    xs = np.linspace(-0.05, 0.05, 41)  # across it
+    bump = 0.05 * np.cos(np.pi * ys / 0.4)  # the surface bulges up along the path
+    trough = np.where(np.abs(xs) < 0.01, -0.01 * (1 - np.abs(xs) / 0.01), 0.0)
+    v = np.array([[x, y, b + t] for y, b in zip(ys, bump, strict=True) for x, t in zip(xs, trough, strict=True)])
+    f = np.array([
+        face for r in range(80) for c in range(40)
+        for face in ([r * 41 + c, r * 41 + c + 1, (r + 1) * 41 + c + 1],
+                     [r * 41 + c, (r + 1) * 41 + c + 1, (r + 1) * 41 + c])
+    ])  # fmt: skip
+    i, j = 20, 80 * 41 + 20  # the trough's floor at both ends
+    floor = _arc(v, f, i, j, (0, 0, 1.0))
+    wide = _arc(v, f, i, j, (0, 0, 1.0), offsets=(-0.015, 0.0, 0.015))
+    rim = np.stack([ys, bump], 1)
+    # The floor is the rim lowered by 1 cm: the same length. The wide tape is the hull of the
+    # ends and the rim (SciPy's hull, less the chord).
+    assert floor == pytest.approx(np.sum(np.linalg.norm(np.diff(rim, axis=0), axis=1)), rel=1e-4)
+    ends = np.array([[-0.2, -0.01], [0.2, -0.01]])
+    assert wide == pytest.approx(ConvexHull(np.concatenate([rim, ends])).area - 0.4, rel=2e-4)
+    assert wide > floor
+
+
+def test_a_tape_is_differentiable_and_matches_finite_differences():
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    v, f = np.asarray(s.vertices), np.asarray(s.faces)
+    e = mesh.edges(f)
+
+    def arc(x):
+        # A plane through two vertices of the sphere and its centre holds other vertices (the
+        # icosphere's symmetry), where a section has no derivative; a bulge off the centre avoids it.
+        return hull_arc(x, e, x[0], x[40], x[0] + x[40] + jnp.array([0.011, 0.023, -0.017]), max_crossings=512)
+
+    x = jnp.asarray(v)
+    d = jnp.asarray(np.random.default_rng(1).normal(size=v.shape))
+    _, tangent = jax.jvp(arc, (x,), (d,))
+    eps = 1e-7
+    fd = (arc(x + eps * d) - arc(x - eps * d)) / (2 * eps)
+    assert float(tangent) == pytest.approx(float(fd), rel=1e-4)
+
+
+def test_too_many_crossings_make_a_tape_nan():
+    s = trimesh.creation.icosphere(subdivisions=5, radius=0.1)
+    v, f = np.asarray(s.vertices), np.asarray(s.faces)
+    assert np.isnan(_arc(v, f, 0, 7, v[0] + v[7], max_crossings=64))
+
+
+@pytest.mark.parametrize(
+    ("name", "which"),
+    [("arm_length", None), ("back_waist_length", None), ("outside_leg_length", None), ("across_back_width", None),
+     ("inside_leg_length", 1)],
+)  # fmt: skip
+def test_tapes_on_convex_stretches_of_the_body_agree_with_exact_geodesics(template, name, which):
+    # Where the skin under a tape is convex the taut tape is a geodesic: along the arm, down the
+    # back, over the hip, across the back, knee to ankle (libigl's exact geodesics, whole mesh).
+    v = np.asarray(template.vertices, np.float64)
+    c = M._plan(template)
+    m = M.MEASUREMENTS[name]
+    pos = {n: jnp.asarray(v[c.landmark_index[n]]) for n in m.landmarks}
+    offsets = (-m.bridge, 0.0, m.bridge) if m.bridge else (0.0,)
+    tape, geodesic = 0.0, 0.0
+    for k, link in enumerate(plan.links(m)):
+        if which is not None and k != which:
+            continue
+        bulge = plan._bulge(jnp, m, link, pos, lambda n: plan._ring_normal(jnp, jnp.asarray(v), c.ring_faces[n]))
+        edges = c.link_edges[plan.link_key(m, link)]
+        tape += float(hull_arc(jnp.asarray(v), edges, pos[link[0]], pos[link[1]], bulge, offsets))
+        geodesic += _geodesic(v, template.faces, template.landmarks[link[0]], template.landmarks[link[1]])
+    assert tape == pytest.approx(geodesic, rel=0.01)
+
+
+def test_surface_lengths_on_the_template_read_like_a_tape(template):
+    m = {
+        k: float(x)
+        for k, x in M.measure(template.vertices, [n for n, d in M.MEASUREMENTS.items() if d.kind == "surface"]).items()
+    }
+    straight = M.measure(template.vertices, ["waist_height", "crotch_height", "cervicale_height"])
+    assert m["outside_leg_length"] > float(straight["waist_height"])
+    assert m["inside_leg_length"] > float(straight["crotch_height"])
+    assert m["cervicale_to_wrist_length"] > m["side_neck_to_wrist_length"] > m["arm_length"]
+    assert m["neck_to_buttock_length"] > m["back_waist_length"]
+    assert 0.3 < m["neck_base_circumference"] < 0.5
+    assert 0.5 < m["total_crotch_length"] < 0.9
+
+
+def _head_crumpled(template):
+    """The template with its head folded into ridges: the head's plane crosses far more edges
+    than a section handles, and nothing else changes."""
+    v = np.array(template.vertices, np.float64)
+    head = template.vertex_parts == template.part_index("head")
+    glabella_y = v[template.landmarks["glabella"], 1]
+    band = head & (np.abs(v[:, 1] - glabella_y) < 0.03)
+    v[band, 1] += 0.02 * np.sin(np.arange(band.sum()) * 2.0)
+    return v
+
+
+def test_one_undefined_measurement_leaves_the_others_alone(template):
+    v = _head_crumpled(template)
+    names = ["head_circumference", "chest_circumference", "natural_waist_circumference", "arm_length", "weight"]
+    with pytest.warns(M.UndefinedMeasurementWarning, match="head_circumference"):
+        got = M.measure(v, names)
+    assert set(got.undefined) == {"head_circumference"} and "crossed more edges" in got.undefined["head_circumference"]
+    assert np.isnan(float(got["head_circumference"]))
+    clean = M.measure(template.vertices, names[1:4])
+    for n in names[1:4]:
+        assert float(got[n]) == pytest.approx(float(clean[n]), abs=1e-9), n
+    with pytest.raises(ValueError, match="head_circumference"):
+        M.measure(v, names, on_undefined="raise")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        quiet = M.measure(v, names, on_undefined="ignore")
+    assert set(quiet.undefined) == {"head_circumference"}
+    with pytest.raises(ValueError, match="on_undefined"):
+        M.measure(v, names, on_undefined="skip")
+    # In a batch, only the bad body is NaN, and the status says on how many.
+    both = M.measure(np.stack([template.vertices, v]), "head", on_undefined="ignore")
+    assert np.isfinite(float(both["head_circumference"][0])) and "1 of 2 bodies" in both.undefined["head_circumference"]
+
+
+def test_every_alias_names_one_quantity_and_every_rule_is_complete(template):
+    seen = {}
+    for m in M.MEASUREMENTS.values():
+        for a in (m.name, *m.aliases):
+            assert a not in seen, f"{a} names {seen.get(a)} and {m.name}"
+            seen[a] = m.name
+        assert set(m.landmarks) <= set(template.landmarks), m.name
+        assert set(m.parts) <= set(template.part_names), m.name
+        assert m.definition
+    # The six pairs of one quantity that had two definitions are one measurement each now.
+    pairs = [("calf_circumference", "calf_girth"), ("knee_circumference", "knee_girth"),
+             ("ankle_circumference", "ankle_girth"), ("upper_arm_circumference", "upper_arm_girth"),
+             ("neck_circumference", "neck_girth_tape"), ("thigh_circumference", "max_thigh_circumference")]  # fmt: skip
+    for a, b in pairs:
+        assert M.resolve_names([a, b]) == (a,)
+    assert table.PARAMETER_PARTS["calf_circumference"] == ("calf_l", "calf_r")
+    assert tuple(table.PARAMETER_PARTS) == M.SEMANTIC_PARAMETERS
+    # The thigh is a real maximum, the ankle a real minimum.
+    assert M.MEASUREMENTS["thigh_circumference"].sweep and M.MEASUREMENTS["ankle_circumference"].extremum == "min"
+
+
+def test_two_names_for_one_quantity_are_refused_with_both_named():
+    with pytest.raises(ValueError, match="'calf_circumference' and 'calf' are names of one measurement"):
+        table.check_one_name_per_quantity({"calf_circumference": 0.36, "calf": 0.38})
+    table.check_one_name_per_quantity(["calf", "ankle"])
+
+
+def test_a_bad_rule_is_refused_when_the_table_is_built():
+    with pytest.raises(ValueError, match="needs 1 bulges"):
+        table.Measurement("bad", "surface", "m", ("neck",), "", landmarks=("chin", "nuchale"))
+    with pytest.raises(ValueError, match="unknown bulges"):
+        table.Measurement("bad", "surface", "m", ("neck",), "", landmarks=("chin", "nuchale"), bulges=("sideways",))
+    with pytest.raises(ValueError, match="extremum"):
+        table.Measurement(
+            "bad", "circumference", "m", ("neck",), "", landmarks=("chin",), plane=("horizontal", 0.0), extremum="mean"
+        )
+    with pytest.raises(ValueError, match="needs a plane"):
+        table.Measurement("bad", "circumference", "m", ("neck",), "", landmarks=("chin",))
