@@ -34,7 +34,7 @@ SETS = {  # the quick sets first, so their figures print while the full set runs
         "stature",
         "chest_circumference",
         "natural_waist_circumference",
-        "max_hip_circumference",
+        "hip_circumference",
     ),
     "c_stature_weight": ("stature", "weight"),
     "a_full_tape": TAPE_MEASURES,

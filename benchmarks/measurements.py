@@ -1,61 +1,243 @@
-"""JAX measurements vs the trimesh/ConvexHull reference on population bodies; speed.
+"""The measurement set against independent references, on every plausible body, and its speed.
 
-Run: python benchmarks/measurements.py [--n 100] [--out benchmarks/results/measurements.json]
-Reports, per section measurement, the max and mean |JAX - reference| (mm) over n bodies
-(target: within 1 mm), and the time of `measure` on the batch vs the reference loop.
+Run: python benchmarks/measurements.py [--n 100] [--outside 20] [--robust 1000] [--speed 1000]
+        [--out benchmarks/results/measurements.json]
+
+1. **Agreement**, on ``n`` population bodies and ``outside`` bodies beyond the training range
+   (the sampler's extremes: heaviest, thinnest, tallest, shortest): every girth, breadth and depth
+   against the trimesh slice + SciPy ``ConvexHull`` reference (target ≤ 0.5 mm), every tape along
+   the skin against the same reference for tapes (``springjax._reference.reference_tape``), and
+   each tape link whose skin is convex (the section under it is its own hull and has no gap,
+   within 1%; not the neck base, which a tape follows at a level) against libigl's exact
+   geodesic between its ends, on the first 30 bodies of each set (target ≤ 1%).
+2. **Defined everywhere**: undefined measurements on ``robust`` bodies of the default model 4 sd
+   (Mahalanobis) from its population's mean, in random directions (target 0).
+3. **Speed** of the full set, float32, on this machine's cores: one body; ``speed`` bodies
+   batched; with gradients (one body: ∂Σm/∂v; batched: per-body gradients); against the
+   reference (trimesh/SciPy/NumPy) measuring the same set one body at a time, in the same run.
 """
 
 import argparse
 import json
 import time
+import warnings
 from pathlib import Path
 
+import igl
 import jax
+import jax.numpy as jnp
 import numpy as np
+import trimesh
 
 import springjax as sj
-from springjax._reference import reference_section
-from springjax.measurements import MEASUREMENTS, measure
-from springjax.population import sample_population
+from springjax import measure_plan as plan
+from springjax._reference import reference_section, reference_tape
+from springjax.measurements import MEASUREMENTS, Measurer, _plan, hull_arc
+from springjax.population import SamplerSettings, sample_population
+
+SECTIONS = [n for n, m in MEASUREMENTS.items() if m.section_like]
+TAPES = [n for n, m in MEASUREMENTS.items() if m.kind == "surface"]
+GEODESIC_BODIES = 30  # exact geodesics are slow: the first 30 bodies of each set
+EXTREMES = {
+    "heaviest": SamplerSettings(weight=(1.0, 0.01)),
+    "thinnest": SamplerSettings(weight=(0.0, 0.01)),
+    "tallest": SamplerSettings(height=(1.0, 0.01)),
+    "shortest": SamplerSettings(height=(0.0, 0.01)),
+}
+
+
+def _reference_all(v, t):
+    """Every section and tape of one body by the reference (and the NumPy heights/lengths/volume)."""
+    out = {}
+    for n in SECTIONS:
+        per, breadth, depth = reference_section(v, n, t)
+        out[n] = {"circumference": per, "breadth": breadth, "depth": depth}[MEASUREMENTS[n].kind]
+    for n in TAPES:
+        out[n] = reference_tape(v, n, t)[0]
+    out["weight"] = 1000.0 * trimesh.Trimesh(v, t.faces, process=False).volume
+    return out
+
+
+def _convex_links(v, t, c):
+    """(name, link, tape, geodesic) for each tape link whose skin is convex on this body."""
+    rows = []
+    vj = jnp.asarray(v)
+    for n in TAPES:
+        m = MEASUREMENTS[n]
+        faces = t.faces[np.isin(t.face_parts, [t.part_index(p) for p in m.parts])]
+        sub = trimesh.Trimesh(v, faces, process=False)
+        pos = {k: v[t.landmarks[k]] for k in m.landmarks}
+        for link in plan.links(m):
+            key = plan.link_key(m, link)
+            bulge = plan._bulge(np, m, link, pos, lambda k: plan._ring_normal(np, v, c.ring_faces[k]))
+            a, b = pos[link[0]], pos[link[1]]
+            tape = float(
+                hull_arc(
+                    vj[c.link_verts[key]], c.link_edges[key], vj[t.landmarks[link[0]]], vj[t.landmarks[link[1]]],
+                    jnp.asarray(bulge), plan.tape_offsets(m),
+                )
+            )  # fmt: skip
+            # The raw section under the tape (the path's own plane): convex if it is no longer
+            # than the tape.
+            chord = b - a
+            e1 = chord / np.linalg.norm(chord)
+            nrm = np.cross(chord, bulge)
+            nrm /= np.linalg.norm(nrm)
+            e2 = np.cross(nrm, e1)
+            seg = trimesh.intersections.mesh_plane(sub, nrm, a) - a
+            q = np.stack([seg @ e1, seg @ e2], axis=-1)  # (S, 2 ends, 2)
+            length = np.linalg.norm(chord)
+            # Each slice segment clipped to 0 <= q1 <= |c|, counted where it is on the bulge side.
+            q0, q1 = q[:, 0], q[:, 1]
+            dq = q1[:, 0] - q0[:, 0]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ta, tb = (0 - q0[:, 0]) / dq, (length - q0[:, 0]) / dq
+            lo = np.where(dq == 0, 0.0, np.clip(np.minimum(ta, tb), 0, 1))
+            hi = np.where(dq == 0, 1.0, np.clip(np.maximum(ta, tb), 0, 1))
+            inside_q1 = (dq != 0) | ((q0[:, 0] >= 0) & (q0[:, 0] <= length))
+            mid = q0 + (0.5 * (lo + hi))[:, None] * (q1 - q0)
+            keep = inside_q1 & (hi > lo) & (mid[:, 1] > 0)
+            raw = float((np.linalg.norm(q1 - q0, axis=1) * (hi - lo))[keep].sum())
+            # A tape held at a level round the neck (not free to slide), a wide tape, and a
+            # section with gaps or hollows under the tape (raw length off the tape's) are not
+            # geodesics.
+            if m.closed or m.bridge or abs(raw / tape - 1) > 0.01:
+                continue
+            geo = float(
+                igl.exact_geodesic(
+                    v,
+                    t.faces.astype(np.int64),
+                    VS=np.array([t.landmarks[link[0]]]),
+                    VT=np.array([t.landmarks[link[1]]]),
+                )[0]
+            )
+            rows.append((n, f"{link[0]}->{link[1]}", tape, geo))
+    return rows
+
+
+def agreement(bodies, t, measurer, label):
+    got = {k: np.asarray(x, np.float64) for k, x in measurer(bodies.astype(np.float64)).items()}
+    errs = {n: [] for n in (*SECTIONS, *TAPES)}
+    geo = []
+    c = _plan(t)
+    for i, v in enumerate(bodies.astype(np.float64)):
+        ref = _reference_all(v, t)
+        for n in errs:
+            errs[n].append(abs(got[n][i] - ref[n]) * 1000)
+        if i < GEODESIC_BODIES:
+            geo += [(n, link, 100 * (tape / g - 1)) for n, link, tape, g in _convex_links(v, t, c)]
+    sec = max(max(errs[n]) for n in SECTIONS)
+    tap = max(max(errs[n]) for n in TAPES)
+    worst_geo = max((abs(r[2]) for r in geo), default=float("nan"))
+    print(f"\n{label}: {len(bodies)} bodies")
+    print(f"{'measurement':<34} {'max mm':>8} {'mean mm':>8}")
+    for n in errs:
+        print(f"{n:<34} {max(errs[n]):8.4f} {np.mean(errs[n]):8.4f}")
+    print(f"worst section error {sec:.4f} mm [target <= 0.5 mm: {'met' if sec <= 0.5 else 'MISSED'}]")
+    print(f"worst tape error vs the trimesh/ConvexHull tape {tap:.4f} mm")
+    links = sorted({r[1] for r in geo})
+    for link in links:
+        rel = [r[2] for r in geo if r[1] == link]
+        print(f"  convex link {link:<42} vs exact geodesic: {len(rel):3d} bodies, worst {max(rel, key=abs):+.2f}%")
+    verdict = "no convex link" if not geo else ("met" if worst_geo <= 1 else "MISSED")
+    print(f"worst convex link vs geodesic {worst_geo:.2f}% [target <= 1%: {verdict}]")
+    return {
+        "n": len(bodies),
+        "max_mm": {n: float(max(e)) for n, e in errs.items()},
+        "worst_section_mm": sec,
+        "worst_tape_mm": tap,
+        "convex_links": [{"measurement": a, "link": b, "rel_percent": float(c)} for a, b, c in geo],
+        "worst_geodesic_percent": worst_geo,
+    }
+
+
+def robustness(n):
+    model = sj.load_default_model()
+    rng = np.random.default_rng(0)
+    mean, cov = np.asarray(model.mean_parameters), np.asarray(model.cov_parameters)
+    z = rng.normal(size=(n, len(mean)))
+    z *= 4 / np.linalg.norm(z, axis=1, keepdims=True)
+    f = mean + z @ np.linalg.cholesky(cov + 1e-12 * np.eye(len(mean))).T
+    bodies = np.asarray(model.generate(f))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = Measurer(model.template)(bodies, on_undefined="ignore")
+    undefined = int(sum(np.isnan(np.asarray(x)).sum() for x in m.values()))
+    print(f"\nundefined measurements on {n} bodies 4 sd from the mean: {undefined} [target 0: "
+          f"{'met' if undefined == 0 else 'MISSED'}]; named: {sorted(m.undefined)}")  # fmt: skip
+    return {"bodies": n, "undefined": undefined, "names": sorted(m.undefined)}
+
+
+def _time(fn, reps):
+    jax.block_until_ready(fn())
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        jax.block_until_ready(fn())
+    return (time.perf_counter() - t0) / reps
+
+
+def speed(t, n):
+    pop = sample_population(min(n, 256), seed=1).vertices.astype(np.float32)
+    bodies = np.concatenate([pop] * (-(-n // len(pop))))[:n]
+    measurer = Measurer(t)
+    names = measurer.names
+    one = measurer._ones["both"]
+    d = jnp.float32(1000.0)
+    single = _time(lambda: measurer(bodies[0]), 20)
+    batched = _time(lambda: measurer(bodies), 2) / n
+    grad_one = jax.jit(jax.grad(lambda v: jnp.sum(one(v, d))))
+    single_grad = _time(lambda: grad_one(jnp.asarray(bodies[0])), 10)
+    grad_many = jax.jit(lambda vs: jax.lax.map(grad_one, vs, batch_size=8))
+    chunk = jnp.asarray(bodies[:64])
+    batched_grad = _time(lambda: grad_many(chunk), 2) / 64
+    t0 = time.perf_counter()
+    for v in bodies[:5].astype(np.float64):
+        _reference_all(v, t)
+    ref = (time.perf_counter() - t0) / 5
+    print(f"\nspeed, {len(names)} measurements, float32, {jax.device_count()} device(s):")
+    print(
+        f"  one body            {1000 * single:8.3f} ms  [target <= 1.5 ms: {'met' if single <= 1.5e-3 else 'MISSED'}]"
+    )
+    print(f"  batched ({n})      {1000 * batched:8.3f} ms per body [target <= 0.3 ms: "
+          f"{'met' if batched <= 0.3e-3 else 'MISSED'}]")  # fmt: skip
+    print(f"  one body + gradient {1000 * single_grad:8.3f} ms")
+    print(f"  batched + gradients {1000 * batched_grad:8.3f} ms per body (64 bodies, one core)")
+    print(f"  reference (trimesh slices + SciPy ConvexHull + NumPy, {len(SECTIONS) + len(TAPES) + 1} of them) "
+          f"{1000 * ref:8.1f} ms per body: springjax batched is {ref / batched:.0f}x faster, one body "
+          f"{ref / single:.0f}x")  # fmt: skip
+    return {
+        "single_ms": 1000 * single,
+        "batched_ms": 1000 * batched,
+        "single_grad_ms": 1000 * single_grad,
+        "batched_grad_ms": 1000 * batched_grad,
+        "reference_ms": 1000 * ref,
+        "n_measurements": len(names),
+    }
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=100)
+    ap.add_argument("--outside", type=int, default=20)
+    ap.add_argument("--robust", type=int, default=1000)
+    ap.add_argument("--speed", type=int, default=1000)
     ap.add_argument("--out", default="benchmarks/results/measurements.json")
     args = ap.parse_args()
-    jax.config.update("jax_enable_x64", True)
     t = sj.load_template()
-    v = sample_population(args.n, seed=123).vertices.astype(np.float64)
-    names = [n for n, m in MEASUREMENTS.items() if m.plane is not None]
-    jax.block_until_ready(measure(v, names))  # compile for this batch shape first
-    t0 = time.perf_counter()
-    got = {k: np.asarray(x) for k, x in measure(v, names).items()}
-    jax_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    ref = {n: np.zeros(args.n) for n in names}
-    for i in range(args.n):
-        for n in names:
-            per, breadth, depth = reference_section(v[i], n, t)
-            ref[n][i] = {"circumference": per, "breadth": breadth, "depth": depth}[MEASUREMENTS[n].kind]
-    ref_s = time.perf_counter() - t0
-    rows = {}
-    print(f"{'measurement':<34} {'max mm':>8} {'mean mm':>8}")
-    for n in names:
-        err = np.abs(got[n] - ref[n]) * 1000
-        rows[n] = {"max_mm": float(err.max()), "mean_mm": float(err.mean())}
-        print(f"{n:<34} {err.max():8.4f} {err.mean():8.4f}")
-    worst = max(r["max_mm"] for r in rows.values())
-    print(
-        f"\nworst max error {worst:.4f} mm over {args.n} bodies [target <= 1 mm: {'met' if worst <= 1 else 'MISSED'}]"
-    )
-    print(
-        f"measure({args.n} bodies, {len(names)} sections): {jax_s:.2f} s; reference loop {ref_s:.1f} s "
-        f"(ratio {jax_s / ref_s:.3f})"
-    )
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"rows": rows, "jax_s": jax_s, "reference_s": ref_s, "n": args.n}, indent=2))
+    out = {}
+    jax.config.update("jax_enable_x64", True)  # the agreement in float64; the speed in float32 arrays
+    if True:
+        measurer64 = Measurer(t, [*SECTIONS, *TAPES])
+        out["population"] = agreement(sample_population(args.n, seed=123).vertices, t, measurer64, "population")
+        per = -(-args.outside // len(EXTREMES))
+        far = np.concatenate([sample_population(per, seed=7, settings=s).vertices for s in EXTREMES.values()])
+        out["outside"] = agreement(far[: args.outside], t, measurer64, "outside the training range")
+    out["robust"] = robustness(args.robust)
+    out["speed"] = speed(t, args.speed)
+    path = Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=1))
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

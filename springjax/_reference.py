@@ -15,7 +15,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, cKDTree
 
-from .measure_plan import _bulge, links, planes
+from .measure_plan import _bulge, links, planes, tape_offsets
 from .measure_table import MEASUREMENTS
 from .template import Template
 
@@ -93,7 +93,7 @@ def reference_tape(vertices: np.ndarray, name: str, template: Template) -> tuple
         n /= np.linalg.norm(n)
         e2 = np.cross(n, e1)
         pts = [np.zeros((0, 3))]
-        for s in (-m.bridge, 0.0, m.bridge) if m.bridge else (0.0,):
+        for s in tape_offsets(m):
             pts.append(trimesh.intersections.mesh_plane(sub, n, a + s * n).reshape(-1, 3))
         p = np.concatenate(pts) - a
         q = np.stack([p @ e1, p @ e2], axis=1)

@@ -18,7 +18,8 @@ edges each plane or tape link can cross (:class:`Plan`), and evaluates one body
 * **circumference / breadth / depth**: :func:`~springjax.sections.section_extents` of the plane;
   an extremum girth sections every plane of its sweep without derivatives, picks the largest (or
   smallest) by Cauchy's estimate P ≈ (2π/K) Σ_k h(θ_k), and sections that plane again with them;
-* **weight**: density × V, V = Σ_f a·(b × c)/6 (the divergence theorem; outward faces).
+* **weight**: density × V, V = Σ_f a·(b × c)/6 (the divergence theorem; outward faces); for a
+  quad's two triangles (a, b, c) and (a, c, d), a·(b × c + c × d)/6, which reads each corner once.
 
 Horizontal planes sit :data:`PLANE_OFFSET` above their level: a plane through a landmark also
 passes through its mirror vertex, and a section is not differentiable where a vertex lies on
@@ -37,7 +38,7 @@ from . import mesh
 from .measure_table import BULGES, MEASUREMENTS, Measurement, resolve_names
 from .sections import (
     MAX_CROSSINGS,
-    N_DIRECTIONS,
+    PICK_DIRECTIONS,
     _cauchy_perimeter,
     _crossings,
     _fewer_slots_first,
@@ -50,11 +51,13 @@ from .template import Template
 __all__ = ["PLANE_OFFSET", "SECTION_BAND", "Plan", "evaluator", "planes", "restricted_plan"]
 
 PLANE_OFFSET = 5e-4
-# Candidate edges of a section are those of its parts within this distance of the plane(s) on
-# the template (or crossing them). Planes are placed by landmarks, so on a body in
-# correspondence they cut close to the same ring of edges; 12 cm is several rings of slack.
-# The trimesh reference, which slices the whole parts, checks that nothing is lost.
+# Candidate edges of a tape link are those of its parts within this distance of its plane(s) on
+# the template (or crossing them); a section's are within its Measurement.band. Planes are
+# placed by landmarks, so on a body in correspondence they cut close to the same ring of edges;
+# 12 cm is several rings of slack. The trimesh reference, which slices the whole parts, checks
+# that nothing is lost.
 SECTION_BAND = 0.12
+RESTRICTED_WIDE_SLOTS = 256
 # A tape link's candidates: also within this distance of the strip between its ends.
 LINK_MARGIN = 0.06
 
@@ -68,6 +71,11 @@ def links(m: Measurement) -> list[tuple[str, str, str]]:
     """The (from, to, bulge) links of a surface path."""
     ends = [*m.landmarks, m.landmarks[0]] if m.closed else list(m.landmarks)
     return [(ends[i], ends[i + 1], m.bulges[i]) for i in range(len(ends) - 1)]
+
+
+def tape_offsets(m: Measurement) -> tuple[float, ...]:
+    """The offsets of a tape's planes from its path's plane: ±bridge, or just the path's."""
+    return (-m.bridge, m.bridge) if m.bridge else (0.0,)
 
 
 def link_key(m: Measurement, link: tuple[str, str, str]) -> tuple:
@@ -137,27 +145,43 @@ class Plan:
 
     Attributes:
         landmark_index: landmark → vertex (in the indexed vertices).
-        section_edges: per :func:`section_key`, the candidate edges of its planes.
-        link_edges: per :func:`link_key`, the candidate edges of a tape link.
+        section_verts: per :func:`section_key`, the vertices of the candidate edges of its planes;
+            section_edges: those edges, as indices into ``section_verts`` (a section reads
+            ``vertices[section_verts]`` only).
+        link_verts, link_edges: the same per :func:`link_key`, for a tape link.
         ring_faces: landmark → the (k, 3) faces round it (for links that bulge along normals).
-        faces: the faces (for the volume); empty where the subset lacks them.
+        faces: the faces (for the volume); empty where the subset lacks them. Faces 2q and
+            2q + 1 that split one quad (a, b, c, d) as (a, b, c), (a, c, d) are kept as that
+            quad in ``volume_quads``, the rest in ``volume_faces``.
         floor_index: vertices that can be lowest; ``None``: all of them.
-        section_slots: crossing slots to try first per section: twice the template's crossings,
-            rounded up to 32 (over 400 population bodies a section crossed at most 1.64× the
-            template's). Only used with ``try_fewer_slots`` (fits, one body at a time); under
-            ``vmap`` both tries would run.
+        slots: per section and tape link, the crossing slots of the fast path: twice the most
+            edges one of its planes crosses on the template, rounded up to 16 (at least 32):
+            over 1,000 bodies 4 sd from the population mean no plane crossed more.
+        wide_slots: the crossings the wide path holds (at most
+            :data:`~springjax.sections.MAX_CROSSINGS`; 256 in the plans of fits).
+        mode: ``"fast"``: :attr:`slots` crossings at most, a plane that crosses more makes the
+            measurement NaN (:class:`~springjax.measurements.Measurer` then takes those bodies
+            again in the ``"wide"`` mode); ``"wide"``: up to
+            :data:`~springjax.sections.MAX_CROSSINGS`; ``"both"``: the fast path where every
+            plane fits it, else the wide one (a ``lax.cond``: for one body at a time, as in fits
+            and under a user's ``jit``; under ``vmap`` both would run).
         section_neighbours: per section, :func:`~springjax.sections.edge_neighbours` of its
             candidates where only the longest piece counts.
     """
 
     landmark_index: dict[str, int]
+    section_verts: dict[tuple, np.ndarray]
     section_edges: dict[tuple, np.ndarray]
+    link_verts: dict[tuple, np.ndarray]
     link_edges: dict[tuple, np.ndarray]
     ring_faces: dict[str, np.ndarray]
     faces: np.ndarray
+    volume_quads: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4), np.int32))
+    volume_faces: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3), np.int32))
     floor_index: np.ndarray | None = None
-    section_slots: dict[tuple, int] = dataclasses.field(default_factory=dict)
-    try_fewer_slots: bool = False
+    slots: dict[tuple, int] = dataclasses.field(default_factory=dict)
+    mode: str = "fast"
+    wide_slots: int = MAX_CROSSINGS
     section_neighbours: dict[tuple, np.ndarray | None] = dataclasses.field(default_factory=dict)
 
     @classmethod
@@ -180,10 +204,10 @@ class Plan:
                 most = 0
                 for origin, normal, _ in planes([v[template.landmarks[n]] for n in m.landmarks], m, np):
                     da, db = _distances(v, e, origin, normal)
-                    keep |= (np.minimum(np.abs(da), np.abs(db)) < SECTION_BAND) | ((da > 0) != (db > 0))
+                    keep |= (np.minimum(np.abs(da), np.abs(db)) < m.band) | ((da > 0) != (db > 0))
                     most = max(most, int(((da > 0) != (db > 0)).sum()))
                 edges[key] = e[keep].astype(np.int32)
-                slots[key] = -(-2 * most // 32) * 32
+                slots[key] = _capacity(most, len(edges[key]))
                 neighbours[key] = edge_neighbours(edges[key], f) if m.pieces == "largest" else None
             if m.kind == "surface":
                 pos = {n: v[template.landmarks[n]] for n in m.landmarks}
@@ -193,16 +217,67 @@ class Plan:
                     key = link_key(m, link)
                     if key not in link_edges:
                         bulge = _bulge(np, m, link, pos, lambda n: _ring_normal(np, v, rings[n]))
-                        link_edges[key] = _link_candidates(v, mesh.edges(f), pos[link[0]], pos[link[1]], bulge)
+                        a, b = pos[link[0]], pos[link[1]]
+                        link_edges[key], most = _link_candidates(v, mesh.edges(f), a, b, bulge, m.bridge)
+                        slots[key] = _capacity(most, len(link_edges[key]))
+        section_verts, edges = _localise(edges)
+        link_verts, link_edges = _localise(link_edges)
         return cls(
             dict(template.landmarks),
+            section_verts,
             edges,
+            link_verts,
             link_edges,
             rings,
             faces,
-            section_slots=slots,
+            slots=slots,
             section_neighbours=neighbours,
         )
+
+    def __post_init__(self):
+        if len(self.faces) and not len(self.volume_quads) and not len(self.volume_faces):
+            quads, rest = _quads_of(np.asarray(self.faces))
+            object.__setattr__(self, "volume_quads", quads)
+            object.__setattr__(self, "volume_faces", rest)
+
+    def with_mode(self, mode: str) -> "Plan":
+        """This plan with another crossing-slot :attr:`mode`."""
+        if mode not in ("fast", "wide", "both"):
+            raise ValueError(f"mode must be 'fast', 'wide' or 'both', got {mode!r}")
+        return dataclasses.replace(self, mode=mode)
+
+    def crossing_slots(self, key: tuple) -> tuple[int | None, int]:
+        """(slots tried first or ``None``, the most slots) of a section or link in this mode."""
+        if self.mode == "fast":
+            return None, self.slots[key]
+        wide = min(self.wide_slots, MAX_CROSSINGS)
+        if self.mode == "wide":
+            return None, wide
+        return self.slots[key], wide
+
+
+def _quads_of(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Consecutive triangle pairs (a, b, c), (a, c, d) as quads (a, b, c, d), and the other faces."""
+    n = len(faces) // 2 * 2
+    first, second = faces[0:n:2], faces[1:n:2]
+    pair = (first[:, 0] == second[:, 0]) & (first[:, 2] == second[:, 1])
+    quads = np.concatenate([first[pair], second[pair][:, 2:]], axis=1).astype(np.int32)
+    rest = np.concatenate([first[~pair], second[~pair], faces[n:]]).astype(np.int32)
+    return quads, rest
+
+
+def _localise(edges: dict[tuple, np.ndarray]) -> tuple[dict, dict]:
+    """Per key, the edges' vertices and the edges as indices into them."""
+    verts, local = {}, {}
+    for key, e in edges.items():
+        verts[key], inverse = np.unique(e, return_inverse=True)
+        verts[key] = verts[key].astype(np.int32)
+        local[key] = inverse.reshape(e.shape).astype(np.int32)
+    return verts, local
+
+
+def _capacity(most: int, n_edges: int) -> int:
+    return int(min(max(32, -(-2 * most // 16) * 16), max(n_edges, 1)))
 
 
 def _distances(v, e, origin, normal):
@@ -214,8 +289,9 @@ def _faces_round(faces: np.ndarray, vertex: int) -> np.ndarray:
     return faces[(faces == vertex).any(axis=1)].astype(np.int32)
 
 
-def _link_candidates(v, e, a, b, bulge) -> np.ndarray:
-    """Edges within :data:`SECTION_BAND` of a link's plane and :data:`LINK_MARGIN` of its strip."""
+def _link_candidates(v, e, a, b, bulge, bridge) -> tuple[np.ndarray, int]:
+    """Edges within :data:`SECTION_BAND` of a link's plane and :data:`LINK_MARGIN` of its strip,
+    and the most of them one of its planes crosses on the template."""
     chord = b - a
     length = np.linalg.norm(chord)
     e1 = chord / length
@@ -229,7 +305,12 @@ def _link_candidates(v, e, a, b, bulge) -> np.ndarray:
     lo, hi = np.minimum(q1[e[:, 0]], q1[e[:, 1]]), np.maximum(q1[e[:, 0]], q1[e[:, 1]])
     in_strip = (hi > -LINK_MARGIN) & (lo < length + LINK_MARGIN)
     outside = np.maximum(q2[e[:, 0]], q2[e[:, 1]]) > -LINK_MARGIN
-    return e[near & in_strip & outside].astype(np.int32)
+    chosen = e[near & in_strip & outside]
+    most = 0
+    for s in (-bridge, bridge) if bridge else (0.0,):
+        da, db = _distances(v, chosen, a + s * n, n)
+        most = max(most, int(((da > 0) != (db > 0)).sum()))
+    return chosen.astype(np.int32), most
 
 
 def _section(v, m: Measurement, c: Plan):
@@ -237,10 +318,11 @@ def _section(v, m: Measurement, c: Plan):
     key = section_key(m)
     lm = [v[c.landmark_index[n]] for n in m.landmarks]
     edges = c.section_edges[key]
-    slots = c.section_slots[key] if c.try_fewer_slots else MAX_CROSSINGS
+    first, most = c.crossing_slots(key)
     nbrs = c.section_neighbours[key]
-    extents = functools.partial(section_extents, expected_crossings=slots, neighbours=nbrs)
+    extents = functools.partial(section_extents, max_crossings=most, expected_crossings=first, neighbours=nbrs)
     placed = planes(lm, m, jnp)
+    v = v[c.section_verts[key]]  # the section reads its candidates' vertices only
     if len(placed) == 1:
         return extents(v, edges, *placed[0])
     # The derivative of the extremum girth is that of the winning plane: find it without
@@ -254,24 +336,34 @@ def _section(v, m: Measurement, c: Plan):
     counts = crossing[-1]
 
     def perimeters(slots):
-        return jax.vmap(lambda c, o, n, r: _cauchy_perimeter(c, len(edges), o, n, r, N_DIRECTIONS, slots, nbrs))(
+        return jax.vmap(lambda c, o, n, r: _cauchy_perimeter(still_v, edges, c, o, n, r, PICK_DIRECTIONS, slots, nbrs))(
             crossing, origins, normals, refs
         )
 
-    per = _fewer_slots_first(perimeters, counts, slots, MAX_CROSSINGS, len(edges))
+    per = _fewer_slots_first(perimeters, counts, first, most, len(edges))
     sign = 1.0 if m.extremum == "max" else -1.0
-    best = jnp.argmax(jnp.where(counts > MAX_CROSSINGS, jnp.inf, sign * per))  # an overflow wins: NaN
+    best = jnp.argmax(jnp.where(counts > most, jnp.inf, sign * per))  # an overflow wins: NaN
     origin, normal, reference = (x[best] for x in stacked)
     return extents(v, edges, origin, normal, reference)
 
 
-def _surface(v, m: Measurement, c: Plan, floor):
+def _surface(v, m: Measurement, c: Plan, floor, done: dict):
     pos = {n: v[c.landmark_index[n]] for n in m.landmarks}
-    offsets = (-m.bridge, 0.0, m.bridge) if m.bridge else (0.0,)
+    offsets = tape_offsets(m)
     total = jnp.zeros((), v.dtype)
     for link in links(m):
+        key = link_key(m, link)
+        if key in done:  # a link another tape shares (the shoulder and the arm)
+            total = total + done[key]
+            continue
         bulge = _bulge(jnp, m, link, pos, lambda n: _ring_normal(jnp, v, c.ring_faces[n]))
-        total = total + hull_arc(v, c.link_edges[link_key(m, link)], pos[link[0]], pos[link[1]], bulge, offsets)
+        first, most = c.crossing_slots(key)
+        ends = pos[link[0]], pos[link[1]]
+        sub = v[c.link_verts[key]]
+        done[key] = hull_arc(
+            sub, c.link_edges[key], *ends, bulge, offsets, max_crossings=most, expected_crossings=first
+        )
+        total = total + done[key]
     if m.to_floor:
         total = total + pos[m.landmarks[-1]][1] - floor
     return total
@@ -280,9 +372,12 @@ def _surface(v, m: Measurement, c: Plan, floor):
 def _evaluate_one(v, m: Measurement, c: Plan, density, sections: dict):
     floor = jnp.min(v[:, 1] if c.floor_index is None else v[c.floor_index, 1])
     if m.kind == "weight":
-        f = c.faces
-        a, b, cc = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-        return density * jnp.sum(jnp.einsum("ij,ij->i", a, jnp.cross(b, cc))) / 6.0
+        q, f = c.volume_quads, c.volume_faces
+        a, b, cc, d = (v[q[:, i]] for i in range(4))  # four gathers: under vmap, one (Q, 4, 3) was 8x slower
+        six_v = jnp.sum(a * (jnp.cross(b, cc) + jnp.cross(cc, d)))
+        if len(f):
+            six_v = six_v + jnp.sum(v[f[:, 0]] * jnp.cross(v[f[:, 1]], v[f[:, 2]]))
+        return density * six_v / 6.0
     if m.section_like:
         key = section_key(m)
         if key not in sections:  # circumference, breadth and depth of one plane: one section
@@ -290,7 +385,7 @@ def _evaluate_one(v, m: Measurement, c: Plan, density, sections: dict):
         per, breadth, depth = sections[key]
         return {"circumference": per, "breadth": breadth, "depth": depth}[m.kind]
     if m.kind == "surface":
-        return _surface(v, m, c, floor)
+        return _surface(v, m, c, floor, sections)
     pts = [v[c.landmark_index[n]] for n in m.landmarks]
     if m.kind == "height":
         if m.plane is not None:
@@ -331,21 +426,26 @@ def restricted_plan(names: Sequence[str], plan: Plan, n_vertices: int, floor_ver
         from_floor = [(m.kind == "height" and (len(m.landmarks) == 1 or m.plane is not None)) or m.to_floor for m in ms]
         need = [floor_vertices] if any(from_floor) else []
         need += [np.asarray([plan.landmark_index[n] for n in m.landmarks], dtype=np.int64) for m in ms]
-        need += [plan.section_edges[k].ravel().astype(np.int64) for k in section_keys]
-        need += [plan.link_edges[k].ravel().astype(np.int64) for k in link_keys]
+        need += [plan.section_verts[k].astype(np.int64) for k in section_keys]
+        need += [plan.link_verts[k].astype(np.int64) for k in link_keys]
         need += [plan.ring_faces[n].ravel().astype(np.int64) for n in normals]
         index = np.unique(np.concatenate(need)) if need else np.zeros(0, np.int64)
     position = np.full(n_vertices, -1, dtype=np.int64)
     position[index] = np.arange(len(index))
     sub = Plan(
         landmark_index={n: int(position[i]) for n, i in plan.landmark_index.items() if position[i] >= 0},
-        section_edges={k: position[plan.section_edges[k]].astype(np.int32) for k in section_keys},
-        link_edges={k: position[plan.link_edges[k]].astype(np.int32) for k in link_keys},
+        section_verts={k: position[plan.section_verts[k]].astype(np.int32) for k in section_keys},
+        section_edges={k: plan.section_edges[k] for k in section_keys},
+        link_verts={k: position[plan.link_verts[k]].astype(np.int32) for k in link_keys},
+        link_edges={k: plan.link_edges[k] for k in link_keys},
         ring_faces={n: position[plan.ring_faces[n]].astype(np.int32) for n in normals},
         faces=position[plan.faces] if len(index) == n_vertices else np.zeros((0, 3), np.int64),
         floor_index=position[floor_vertices] if np.all(position[floor_vertices] >= 0) else None,
-        section_slots=plan.section_slots,
-        try_fewer_slots=True,
+        slots=plan.slots,
+        mode="both",
+        # A fit runs people side by side (vmap), where both paths run: its wide path holds 256
+        # crossings (what every plane of a plausible body needs several times over), not 1,024.
+        wide_slots=RESTRICTED_WIDE_SLOTS,
         section_neighbours=plan.section_neighbours,
     )
     return index, sub

@@ -77,12 +77,19 @@ class Measurement:
         pieces: ``"all"`` of the section, or the ``"largest"`` piece if it is a closed loop (a
             tape round one segment where the part has other pieces in the plane).
         bulges: for ``surface``: the side each link bulges to (keys of :data:`BULGES`).
-        bridge: for ``surface``: half-width (m) of the tape across the path: planes this far
-            either side of the path's plane also count, so the tape spans a narrow groove.
+        bridge: for ``surface``: half-width (m) of the tape across the path: the tape is read
+            in the two planes this far either side of the path's plane, so it spans a narrow
+            groove along the path (on a surface convex across the path it reads low by about
+            bridge²/2R, R the radius across: 0.75 mm for 1.5 cm on a 15 cm back).
         to_floor: for ``surface``: add the vertical drop from the last landmark to the floor.
         closed: for ``surface``: the path returns to its first landmark (a girth by landmarks).
         horizontal: for ``length``: measured in the floor plane (y dropped).
         last_fraction: for ``length``: only this fraction of the chain's last link counts.
+        band: for sections, how far (m) from its plane on the template an edge may lie and
+            still be a candidate: 12 cm by default; 5 cm for the head, neck, forearm, elbow and
+            wrist, whose planes crossed template edges at most 1.5 cm from the template's plane
+            over 300 bodies 4 sd from the population's mean and 40 of its extremes (the torso's
+            and legs' up to 8.3 cm).
         aliases: other names of the same quantity.
         binds: for the paper's semantic parameters, the rigid parts the parameter belongs to
             (its geodesic mask φ, paper §IV-B); ``()`` for the rest.
@@ -105,6 +112,7 @@ class Measurement:
     closed: bool = False
     horizontal: bool = False
     last_fraction: float = 1.0
+    band: float = 0.12
     aliases: tuple[str, ...] = ()
     binds: tuple[str, ...] = ()
 
@@ -148,6 +156,8 @@ HIPS = ("lower_torso", "thigh_l", "thigh_r")
 _BOTH = {p: (f"{p}_l", f"{p}_r") for p in ("forearm", "upper_arm", "thigh", "calf", "foot")}
 _NATURAL_WAIST = {"landmarks": ("omphalion", "nipple_l"), "plane": ("horizontal", 0.15)}
 _ARM = ("acromion_l", "radiale_l", "stylion_l")
+# The tapes over the shoulder and down the arm share their links (one computation each).
+_ARM_PARTS = ("neck", "upper_torso", "upper_arm_l", "forearm_l")
 
 
 def _m(name: str, kind: str, parts, definition: str, **fields) -> Measurement:
@@ -176,7 +186,7 @@ _SEMANTIC = [
     _m("foot_length", "length", ["foot_l"], "heel to toe tip, in the floor plane", landmarks=["heel_l", "toe_tip_l"],
        horizontal=True, standard="ISO 7250-1 foot length", binds=_BOTH["foot"]),
     _m("head_circumference", "circumference", ["head"], "horizontal, at the glabella (above the brow ridges)",
-       landmarks=["glabella"], plane=("horizontal", 0.0), standard="ISO 7250-1 head circumference",
+       landmarks=["glabella"], plane=("horizontal", 0.0), band=0.05, standard="ISO 7250-1 head circumference",
        aliases=["head_girth", "head"], binds=["head"]),
     _m("upper_arm_circumference", "circumference", ["upper_arm_l"],
        "normal to the upper arm, half-way acromion-radiale (mid upper arm)", landmarks=["acromion_l", "radiale_l"],
@@ -184,7 +194,8 @@ _SEMANTIC = [
        aliases=["biceps_circumference", "upper_arm_girth", "upper_arm", "arm_circumference"],
        binds=_BOTH["upper_arm"]),
     _m("forearm_circumference", "circumference", ["forearm_l"], "normal to the forearm, 30% of the way radiale-stylion",
-       landmarks=["radiale_l", "stylion_l"], plane=("axis", 0.3), standard="ISO 7250-1 forearm circumference",
+       landmarks=["radiale_l", "stylion_l"], plane=("axis", 0.3), band=0.05,
+       standard="ISO 7250-1 forearm circumference",
        binds=_BOTH["forearm"]),
     _m("chest_breadth", "breadth", ["upper_torso"], "width of the horizontal section at the bust points",
        landmarks=["nipple_l"], plane=("horizontal", 0.0), standard="ISO 7250-1 chest breadth",
@@ -206,24 +217,24 @@ _SEMANTIC = [
     _m("thigh_circumference", "circumference", ["thigh_l"],
        "largest horizontal girth of the left thigh from just below the crotch to 25% of the way to the knee "
        "(below the gluteal fold)", landmarks=["crotch", "knee_lateral_l"], plane=("horizontal", 0.04),
-       sweep=(0.04, 0.25, 8), standard="ISO 8559-1 thigh girth", aliases=["max_thigh_circumference", "thigh",
+       sweep=(0.04, 0.25, 6), standard="ISO 8559-1 thigh girth", aliases=["max_thigh_circumference", "thigh",
        "thigh_girth"], binds=_BOTH["thigh"]),
     _m("knee_circumference", "circumference", ("thigh_l", "calf_l"), "horizontal, at the lateral knee (mid-knee)",
        landmarks=["knee_lateral_l"], plane=("horizontal", 0.0), standard="ISO 8559-1 knee girth",
        aliases=["knee_girth", "knee"], binds=_BOTH["calf"]),
     _m("calf_circumference", "circumference", ["calf_l"],
        "largest horizontal girth of the calf, 45-75% of the way up from the malleolus to the knee",
-       landmarks=["lateral_malleolus_l", "knee_lateral_l"], plane=("horizontal", 0.45), sweep=(0.45, 0.75, 7),
+       landmarks=["lateral_malleolus_l", "knee_lateral_l"], plane=("horizontal", 0.45), sweep=(0.45, 0.75, 5),
        standard="ISO 8559-1 calf girth", aliases=["calf_girth", "calf"], binds=_BOTH["calf"]),
     _m("ankle_circumference", "circumference", ["calf_l"],
        "smallest horizontal girth of the leg, 10-40% of the way up from the malleolus to the knee",
-       landmarks=["lateral_malleolus_l", "knee_lateral_l"], plane=("horizontal", 0.1), sweep=(0.1, 0.4, 7),
+       landmarks=["lateral_malleolus_l", "knee_lateral_l"], plane=("horizontal", 0.1), sweep=(0.1, 0.4, 5),
        extremum="min", standard="ISO 8559-1 ankle girth (minimum leg girth)", aliases=["ankle_girth", "ankle"],
        binds=_BOTH["calf"]),
     _m("neck_circumference", "circumference", ["neck"],
        "across the mid-neck: half-way suprasternale-chin (front) and cervicale-nuchale (back), level across "
        "(the paper's 'check')", landmarks=["suprasternale", "chin", "cervicale", "nuchale"],
-       plane=("front_back", 0.5), standard="ISO 8559-1 neck girth (mid-neck)",
+       plane=("front_back", 0.5), band=0.05, standard="ISO 8559-1 neck girth (mid-neck)",
        aliases=["check_circumference", "neck_girth", "neck", "neck_girth_tape"], binds=["neck"]),
     _m("shoulder_breadth", "length", ["upper_torso"], "acromion to acromion, straight (biacromial)",
        landmarks=["acromion_l", "acromion_r"], standard="ISO 7250-1 biacromial breadth",
@@ -267,7 +278,7 @@ _TAPE = [
     _m("hip_circumference", "circumference", HIPS,
        "largest horizontal girth over the buttocks, from 40% below to 40% above the buttock point of the "
        "crotch-buttock interval", landmarks=["gluteal_l", "crotch"], plane=("horizontal", 0.0),
-       sweep=(-0.4, 0.4, 9), standard="ISO 8559-1 hip girth", aliases=["max_hip_circumference", "hips", "hip",
+       sweep=(-0.4, 0.4, 7), standard="ISO 8559-1 hip girth", aliases=["max_hip_circumference", "hips", "hip",
        "hip_girth"]),
     _m("gluteal_hip_circumference", "circumference", HIPS, "horizontal, at the buttock points",
        landmarks=["gluteal_l"], plane=("horizontal", 0.0), aliases=["seat_circumference"]),
@@ -276,30 +287,30 @@ _TAPE = [
        landmarks=["suprasternale", "side_neck_point_l", "cervicale", "side_neck_point_r"],
        bulges=["outward"] * 4, closed=True, standard="ISO 8559-1 neck base girth", aliases=["neck_base_girth"]),
     _m("elbow_circumference", "circumference", ("upper_arm_l", "forearm_l"), "normal to the forearm, at the radiale",
-       landmarks=["radiale_l", "stylion_l"], plane=("axis", 0.0), standard="ISO 8559-1 elbow girth",
+       landmarks=["radiale_l", "stylion_l"], plane=("axis", 0.0), band=0.05, standard="ISO 8559-1 elbow girth",
        aliases=["elbow_girth", "elbow"]),
     _m("wrist_circumference", "circumference", ("forearm_l", "hand_l"),
        "normal to the forearm, at the wrist bones (97% of the way radiale-stylion)",
-       landmarks=["radiale_l", "stylion_l"], plane=("axis", 0.97), standard="ISO 8559-1 wrist girth",
+       landmarks=["radiale_l", "stylion_l"], plane=("axis", 0.97), band=0.05, standard="ISO 8559-1 wrist girth",
        aliases=["wrist", "wrist_girth"]),
     _m("mid_thigh_circumference", "circumference", ["thigh_l"], "horizontal, half-way crotch to lateral knee",
        landmarks=["crotch", "knee_lateral_l"], plane=("horizontal", 0.5), standard="ISO 8559-1 middle thigh girth",
        aliases=["mid_thigh_girth", "mid_thigh"]),
     # Lengths along the skin.
-    _m("shoulder_length", "surface", ("upper_torso", "neck"), "side neck point to acromion over the shoulder",
+    _m("shoulder_length", "surface", _ARM_PARTS, "side neck point to acromion over the shoulder",
        landmarks=["side_neck_point_l", "acromion_l"], bulges=["up"], standard="ISO 8559-1 shoulder length"),
     _m("across_back_width", "surface", ["upper_torso"],
        "over the back between the posterior armpit folds", landmarks=["back_armpit_fold_l", "back_armpit_fold_r"],
        bulges=["back"], standard="ISO 8559-1 back width (across back)", aliases=["across_back", "back_width"]),
-    _m("arm_length", "surface", ("upper_torso", "upper_arm_l", "forearm_l"),
+    _m("arm_length", "surface", _ARM_PARTS,
        "acromion over the outside of the elbow (radiale) to the wrist (stylion), along the skin", landmarks=_ARM,
        bulges=["normal", "normal"], standard="ISO 8559-1 arm length",
        aliases=["sleeve_length", "sleeve_outseam", "shoulder_elbow_wrist"]),
-    _m("side_neck_to_wrist_length", "surface", ("neck", "upper_torso", "upper_arm_l", "forearm_l"),
+    _m("side_neck_to_wrist_length", "surface", _ARM_PARTS,
        "side neck point over the acromion and the elbow to the wrist, along the skin",
        landmarks=["side_neck_point_l", *_ARM], bulges=["up", "normal", "normal"],
        standard="ISO 8559-1 neck shoulder elbow wrist length", aliases=["neck_shoulder_elbow_wrist_length"]),
-    _m("cervicale_to_wrist_length", "surface", ("neck", "upper_torso", "upper_arm_l", "forearm_l"),
+    _m("cervicale_to_wrist_length", "surface", _ARM_PARTS,
        "cervicale over the shoulder (acromion) and the elbow to the wrist, along the skin",
        landmarks=["cervicale", *_ARM], bulges=["up_back", "normal", "normal"],
        standard="ISO 8559-1 cervicale to wrist length", aliases=["back_neck_to_wrist", "spine_to_wrist_length"]),

@@ -147,6 +147,12 @@ def restricted_evaluator(
 MEASURE_CHUNK = 64
 
 
+@jax.jit
+def _columns(vals: jax.Array) -> tuple[jax.Array, ...]:
+    """The last axis of ``vals`` as separate arrays, in one dispatch (not one slice per name)."""
+    return tuple(vals[..., i] for i in range(vals.shape[-1]))
+
+
 def _in_chunks(fn, flat: jax.Array, density: jax.Array) -> jax.Array:
     """``fn(flat, density)`` in chunks of :data:`MEASURE_CHUNK` bodies, the last one padded
     with copies of its last body to a power of two; on one thread per core (concrete arrays)."""
@@ -163,7 +169,7 @@ def _in_chunks(fn, flat: jax.Array, density: jax.Array) -> jax.Array:
 
     calls = [(lo, min(lo + MEASURE_CHUNK, n)) for lo in range(0, n, MEASURE_CHUNK)]
     traced = isinstance(flat, jax.core.Tracer) or isinstance(density, jax.core.Tracer)
-    parts = [run(c) for c in calls] if traced else run_calls(run, calls)
+    parts = [run(c) for c in calls] if traced or len(calls) == 1 else run_calls(run, calls)
     return parts[0] if len(parts) == 1 else jnp.concatenate(parts)
 
 
@@ -211,14 +217,26 @@ class Measurer:
     def __init__(self, template: Template | None = None, names: str | Sequence[str] | None = None):
         self.template = template or load_template()
         self.names = resolve_names(names)
-        one = evaluator(self.names, _plan(self.template))
+        plan = _plan(self.template)
+        # The fast program handles as many crossings per plane as a body 4 sd from the
+        # population's mean needs; a body whose plane crosses more comes back NaN from it and
+        # goes through the wide program (compiled when first needed). Under a caller's trace the
+        # one-body evaluator takes the fast path where it fits, the wide one where not.
+        self._ones = {mode: evaluator(self.names, plan.with_mode(mode)) for mode in ("fast", "wide", "both")}
+        self._programs: dict[str, Callable] = {}
+        self.program = self._program("fast")
 
-        def batched(flat, density):
-            # Bodies go through in small groups (lax.map) so memory stays bounded for any batch.
-            return jax.lax.map(lambda x: one(x, density), flat, batch_size=8)
+    def _program(self, mode: str) -> Callable:
+        if mode not in self._programs:
+            one = self._ones[mode]
 
-        # lax.map outside jit would re-trace and recompile on every call.
-        self.program = jax.jit(batched)
+            def batched(flat, density):
+                # Bodies go through in small groups (lax.map) so memory stays bounded for any batch.
+                return jax.lax.map(lambda x: one(x, density), flat, batch_size=8)
+
+            # lax.map outside jit would re-trace and recompile on every call.
+            self._programs[mode] = jax.jit(batched)
+        return self._programs[mode]
 
     def __call__(
         self,
@@ -253,11 +271,19 @@ class Measurer:
         d = jnp.asarray(density, dtype=v.dtype)
         lead = v.shape[:-2]
         flat = v.reshape(-1, t.n_vertices, 3)
-        vals = _in_chunks(self.program, flat, d).reshape(*lead, len(self.names))
-        out = Measurements({n: vals[..., i] for i, n in enumerate(self.names)})
-        if isinstance(vals, jax.core.Tracer):
-            return out
-        nan = np.isnan(np.asarray(vals)).reshape(-1, len(self.names))
+        if isinstance(flat, jax.core.Tracer) or isinstance(d, jax.core.Tracer):
+            both = self._ones["both"]
+            vals = jax.vmap(lambda x: both(x, d))(flat) if flat.shape[0] != 1 else both(flat[0], d)[None]
+            vals = vals.reshape(*lead, len(self.names))
+            return Measurements({n: vals[..., i] for i, n in enumerate(self.names)})
+        vals = _in_chunks(self.program, flat, d)
+        host = np.asarray(vals)  # one transfer, for the NaN check
+        redo = np.flatnonzero(np.isnan(host).any(axis=1))
+        if len(redo):  # a plane crossed more edges than the fast program holds
+            vals = vals.at[redo].set(_in_chunks(self._program("wide"), flat[redo], d))
+            host = np.asarray(vals)
+        out = Measurements(zip(self.names, _columns(vals.reshape(*lead, len(self.names))), strict=True))
+        nan = np.isnan(host)
         if nan.any():
             for i in np.flatnonzero(nan.any(axis=0)):
                 out.undefined[self.names[i]] = (

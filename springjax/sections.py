@@ -15,9 +15,9 @@ the perimeter is the length of that closed chain,
 
     P = Σ_k ‖x_{i(k+1)} − x_{i(k)}‖,    i(k) = argmax_e ⟨x_e − p₀, u_k⟩,
 
-with K = 180: a hull vertex whose exterior angle is under 2° can be stepped over, which
-shortens P by micrometres (0.02 mm at most against an exact hull over 100 population bodies,
-``benchmarks/measurements.py``). Gradients flow through the crossing points that span the hull.
+with K = 64: a hull vertex whose exterior angle is under 5.6° can be stepped over, which
+shortens P by a fraction of a millimetre (``benchmarks/measurements.py`` compares every girth
+with an exact hull). Gradients flow through the crossing points that span the hull.
 """
 
 import jax
@@ -26,8 +26,9 @@ import numpy as np
 
 __all__ = ["MAX_CROSSINGS", "N_DIRECTIONS", "edge_neighbours", "hull_arc", "section_extents"]
 
-N_DIRECTIONS = 180
-MAX_CROSSINGS = 256  # crossing edges a section handles (most: 166, chest, over 400 bodies)
+N_DIRECTIONS = 64  # the hull walk's directions
+PICK_DIRECTIONS = 32  # Cauchy's estimate that picks the plane of an extremum girth
+MAX_CROSSINGS = 1024  # the most crossing edges a section handles (the wide path)
 
 
 def section_extents(
@@ -66,7 +67,7 @@ def section_extents(
     n_cross = crossing[-1]
 
     def extents(slots):
-        q, crosses, valid = _section_points(crossing, len(edges), origin, normal, reference, slots, neighbours)
+        q, crosses, valid = _section_points(vertices, edges, crossing, origin, normal, reference, slots, neighbours)
         perimeter = jnp.where(valid, _hull_perimeter(q, crosses, n_directions), 0.0)
         # Breadth and depth: the support function in the 4 axis directions. Mirrored points
         # tie there; the derivative of the max is then their average (what a central
@@ -83,15 +84,20 @@ def section_extents(
 
 
 def _crossings(vertices, edges, origin, normal):
-    """The candidate edges' ends, their signed distances to the plane, which cross it, and how many."""
+    """The candidate edges' ends' signed distances to the plane, which edges cross it, and how many.
+
+    The distances are taken per vertex and then read per edge end: ``vertices`` is best just
+    the edges' own vertices (:class:`springjax.measure_plan.Plan` keeps them so), and the ends'
+    positions are read only for the crossing edges that are kept (:func:`_section_points`).
+    """
     n = normal / jnp.linalg.norm(normal)
-    a, b = vertices[edges[:, 0]], vertices[edges[:, 1]]
-    da, db = (a - origin) @ n, (b - origin) @ n
+    d = (vertices - origin) @ n
+    da, db = d[edges[:, 0]], d[edges[:, 1]]
     # Half-open sides: an end exactly on the plane counts as a crossing. Planes placed at a
     # landmark's height pass through that landmark's vertex, which is often the extreme point
     # of the section (the buttock point for the hip depth); a strict test would drop it.
     crosses = (da > 0) != (db > 0)
-    return a, b, da, db, crosses, jnp.sum(crosses)
+    return da, db, crosses, jnp.sum(crosses)
 
 
 def _fewer_slots_first(compute, counts, slots, max_slots, n_edges):
@@ -105,15 +111,16 @@ def _fewer_slots_first(compute, counts, slots, max_slots, n_edges):
     return jax.lax.cond(jnp.all(counts <= slots), lambda: compute(slots), lambda: compute(max_slots))
 
 
-def _section_points(crossing, n_edges, origin, normal, reference, slots, neighbours=None):
-    """In-plane points of the ``crossing`` of ``n_edges`` candidates (:func:`_crossings`).
+def _section_points(vertices, edges, crossing, origin, normal, reference, slots, neighbours=None):
+    """In-plane points of the ``crossing`` (:func:`_crossings`) of the candidate ``edges``.
 
     Returns ``(q, crosses, valid)``: (slots, 2) coordinates along e₁, e₂ (``slots`` of the
     crossing edges: more crossings lose points), which slots hold a crossing that counts
     (with ``neighbours``, those of the longest piece: :func:`_longest_piece`), and whether
     there are at least two.
     """
-    a, b, da, db, crosses, n_cross = crossing
+    da, db, crosses, n_cross = crossing
+    n_edges = len(edges)
     n = normal / jnp.linalg.norm(normal)
     e1 = reference - jnp.dot(reference, n) * n
     e1 = e1 / jnp.linalg.norm(e1)
@@ -123,8 +130,10 @@ def _section_points(crossing, n_edges, origin, normal, reference, slots, neighbo
         # Only crossing edges matter, ~40-170 of the 400-12,000 candidates (measured over 400
         # population bodies): keep `slots` of them before scanning the directions.
         keep = _first_crossings(crosses, slots)
-        a, b, da, db = a[keep], b[keep], da[keep], db[keep]
+        da, db = da[keep], db[keep]
         crosses = jnp.arange(slots) < n_cross  # slot s holds the (s+1)-th crossing edge
+    ends = jnp.asarray(edges)[keep]
+    a, b = vertices[ends[:, 0]], vertices[ends[:, 1]]
     denom = jnp.where(crosses, da - db, 1.0)
     t = jnp.where(crosses, da / denom, 0.5)
     p = a + t[:, None] * (b - a) - origin
@@ -135,7 +144,7 @@ def _section_points(crossing, n_edges, origin, normal, reference, slots, neighbo
     return q, crosses, n_cross >= 2
 
 
-def _first_crossings(crosses: jax.Array, slots: int, block: int = 48) -> jax.Array:
+def _first_crossings(crosses: jax.Array, slots: int, block: int = 24) -> jax.Array:
     """The indices of the first ``slots`` crossing edges, in order (the last edge's where fewer cross).
 
     Each crossing edge's rank among the crossing edges goes to that slot. The ranks are a
@@ -200,15 +209,16 @@ def _longest_piece(q, crosses, keep, neighbours):
     return jnp.where(jnp.any(open_end), crosses, crosses & (label == best))
 
 
-def _cauchy_perimeter(crossing, n_edges, origin, normal, reference, n_directions, slots, neighbours=None):
+def _cauchy_perimeter(vertices, edges, crossing, origin, normal, reference, n_directions, slots, neighbours=None):
     """The section's perimeter by Cauchy's formula P = ∫ h(θ) dθ on K directions (rectangle rule).
 
     One pass over the (directions × slots) projections instead of the hull walk's two: what
-    picks the plane of a maximum girth. Over 100 population bodies at K = 180 it was within
-    0.04 mm of the hull walk, and picked the same plane as the hull walk on every body
-    (maximum hip, maximum calf).
+    picks the plane of an extremum girth (K = 32: it errs by O(P/K²), nearly the same on
+    neighbouring planes, so the pick follows the true girth; the picked plane is then walked
+    exactly, and ``benchmarks/measurements.py`` compares the result with the exact hulls'
+    extremum over the same planes).
     """
-    q, crosses, valid = _section_points(crossing, n_edges, origin, normal, reference, slots, neighbours)
+    q, crosses, valid = _section_points(vertices, edges, crossing, origin, normal, reference, slots, neighbours)
     h = jnp.max(_projections(q, crosses, _directions(n_directions, q.dtype)), axis=1)
     return jnp.where(valid, jnp.sum(h) * (2 * jnp.pi / n_directions), 0.0)
 
@@ -233,29 +243,35 @@ def _hull_perimeter(q, crosses, n_directions):
     hull vertex, and as u_k turns these vertices follow the hull in order. The perimeter is the
     length of that closed chain, Σ_k ‖q[i_{k+1}] − q[i_k]‖ (repeats add 0). A hull vertex whose
     exterior angle α is under the step 2π/K can be stepped over; the chord then replaces two
-    edges of lengths a, b, shorter by about ab·α²/(2(a + b)): 3 µm for 1-cm edges at K = 180.
+    edges of lengths a, b, shorter by about ab·α²/(2(a + b)): 0.02 mm for 1-cm edges at K = 64.
     The indices carry no derivative: the gradient is that of the chain's edge lengths, the
     exact derivative of the hull perimeter wherever the hull's vertex set is locally fixed.
-    (Cauchy's formula P = ∫ h(θ) dθ with the same K samples errs by O(P/K²), up to 0.04 mm on
-    population girths at K = 180, and needed four times the directions for the same accuracy.)
+    (Cauchy's formula P = ∫ h(θ) dθ with the same K samples errs by O(P/K²) and needed four
+    times the directions for the same accuracy.)
     """
-    p = _projections(jax.lax.stop_gradient(q), crosses, _directions(n_directions, q.dtype))
+    chain = _hull_chain(q, crosses, _directions(n_directions, q.dtype))
+    return _chain_length(jnp.concatenate([chain, chain[:1]]))
+
+
+def _hull_chain(q, crosses, u):
+    """The hull vertex q[i(k)] of largest q·u_k for each direction u_k (in order), no derivative in i."""
+    p = _projections(jax.lax.stop_gradient(q), crosses, u)
     h = jnp.max(p, axis=1)
     # The largest index attaining the maximum, found with a second max (XLA's argmax, a
     # variadic reduction, was 6× a max here); -1 only for NaN input.
     slot = jnp.arange(q.shape[0], dtype=jnp.int32)
     i = jnp.maximum(jnp.max(jnp.where(p == h[:, None], slot, -1), axis=1), 0)
-    chain = q[i]
-    d = jnp.roll(chain, -1, axis=0) - chain
+    return q[i]
+
+
+def _chain_length(chain):
+    """Σ ‖chain[k+1] − chain[k]‖ over an open chain of points."""
+    d = chain[1:] - chain[:-1]
     sq = jnp.sum(d * d, axis=1)
     # Repeated vertices (and distinct crossing points at one position, where the plane meets a
     # vertex) give zero-length steps: their norm has no derivative, so they are masked out.
     moving = sq > 0
     return jnp.sum(jnp.where(moving, jnp.sqrt(jnp.where(moving, sq, 1.0)), 0.0))
-
-
-# Candidate edges of a section are those of its parts within this distance of the plane(s)
-# on the template (or crossing them). Planes are placed by landmarks, so on a body in
 
 
 def edge_neighbours(edges: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -311,6 +327,7 @@ def hull_arc(
     offsets: tuple[float, ...] = (0.0,),
     n_directions: int = N_DIRECTIONS,
     max_crossings: int = MAX_CROSSINGS,
+    expected_crossings: int | None = None,
 ) -> jax.Array:
     """Length of a tape laid over the surface from ``start`` to ``end``, bridging hollows.
 
@@ -322,7 +339,10 @@ def hull_arc(
     with 0 ≤ q₁ ≤ |c| and q₂ > 0, together with the two ends, have a convex hull whose boundary
     is the chord plus the tape's path, so
 
-        arc = P(hull{start, end, x_e : 0 ≤ q₁(x_e) ≤ |c|, q₂(x_e) > 0}) − |c|.
+        arc = P(hull{start, end, x_e : 0 ≤ q₁(x_e) ≤ |c|, q₂(x_e) > 0}) − |c|,
+
+    walked (see ``_hull_perimeter``) with the K directions spread over the bulge side only,
+    θ_k = (k + ½)π/K from +ĉ to −ĉ: the chain runs from ``end`` over the tape to ``start``.
 
     ``offsets`` adds parallel planes at start + s·n (their points projected into the middle
     plane): a tape a few centimetres wide lies on both sides of a narrow groove along its path
@@ -334,7 +354,8 @@ def hull_arc(
             to (any length, not along the chord).
         offsets: plane offsets along n, in metres.
         n_directions: K, directions of the hull walk. max_crossings: crossing slots per plane;
-            more crossings give NaN.
+            more crossings give NaN. expected_crossings: fewer slots tried first, as in
+            :func:`section_extents`.
 
     Returns:
         The arc length in metres (≥ 0); NaN where a plane crossed more than ``max_crossings``.
@@ -353,16 +374,24 @@ def hull_arc(
     e1 = chord / length
     n = jnp.cross(chord, bulge)
     n = n / jnp.linalg.norm(n)
-    qs, keep, over = [], [], []
-    for s in offsets:
-        crossing = _crossings(vertices, edges, start + s * n, n)
-        # In-plane axes e₁ = ĉ, e₂ = n × ĉ; the offset planes' origins project onto ``start``.
-        q, crosses, _ = _section_points(crossing, len(edges), start + s * n, n, e1, max_crossings)
-        qs.append(q)
-        keep.append(crosses & (q[:, 0] >= 0) & (q[:, 0] <= length) & (q[:, 1] > 0))
-        over.append(crossing[-1] > max_crossings)
-    ends = jnp.stack([jnp.zeros(2, q.dtype), jnp.stack([length, jnp.zeros((), q.dtype)])])
-    points = jnp.concatenate([*qs, ends])
-    counts = jnp.concatenate([*keep, jnp.ones(2, bool)])
-    arc = jnp.maximum(_hull_perimeter(points, counts, n_directions) - length, 0.0)
-    return jnp.where(jnp.any(jnp.stack(over)), jnp.asarray(jnp.nan, arc.dtype), arc)
+    origins = [start + s * n for s in offsets]
+    crossings = [_crossings(vertices, edges, o, n) for o in origins]
+    counts = jnp.stack([c[-1] for c in crossings])
+
+    def arc(slots):
+        qs, keep = [], []
+        for crossing, o in zip(crossings, origins, strict=True):
+            # In-plane axes e₁ = ĉ, e₂ = n × ĉ; the offset planes' origins project onto ``start``.
+            q, crosses, _ = _section_points(vertices, edges, crossing, o, n, e1, slots)
+            qs.append(q)
+            keep.append(crosses & (q[:, 0] >= 0) & (q[:, 0] <= length) & (q[:, 1] > 0))
+        a = jnp.zeros((1, 2), q.dtype)
+        b = jnp.stack([length, jnp.zeros((), q.dtype)])[None]
+        points = jnp.concatenate([*qs, a, b])
+        counted = jnp.concatenate([*keep, jnp.ones(2, bool)])
+        theta = (jnp.arange(n_directions, dtype=q.dtype) + 0.5) * (jnp.pi / n_directions)
+        chain = _hull_chain(points, counted, jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1))
+        return _chain_length(jnp.concatenate([b, chain, a]))
+
+    out = _fewer_slots_first(arc, counts, expected_crossings, max_crossings, len(edges))
+    return jnp.where(jnp.any(counts > max_crossings), jnp.asarray(jnp.nan, out.dtype), out)

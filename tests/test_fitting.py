@@ -141,7 +141,8 @@ def test_uncertainty_from_the_solvers_last_jacobian_equals_a_fresh_one(model):
         model, targets, uncertainty_for=("inseam", "weight"), solver=optx.BFGS(rtol=1e-10, atol=1e-10), max_steps=400
     )
     assert bool(kept.success) and bool(fresh.success)
-    np.testing.assert_allclose(np.asarray(fresh.vertices), np.asarray(kept.vertices), atol=1e-4)  # LM stops at ~30 µm
+    # LM stops at ~30 µm; the 64-direction hull walk leaves the chest a little flatter to BFGS (0.1 mm).
+    np.testing.assert_allclose(np.asarray(fresh.vertices), np.asarray(kept.vertices), atol=2e-4)
     for name in ("inseam", "weight"):
         assert float(fresh.uncertainty[name]) == pytest.approx(float(kept.uncertainty[name]), rel=1e-3), name
 

@@ -10,10 +10,12 @@ import pytest
 import trimesh
 from scipy.spatial import ConvexHull
 
+import springjax as sj
 from springjax import measure_plan as plan
 from springjax import measure_table as table
 from springjax import measurements as M
 from springjax import mesh
+from springjax._reference import reference_section
 from springjax.sections import hull_arc
 
 
@@ -140,14 +142,15 @@ def test_tapes_on_convex_stretches_of_the_body_agree_with_exact_geodesics(templa
     c = M._plan(template)
     m = M.MEASUREMENTS[name]
     pos = {n: jnp.asarray(v[c.landmark_index[n]]) for n in m.landmarks}
-    offsets = (-m.bridge, 0.0, m.bridge) if m.bridge else (0.0,)
+    offsets = plan.tape_offsets(m)
     tape, geodesic = 0.0, 0.0
     for k, link in enumerate(plan.links(m)):
         if which is not None and k != which:
             continue
         bulge = plan._bulge(jnp, m, link, pos, lambda n: plan._ring_normal(jnp, jnp.asarray(v), c.ring_faces[n]))
-        edges = c.link_edges[plan.link_key(m, link)]
-        tape += float(hull_arc(jnp.asarray(v), edges, pos[link[0]], pos[link[1]], bulge, offsets))
+        key = plan.link_key(m, link)
+        sub = jnp.asarray(v[c.link_verts[key]])
+        tape += float(hull_arc(sub, c.link_edges[key], pos[link[0]], pos[link[1]], bulge, offsets))
         geodesic += _geodesic(v, template.faces, template.landmarks[link[0]], template.landmarks[link[1]])
     assert tape == pytest.approx(geodesic, rel=0.01)
 
@@ -167,8 +170,8 @@ def test_surface_lengths_on_the_template_read_like_a_tape(template):
 
 
 def _head_crumpled(template):
-    """The template with its head folded into ridges: the head's plane crosses far more edges
-    than a section handles, and nothing else changes."""
+    """The template with its head folded into ridges at the glabella's height: its plane crosses
+    317 edges there, more than the fast path holds (272), and nothing else changes."""
     v = np.array(template.vertices, np.float64)
     head = template.vertex_parts == template.part_index("head")
     glabella_y = v[template.landmarks["glabella"], 1]
@@ -177,26 +180,38 @@ def _head_crumpled(template):
     return v
 
 
-def test_one_undefined_measurement_leaves_the_others_alone(template):
+def test_a_plane_past_the_fast_path_is_taken_by_the_wide_one(template):
+    v = _head_crumpled(template)
+    c = M._plan(template)
+    assert c.slots[plan.section_key(M.MEASUREMENTS["head_circumference"])] < 317
+    got = M.Measurer(template, ["head_circumference", "chest_circumference"])(v)
+    assert not got.undefined
+    want = reference_section(v, "head_circumference", template)[0]
+    assert float(got["head_circumference"]) == pytest.approx(want, abs=1e-3)
+
+
+def test_one_undefined_measurement_leaves_the_others_alone(template, monkeypatch):
+    monkeypatch.setattr(plan, "MAX_CROSSINGS", 300)  # the wide path too is short of the crumpled head's 317
     v = _head_crumpled(template)
     names = ["head_circumference", "chest_circumference", "natural_waist_circumference", "arm_length", "weight"]
+    measurer = M.Measurer(template, names)
     with pytest.warns(M.UndefinedMeasurementWarning, match="head_circumference"):
-        got = M.measure(v, names)
+        got = measurer(v)
     assert set(got.undefined) == {"head_circumference"} and "crossed more edges" in got.undefined["head_circumference"]
     assert np.isnan(float(got["head_circumference"]))
-    clean = M.measure(template.vertices, names[1:4])
+    clean = measurer(template.vertices)
     for n in names[1:4]:
-        assert float(got[n]) == pytest.approx(float(clean[n]), abs=1e-9), n
+        assert float(got[n]) == pytest.approx(float(clean[n]), abs=1e-6), n
     with pytest.raises(ValueError, match="head_circumference"):
-        M.measure(v, names, on_undefined="raise")
+        measurer(v, on_undefined="raise")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        quiet = M.measure(v, names, on_undefined="ignore")
+        quiet = measurer(v, on_undefined="ignore")
     assert set(quiet.undefined) == {"head_circumference"}
     with pytest.raises(ValueError, match="on_undefined"):
-        M.measure(v, names, on_undefined="skip")
+        measurer(v, on_undefined="skip")
     # In a batch, only the bad body is NaN, and the status says on how many.
-    both = M.measure(np.stack([template.vertices, v]), "head", on_undefined="ignore")
+    both = measurer(np.stack([template.vertices, v]), on_undefined="ignore")
     assert np.isfinite(float(both["head_circumference"][0])) and "1 of 2 bodies" in both.undefined["head_circumference"]
 
 
@@ -238,3 +253,21 @@ def test_a_bad_rule_is_refused_when_the_table_is_built():
         )
     with pytest.raises(ValueError, match="needs a plane"):
         table.Measurement("bad", "circumference", "m", ("neck",), "", landmarks=("chin",))
+
+
+def test_every_measurement_is_defined_on_bodies_far_outside_the_population(small_model):
+    # Bodies fitted to statures of 1.40-2.10 m at BMI 16-50, and the model's bodies 4 sd out
+    # along each parameter: no plane crosses more edges than the wide path holds.
+    targets = {
+        "stature": np.array([1.40, 1.40, 2.10, 2.10, 1.60]),
+        "weight": np.array([1.40**2 * 16, 1.40**2 * 50, 2.10**2 * 16, 2.10**2 * 50, 1.60**2 * 50]),
+    }
+    fit = sj.fit_measurements(small_model, targets, uncertainty_for=())
+    f = np.asarray(small_model.mean_parameters) + 4 * np.diag(np.asarray(small_model.std_parameters))
+    g = np.asarray(small_model.mean_parameters) - 4 * np.diag(np.asarray(small_model.std_parameters))
+    bodies = np.concatenate([fit.vertices, np.asarray(small_model.generate(np.concatenate([f, g])))])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an undefined measurement would warn
+        got = M.measure(bodies)
+    assert not got.undefined
+    assert all(np.isfinite(np.asarray(x)).all() for x in got.values())

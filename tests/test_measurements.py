@@ -277,7 +277,10 @@ def _tube_with_sliver(gap_faces=0):
 def _cut_pieces(v, e, faces, largest):
     up, x, origin = jnp.array([0.0, 1.0, 0.0]), jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 0.37, 0.0])
     nb = M.edge_neighbours(e, faces) if largest else None
-    return M.section_extents(v, e, origin, up, x, max_crossings=256, expected_crossings=64, neighbours=nb)
+    # 180 directions: the 64-gon's vertices turn by exactly the step of 64 and some would be stepped over.
+    return M.section_extents(
+        v, e, origin, up, x, n_directions=180, max_crossings=256, expected_crossings=64, neighbours=nb
+    )
 
 
 def test_longest_closed_piece_leaves_out_a_sliver_beside_it():
@@ -316,8 +319,9 @@ def test_pieces_off_the_tape_are_left_out_on_population_bodies(template, index, 
     m = M.MEASUREMENTS[name]
     c = M._plan(template)
     lm = [jnp.asarray(v[c.landmark_index[n]]) for n in m.landmarks]
-    edges = c.section_edges[plan.section_key(m)]
-    every = float(M.section_extents(jnp.asarray(v), edges, *plan.planes(lm, m, jnp)[0])[0])
+    key = plan.section_key(m)
+    sub = jnp.asarray(v[c.section_verts[key]])
+    every = float(M.section_extents(sub, c.section_edges[key], *plan.planes(lm, m, jnp)[0])[0])
     assert got < every - 0.01
 
 
