@@ -15,7 +15,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, cKDTree
 
-from .measure_plan import _bulge, links, planes, tape_offsets
+from .measure_plan import _bulge, _faces_round, _ring_normal, links, planes, tape_offsets
 from .measure_table import MEASUREMENTS
 from .template import Template
 
@@ -85,7 +85,10 @@ def reference_tape(vertices: np.ndarray, name: str, template: Template) -> tuple
     total, paths = 0.0, []
     for link in links(m):
         a, b = pos[link[0]], pos[link[1]]
-        bulge = _bulge(np, m, link, pos, lambda n: _vertex_normal(v, template.faces, template.landmarks[n]))
+        # The bulge is part of the definition (like the planes): the plan's own rule.
+        bulge = _bulge(
+            np, m, link, pos, lambda n: _ring_normal(np, v, _faces_round(template.faces, template.landmarks[n]))
+        )
         chord = b - a
         length = float(np.linalg.norm(chord))
         e1 = chord / length
@@ -115,8 +118,3 @@ def reference_tape(vertices: np.ndarray, name: str, template: Template) -> tuple
         total += float(last[1] - v[:, 1].min())
         paths.append(np.stack([last, last * [1, 0, 1] + [0, v[:, 1].min(), 0]]))
     return total, paths
-
-
-def _vertex_normal(v: np.ndarray, faces: np.ndarray, vertex: int) -> np.ndarray:
-    ring = faces[(faces == vertex).any(axis=1)]
-    return np.cross(v[ring[:, 1]] - v[ring[:, 0]], v[ring[:, 2]] - v[ring[:, 0]]).sum(axis=0)

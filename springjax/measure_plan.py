@@ -218,7 +218,7 @@ class Plan:
                     if key not in link_edges:
                         bulge = _bulge(np, m, link, pos, lambda n: _ring_normal(np, v, rings[n]))
                         a, b = pos[link[0]], pos[link[1]]
-                        link_edges[key], most = _link_candidates(v, mesh.edges(f), a, b, bulge, m.bridge)
+                        link_edges[key], most = _link_candidates(v, mesh.edges(f), a, b, bulge, tape_offsets(m))
                         slots[key] = _capacity(most, len(link_edges[key]))
         section_verts, edges = _localise(edges)
         link_verts, link_edges = _localise(link_edges)
@@ -289,7 +289,7 @@ def _faces_round(faces: np.ndarray, vertex: int) -> np.ndarray:
     return faces[(faces == vertex).any(axis=1)].astype(np.int32)
 
 
-def _link_candidates(v, e, a, b, bulge, bridge) -> tuple[np.ndarray, int]:
+def _link_candidates(v, e, a, b, bulge, offsets) -> tuple[np.ndarray, int]:
     """Edges within :data:`SECTION_BAND` of a link's plane and :data:`LINK_MARGIN` of its strip,
     and the most of them one of its planes crosses on the template."""
     chord = b - a
@@ -307,7 +307,7 @@ def _link_candidates(v, e, a, b, bulge, bridge) -> tuple[np.ndarray, int]:
     outside = np.maximum(q2[e[:, 0]], q2[e[:, 1]]) > -LINK_MARGIN
     chosen = e[near & in_strip & outside]
     most = 0
-    for s in (-bridge, bridge) if bridge else (0.0,):
+    for s in offsets:
         da, db = _distances(v, chosen, a + s * n, n)
         most = max(most, int(((da > 0) != (db > 0)).sum()))
     return chosen.astype(np.int32), most
@@ -369,8 +369,7 @@ def _surface(v, m: Measurement, c: Plan, floor, done: dict):
     return total
 
 
-def _evaluate_one(v, m: Measurement, c: Plan, density, sections: dict):
-    floor = jnp.min(v[:, 1] if c.floor_index is None else v[c.floor_index, 1])
+def _evaluate_one(v, m: Measurement, c: Plan, density, floor, sections: dict):
     if m.kind == "weight":
         q, f = c.volume_quads, c.volume_faces
         a, b, cc, d = (v[q[:, i]] for i in range(4))  # four gathers: under vmap, one (Q, 4, 3) was 8x slower
@@ -402,8 +401,9 @@ def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array],
     ms = [MEASUREMENTS[n] for n in names]
 
     def one(v, density):
-        sections: dict = {}
-        return jnp.stack([_evaluate_one(v, m, c, density, sections) for m in ms])
+        sections: dict = {}  # sections and tape links already taken, shared between measurements
+        floor = jnp.min(v[:, 1] if c.floor_index is None else v[c.floor_index, 1])
+        return jnp.stack([_evaluate_one(v, m, c, density, floor, sections) for m in ms])
 
     return one
 
