@@ -7,6 +7,11 @@ its own (``SPRINGJAX_CACHE_DIR``): no test sees what another wrote to its cache,
 touches the user's (the CLI trims its compile cache there, for one). The caches derived from
 the data alone (the parsed targets, the template's geodesics, a default model of a given size)
 are built once per run and hard-linked into each test's folder.
+
+XLA's compiled programs depend on the code alone, so the run shares one persistent compile
+cache (``JAX_COMPILATION_CACHE_DIR``, also seen by the processes tests start: the CLI, the
+notebooks' kernels), as a user's second run shares the first's; it starts empty, so every
+program is still compiled once.
 """
 
 import os
@@ -14,6 +19,7 @@ import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
+import jax
 import pytest
 
 from springjax import assets
@@ -32,6 +38,14 @@ def data_files(tmp_path_factory) -> dict[str, Path | None]:
     return {"data": data, "wheel": wheel if wheel.is_file() else None, "shared": tmp_path_factory.mktemp("shared")}
 
 
+@pytest.fixture(scope="session")
+def compile_cache(tmp_path_factory) -> Path:
+    """The run's persistent XLA compile cache (empty at the start of the run)."""
+    folder = tmp_path_factory.mktemp("jax-compile-cache")
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    return folder
+
+
 def _link(src: Path, dst: Path) -> None:
     for pattern in _SHARED:
         for f in src.glob(pattern):
@@ -43,11 +57,12 @@ def _link(src: Path, dst: Path) -> None:
 
 
 @pytest.fixture(autouse=True)
-def own_cache(data_files, tmp_path_factory, monkeypatch) -> Iterator[Path]:
+def own_cache(data_files, compile_cache, tmp_path_factory, monkeypatch) -> Iterator[Path]:
     """This test's own cache folder, set as ``SPRINGJAX_CACHE_DIR``, with the data at ``SPRINGJAX_DATA``."""
     cache = tmp_path_factory.mktemp("cache")
     _link(data_files["shared"], cache)
     monkeypatch.setenv(assets.ENV_DATA, str(data_files["data"]))
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(compile_cache))
     monkeypatch.setenv(assets.ENV_CACHE, str(cache))
     yield cache
     _link(cache, data_files["shared"])

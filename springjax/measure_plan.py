@@ -2,8 +2,8 @@
 
 For each :class:`~springjax.measure_table.Measurement` this module places its planes by its
 landmarks on the current body (:func:`planes`), picks on the template, once, the candidate
-edges each plane or tape link can cross (:class:`Plan`), and evaluates one body
-(:func:`evaluator`), calling the pure geometry of :mod:`springjax.sections`:
+edges each plane or tape link can cross (:class:`Plan`); :mod:`springjax.measure_eval`
+evaluates one body by it, calling the pure geometry of :mod:`springjax.sections`:
 
 * **height**: y(landmark) − y_floor, with y_floor the lowest vertex (of the floor vertices in a
   fit); y(l₁) − y(l₀) between two landmarks; or the plane's level y(l₀) + frac·(y(l₁) − y(l₀))
@@ -27,28 +27,17 @@ the plane; half a millimetre away it is smooth, and a girth changes by far less 
 """
 
 import dataclasses
-import functools
 from collections.abc import Callable, Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import mesh
 from .measure_table import BULGES, MEASUREMENTS, Measurement, resolve_names
-from .sections import (
-    MAX_CROSSINGS,
-    PICK_DIRECTIONS,
-    _cauchy_perimeter,
-    _crossings,
-    _fewer_slots_first,
-    edge_neighbours,
-    hull_arc,
-    section_extents,
-)
+from .sections import MAX_CROSSINGS, edge_neighbours
 from .template import Template
 
-__all__ = ["PLANE_OFFSET", "SECTION_BAND", "Plan", "evaluator", "planes", "restricted_plan"]
+__all__ = ["PLANE_OFFSET", "SECTION_BAND", "Plan", "planes", "restricted_plan"]
 
 PLANE_OFFSET = 5e-4
 # Candidate edges of a tape link are those of its parts within this distance of its plane(s) on
@@ -311,101 +300,6 @@ def _link_candidates(v, e, a, b, bulge, offsets) -> tuple[np.ndarray, int]:
         da, db = _distances(v, chosen, a + s * n, n)
         most = max(most, int(((da > 0) != (db > 0)).sum()))
     return chosen.astype(np.int32), most
-
-
-def _section(v, m: Measurement, c: Plan):
-    """(perimeter, breadth, depth) of a section measurement; the extremum girth's for sweeps."""
-    key = section_key(m)
-    lm = [v[c.landmark_index[n]] for n in m.landmarks]
-    edges = c.section_edges[key]
-    first, most = c.crossing_slots(key)
-    nbrs = c.section_neighbours[key]
-    extents = functools.partial(section_extents, max_crossings=most, expected_crossings=first, neighbours=nbrs)
-    placed = planes(lm, m, jnp)
-    v = v[c.section_verts[key]]  # the section reads its candidates' vertices only
-    if len(placed) == 1:
-        return extents(v, edges, *placed[0])
-    # The derivative of the extremum girth is that of the winning plane: find it without
-    # derivatives, then section that plane again with them: a gradient pass through one plane
-    # instead of all of them. The winner is the plane of extreme Cauchy estimate (one pass over
-    # the directions instead of the hull walk's two), the planes sectioned together (vmapped)
-    # with one test of whether they all fit the first slot count.
-    stacked = [jnp.stack([p[i] for p in placed]) for i in range(3)]
-    still_v, (origins, normals, refs) = jax.lax.stop_gradient((v, stacked))
-    crossing = jax.vmap(lambda o, n: _crossings(still_v, edges, o, n))(origins, normals)
-    counts = crossing[-1]
-
-    def perimeters(slots):
-        return jax.vmap(lambda c, o, n, r: _cauchy_perimeter(still_v, edges, c, o, n, r, PICK_DIRECTIONS, slots, nbrs))(
-            crossing, origins, normals, refs
-        )
-
-    per = _fewer_slots_first(perimeters, counts, first, most, len(edges))
-    sign = 1.0 if m.extremum == "max" else -1.0
-    best = jnp.argmax(jnp.where(counts > most, jnp.inf, sign * per))  # an overflow wins: NaN
-    origin, normal, reference = (x[best] for x in stacked)
-    return extents(v, edges, origin, normal, reference)
-
-
-def _surface(v, m: Measurement, c: Plan, floor, done: dict):
-    pos = {n: v[c.landmark_index[n]] for n in m.landmarks}
-    offsets = tape_offsets(m)
-    total = jnp.zeros((), v.dtype)
-    for link in links(m):
-        key = link_key(m, link)
-        if key in done:  # a link another tape shares (the shoulder and the arm)
-            total = total + done[key]
-            continue
-        bulge = _bulge(jnp, m, link, pos, lambda n: _ring_normal(jnp, v, c.ring_faces[n]))
-        first, most = c.crossing_slots(key)
-        ends = pos[link[0]], pos[link[1]]
-        sub = v[c.link_verts[key]]
-        done[key] = hull_arc(
-            sub, c.link_edges[key], *ends, bulge, offsets, max_crossings=most, expected_crossings=first
-        )
-        total = total + done[key]
-    if m.to_floor:
-        total = total + pos[m.landmarks[-1]][1] - floor
-    return total
-
-
-def _evaluate_one(v, m: Measurement, c: Plan, density, floor, sections: dict):
-    if m.kind == "weight":
-        q, f = c.volume_quads, c.volume_faces
-        a, b, cc, d = (v[q[:, i]] for i in range(4))  # four gathers: under vmap, one (Q, 4, 3) was 8x slower
-        six_v = jnp.sum(a * (jnp.cross(b, cc) + jnp.cross(cc, d)))
-        if len(f):
-            six_v = six_v + jnp.sum(v[f[:, 0]] * jnp.cross(v[f[:, 1]], v[f[:, 2]]))
-        return density * six_v / 6.0
-    if m.section_like:
-        key = section_key(m)
-        if key not in sections:  # circumference, breadth and depth of one plane: one section
-            sections[key] = _section(v, m, c)
-        per, breadth, depth = sections[key]
-        return {"circumference": per, "breadth": breadth, "depth": depth}[m.kind]
-    if m.kind == "surface":
-        return _surface(v, m, c, floor, sections)
-    pts = [v[c.landmark_index[n]] for n in m.landmarks]
-    if m.kind == "height":
-        if m.plane is not None:
-            return _level(pts, m.plane[1]) - floor
-        return pts[0][1] - floor if len(pts) == 1 else pts[1][1] - pts[0][1]
-    if m.horizontal:
-        pts = [p * jnp.asarray([1.0, 0.0, 1.0], dtype=p.dtype) for p in pts]
-    steps = [jnp.linalg.norm(pts[i + 1] - pts[i]) for i in range(len(pts) - 1)]
-    return sum(steps[:-1]) + m.last_fraction * steps[-1]
-
-
-def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array], jax.Array]:
-    """``one(v, density)`` → (len(names),) measurements of one body, on the vertices ``c`` indexes."""
-    ms = [MEASUREMENTS[n] for n in names]
-
-    def one(v, density):
-        sections: dict = {}  # sections and tape links already taken, shared between measurements
-        floor = jnp.min(v[:, 1] if c.floor_index is None else v[c.floor_index, 1])
-        return jnp.stack([_evaluate_one(v, m, c, density, floor, sections) for m in ms])
-
-    return one
 
 
 def restricted_plan(names: Sequence[str], plan: Plan, n_vertices: int, floor_vertices: np.ndarray):

@@ -27,7 +27,8 @@ from jaxtyping import Float
 from ._limits import SETUPS
 from ._threads import run_calls
 from ._typing import AnyArray
-from .measure_plan import PLANE_OFFSET, Plan, evaluator, planes, restricted_plan
+from .measure_eval import evaluator
+from .measure_plan import PLANE_OFFSET, Plan, planes, restricted_plan
 from .measure_table import (
     MEASUREMENTS,
     PARAMETER_PARTS,

@@ -67,20 +67,32 @@ def section_extents(
     n_cross = crossing[-1]
 
     def extents(slots):
-        q, crosses, valid = _section_points(vertices, edges, crossing, origin, normal, reference, slots, neighbours)
-        perimeter = jnp.where(valid, _hull_perimeter(q, crosses, n_directions), 0.0)
-        # Breadth and depth: the support function in the 4 axis directions. Mirrored points
-        # tie there; the derivative of the max is then their average (what a central
-        # difference measures), which autodiff of the max gives.
-        u_axes = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], dtype=q.dtype)
-        axes = jnp.where(valid, jnp.max(_projections(q, crosses, u_axes), axis=1), 0.0)
-        return perimeter, axes[0] + axes[2], axes[1] + axes[3]
+        return _extents(vertices, edges, crossing, origin, normal, reference, n_directions, slots, neighbours)
 
     out = _fewer_slots_first(extents, n_cross, expected_crossings, max_crossings, len(edges))
-    # More crossings than slots would lose hull points, so the result turns NaN instead.
-    nan = jnp.asarray(jnp.nan, dtype=out[0].dtype)
-    perimeter, breadth, depth = (jnp.where(n_cross > max_crossings, nan, x) for x in out)
-    return perimeter, breadth, depth
+    return overflow_nan(out, n_cross, max_crossings)
+
+
+def overflow_nan(values, counts, max_crossings):
+    """``values`` (a tuple of arrays), NaN where ``counts > max_crossings``.
+
+    More crossings than slots would lose hull points, so the result turns NaN instead of
+    reading short.
+    """
+    nan = jnp.asarray(jnp.nan, dtype=values[0].dtype)
+    return tuple(jnp.where(counts > max_crossings, nan, x) for x in values)
+
+
+def _extents(vertices, edges, crossing, origin, normal, reference, n_directions, slots, neighbours=None):
+    """(perimeter, breadth, depth) of the section in ``slots`` crossing slots (no overflow test)."""
+    q, crosses, valid = _section_points(vertices, edges, crossing, origin, normal, reference, slots, neighbours)
+    perimeter = jnp.where(valid, _hull_perimeter(q, crosses, n_directions), 0.0)
+    # Breadth and depth: the support function in the 4 axis directions. Mirrored points
+    # tie there; the derivative of the max is then their average (what a central
+    # difference measures), which autodiff of the max gives.
+    u_axes = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], dtype=q.dtype)
+    axes = jnp.where(valid, jnp.max(_projections(q, crosses, u_axes), axis=1), 0.0)
+    return perimeter, axes[0] + axes[2], axes[1] + axes[3]
 
 
 def _crossings(vertices, edges, origin, normal):
@@ -369,29 +381,41 @@ def hull_arc(
         >>> round(float(a), 3)  # π, less the 200-segment polygon's shortfall
         3.141
     """
+    planes = arc_planes(vertices, edges, start, end, bulge, offsets)
+    counts = planes[-1]
+
+    def arc(slots):
+        return _arc(vertices, edges, planes, n_directions, slots)
+
+    out = _fewer_slots_first(arc, counts, expected_crossings, max_crossings, len(edges))
+    return overflow_nan((out,), jnp.max(counts), max_crossings)[0]
+
+
+def arc_planes(vertices, edges, start, end, bulge, offsets=(0.0,)):
+    """The planes of :func:`hull_arc` and their crossings: ``(chord, n, origins, crossings, counts)``."""
     chord = end - start
-    length = jnp.linalg.norm(chord)
-    e1 = chord / length
     n = jnp.cross(chord, bulge)
     n = n / jnp.linalg.norm(n)
     origins = [start + s * n for s in offsets]
     crossings = [_crossings(vertices, edges, o, n) for o in origins]
-    counts = jnp.stack([c[-1] for c in crossings])
+    return chord, n, origins, crossings, jnp.stack([c[-1] for c in crossings])
 
-    def arc(slots):
-        qs, keep = [], []
-        for crossing, o in zip(crossings, origins, strict=True):
-            # In-plane axes e₁ = ĉ, e₂ = n × ĉ; the offset planes' origins project onto ``start``.
-            q, crosses, _ = _section_points(vertices, edges, crossing, o, n, e1, slots)
-            qs.append(q)
-            keep.append(crosses & (q[:, 0] >= 0) & (q[:, 0] <= length) & (q[:, 1] > 0))
-        a = jnp.zeros((1, 2), q.dtype)
-        b = jnp.stack([length, jnp.zeros((), q.dtype)])[None]
-        points = jnp.concatenate([*qs, a, b])
-        counted = jnp.concatenate([*keep, jnp.ones(2, bool)])
-        theta = (jnp.arange(n_directions, dtype=q.dtype) + 0.5) * (jnp.pi / n_directions)
-        chain = _hull_chain(points, counted, jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1))
-        return _chain_length(jnp.concatenate([b, chain, a]))
 
-    out = _fewer_slots_first(arc, counts, expected_crossings, max_crossings, len(edges))
-    return jnp.where(jnp.any(counts > max_crossings), jnp.asarray(jnp.nan, out.dtype), out)
+def _arc(vertices, edges, planes, n_directions, slots):
+    """The arc of :func:`hull_arc` in ``slots`` crossing slots per plane (no overflow test)."""
+    chord, n, origins, crossings, _ = planes
+    length = jnp.linalg.norm(chord)
+    e1 = chord / length
+    qs, keep = [], []
+    for crossing, o in zip(crossings, origins, strict=True):
+        # In-plane axes e₁ = ĉ, e₂ = n × ĉ; the offset planes' origins project onto ``start``.
+        q, crosses, _ = _section_points(vertices, edges, crossing, o, n, e1, slots)
+        qs.append(q)
+        keep.append(crosses & (q[:, 0] >= 0) & (q[:, 0] <= length) & (q[:, 1] > 0))
+    a = jnp.zeros((1, 2), q.dtype)
+    b = jnp.stack([length, jnp.zeros((), q.dtype)])[None]
+    points = jnp.concatenate([*qs, a, b])
+    counted = jnp.concatenate([*keep, jnp.ones(2, bool)])
+    theta = (jnp.arange(n_directions, dtype=q.dtype) + 0.5) * (jnp.pi / n_directions)
+    chain = _hull_chain(points, counted, jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1))
+    return _chain_length(jnp.concatenate([b, chain, a]))

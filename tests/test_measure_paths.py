@@ -11,11 +11,12 @@ import trimesh
 from scipy.spatial import ConvexHull
 
 import springjax as sj
+from springjax import measure_eval, mesh
 from springjax import measure_plan as plan
 from springjax import measure_table as table
 from springjax import measurements as M
-from springjax import mesh
 from springjax._reference import reference_section
+from springjax.measure_eval import _partition
 from springjax.sections import hull_arc
 
 
@@ -271,3 +272,26 @@ def test_every_measurement_is_defined_on_bodies_far_outside_the_population(small
         got = M.measure(bodies)
     assert not got.undefined
     assert all(np.isfinite(np.asarray(x)).all() for x in got.values())
+
+
+def test_sections_side_by_side_equal_each_alone(template, monkeypatch):
+    # The evaluator pads alike sections and tape links to one class and vmaps them: a padded
+    # edge must never cross, and a row must read what it reads alone.
+    names = M.resolve_names(
+        ["head", "hip_circumference", "knee", "thigh_circumference", "ankle", "shoulder_length", "arm_length"]
+    )
+    bodies = jnp.asarray(sj.sample_population(3, seed=5).vertices)
+    c = M._plan(template)
+    got = {}
+    for cost in (-1, 10**9):  # no two rows together; every alike pair together
+        monkeypatch.setattr(measure_eval, "CLASS_COST", cost)
+        one = measure_eval.evaluator(names, c)
+        got[cost] = np.asarray(jax.jit(jax.vmap(lambda v, one=one: one(v, 1000.0)))(bodies))
+    np.testing.assert_allclose(got[-1], got[10**9], rtol=1e-6, atol=1e-7)
+
+
+def test_rows_merge_into_classes_only_while_that_is_cheaper():
+    # Two equal rows always merge (padding costs nothing); a tiny row and a huge one do not.
+    assert _partition([(500, 96), (500, 96)], [0, 0]) == [[0, 1]]
+    assert _partition([(100, 32), (20000, 1024)], [0, 0]) == [[0], [1]]
+    assert _partition([(500, 96), (500, 96)], [0, 1]) == [[0], [1]]  # other kinds never merge

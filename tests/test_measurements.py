@@ -198,12 +198,13 @@ def test_gradients_finite_and_match_differences(bodies):
         m = M.measure(x, names)
         return sum(m[n] for n in names)
 
-    g = jax.grad(total)(v)
+    # Jitted: one compiled gradient, not the op-by-op trace of every measurement.
+    g = jax.jit(jax.grad(total))(v)
     assert bool(jnp.isfinite(g).all())
     direction = jnp.asarray(np.random.default_rng(0).normal(size=v.shape))
     for name in ("chest_circumference", "forearm_length", "weight", "stature", "hip_thickness"):
-        f = lambda x, n=name: M.measure(x, n)[n]  # noqa: E731
-        _, tangent = jax.jvp(f, (v,), (direction,))
+        f = jax.jit(lambda x, n=name: M.measure(x, n)[n])
+        _, tangent = jax.jit(lambda x, f=f: jax.jvp(f, (x,), (direction,)))(v)
         eps = 1e-7
         fd = (f(v + eps * direction) - f(v - eps * direction)) / (2 * eps)
         assert float(tangent) == pytest.approx(float(fd), rel=1e-4, abs=1e-6), name

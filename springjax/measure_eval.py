@@ -1,0 +1,255 @@
+"""One body's measurements from a :class:`~springjax.measure_plan.Plan`, alike sections side by side.
+
+The evaluator computes what :mod:`springjax.measure_plan`'s docstring defines (heights,
+lengths, tapes along the skin, girths, breadths, depths, weight). Its sections and tape links
+are not computed one by one: rows of similar size (candidate edges E, crossing slots S) form a
+*class*, whose index arrays are padded to the class's largest row and evaluated as one
+``vmap``-ed computation. A padded edge joins vertex 0 to itself, so it never crosses a plane
+and a row's result is what it would be alone. XLA then compiles and runs a few wide
+operations per class instead of the same few dozen small ones per section, which is most of a
+section's cost on a CPU and of the program's compile time.
+
+Rows are merged into classes greedily while merging lowers the estimated cost
+G·(E + :data:`SLOT_COST`·S) + :data:`CLASS_COST` of the classes (G rows, E and S the class's
+largest): a crossing slot costs the hull walk's 2 × 64 direction tests, a class the fixed cost
+of its operations. Classes are formed per kind (final sections; sections with their longest
+piece; the planes an extremum girth picks from; tape links by their number of parallel
+planes). In the ``"both"`` mode one ``lax.cond`` per class tries the fast slot count.
+"""
+
+import dataclasses
+from collections.abc import Callable, Hashable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .measure_plan import Plan, _bulge, _level, _ring_normal, link_key, links, planes, section_key, tape_offsets
+from .measure_table import MEASUREMENTS, Measurement
+from .sections import (
+    N_DIRECTIONS,
+    PICK_DIRECTIONS,
+    _arc,
+    _cauchy_perimeter,
+    _crossings,
+    _extents,
+    _fewer_slots_first,
+    arc_planes,
+    overflow_nan,
+)
+
+__all__ = ["CLASS_COST", "SLOT_COST", "evaluator"]
+
+SLOT_COST = 16  # a crossing slot, in candidate-edge equivalents (the hull walk's 2 × 64 directions)
+CLASS_COST = 2000  # a class's own fixed cost, in the same units
+
+
+@dataclasses.dataclass(frozen=True)
+class _Class:
+    """Rows evaluated together: their keys, and their index arrays padded to the largest row."""
+
+    rows: tuple
+    verts: np.ndarray  # (G, V) vertex indices into the body
+    edges: np.ndarray  # (G, E, 2) edges, as indices into that row's ``verts``
+    neighbours: np.ndarray | None  # (G, E, 4) or None
+    first: int | None  # crossing slots tried first ("both" mode), else None
+    most: int  # the most crossing slots
+
+
+def _partition(sizes: Sequence[tuple[int, int]], tags: Sequence[Hashable]) -> list[list[int]]:
+    """Rows → classes: merge the pair that lowers the estimated cost most, while one does."""
+    groups = [[i] for i in range(len(sizes))]
+
+    def cost(g):
+        e = max(sizes[i][0] for i in g)
+        s = max(sizes[i][1] for i in g)
+        return len(g) * (e + SLOT_COST * s) + CLASS_COST
+
+    while True:
+        best = None
+        for a in range(len(groups)):
+            for b in range(a + 1, len(groups)):
+                if tags[groups[a][0]] != tags[groups[b][0]]:
+                    continue
+                gain = cost(groups[a]) + cost(groups[b]) - cost(groups[a] + groups[b])
+                if gain > 0 and (best is None or gain > best[0]):
+                    best = (gain, a, b)
+        if best is None:
+            return [sorted(g) for g in groups]
+        _, a, b = best
+        groups[a] = groups[a] + groups[b]
+        del groups[b]
+
+
+def _pad(arrays: list[np.ndarray], fill: int) -> np.ndarray:
+    n = max(len(a) for a in arrays)
+    return np.stack([np.concatenate([a, np.full((n - len(a), *a.shape[1:]), fill, a.dtype)]) for a in arrays])
+
+
+def _classes(rows: list, key_of: Callable, verts: dict, edges: dict, tag_of: Callable, c: Plan, nbrs=None):
+    """The classes of ``rows`` (each row reads the arrays of ``key_of(row)``)."""
+    keys = [key_of(r) for r in rows]
+    sizes = [(len(edges[k]), c.slots[k]) for k in keys]
+    out = []
+    for g in _partition(sizes, [tag_of(r) for r in rows]):
+        ks = [keys[i] for i in g]
+        slots = [c.crossing_slots(k) for k in ks]
+        firsts = [s[0] for s in slots if s[0] is not None]
+        out.append(
+            _Class(
+                rows=tuple(rows[i] for i in g),
+                verts=_pad([verts[k] for k in ks], 0),
+                edges=_pad([edges[k] for k in ks], 0),
+                neighbours=None if nbrs is None or nbrs[ks[0]] is None else _pad([nbrs[k] for k in ks], -1),
+                first=max(firsts) if firsts else None,
+                most=max(s[1] for s in slots),
+            )
+        )
+    return out
+
+
+def _stack(rows: list[tuple]) -> tuple:
+    return tuple(jnp.stack([r[i] for r in rows]) for i in range(len(rows[0])))
+
+
+def _section_class(k: _Class, v, placed: list[tuple], pick: bool = False):
+    """Each row's (perimeter, breadth, depth), or with ``pick`` its Cauchy estimate; and its crossings."""
+    origin, normal, reference = _stack(placed)
+    sub = v[k.verts]
+    crossing = jax.vmap(_crossings)(sub, k.edges, origin, normal)
+    counts = crossing[-1]
+
+    def at(slots):
+        if pick:
+
+            def one(s, e, cr, o, n, r, nb):
+                return (_cauchy_perimeter(s, e, cr, o, n, r, PICK_DIRECTIONS, slots, nb),)
+
+        else:
+
+            def one(s, e, cr, o, n, r, nb):
+                return _extents(s, e, cr, o, n, r, N_DIRECTIONS, slots, nb)
+
+        return jax.vmap(one)(sub, k.edges, crossing, origin, normal, reference, k.neighbours)
+
+    out = _fewer_slots_first(at, counts, k.first, k.most, k.edges.shape[1])
+    return overflow_nan(out, counts, k.most), counts
+
+
+def _link_class(k: _Class, v, ends: list[tuple], offsets: tuple[float, ...]):
+    """Each row's tape-link arc (:func:`~springjax.sections.hull_arc`)."""
+    start, end, bulge = _stack(ends)
+    sub = v[k.verts]
+    placed = jax.vmap(lambda s, e, a, b, g: arc_planes(s, e, a, b, g, offsets))(sub, k.edges, start, end, bulge)
+    counts = placed[-1]
+
+    def at(slots):
+        return (jax.vmap(lambda s, e, p: _arc(s, e, p, N_DIRECTIONS, slots))(sub, k.edges, placed),)
+
+    out = _fewer_slots_first(at, counts, k.first, k.most, k.edges.shape[1])
+    return overflow_nan(out, jnp.max(counts, axis=1), k.most)[0]
+
+
+def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array], jax.Array]:
+    """``one(v, density)`` → (len(names),) measurements of one body, on the vertices ``c`` indexes.
+
+    The classes are formed here, once; ``one`` is traced by its caller (``jit``, ``vmap``,
+    ``grad``).
+    """
+    ms = [MEASUREMENTS[n] for n in names]
+    by_section: dict[tuple, Measurement] = {}
+    by_link: dict[tuple, tuple[Measurement, tuple]] = {}
+    for m in ms:
+        if m.section_like:
+            by_section.setdefault(section_key(m), m)
+        if m.kind == "surface":
+            for link in links(m):
+                by_link.setdefault(link_key(m, link), (m, link))
+    sweeps = [k for k, m in by_section.items() if m.sweep is not None]
+    n_planes = {k: len(np.linspace(*by_section[k].sweep)) for k in sweeps}  # type: ignore[misc]
+    picks = _classes(
+        [(k, i) for k in sweeps for i in range(n_planes[k])],
+        lambda r: r[0],
+        c.section_verts,
+        c.section_edges,
+        lambda r: c.section_neighbours[r[0]] is not None,
+        c,
+        c.section_neighbours,
+    )
+    finals = _classes(
+        list(by_section),
+        lambda k: k,
+        c.section_verts,
+        c.section_edges,
+        lambda k: c.section_neighbours[k] is not None,
+        c,
+        c.section_neighbours,
+    )
+    link_classes = _classes(
+        list(by_link), lambda k: k, c.link_verts, c.link_edges, lambda k: tape_offsets(by_link[k][0]), c
+    )
+
+    def one(v, density):
+        floor = jnp.min(v[:, 1] if c.floor_index is None else v[c.floor_index, 1])
+        placed = {k: planes([v[c.landmark_index[n]] for n in m.landmarks], m, jnp) for k, m in by_section.items()}
+        # An extremum girth: every plane of its sweep without derivatives, the extreme Cauchy
+        # estimate picks one, and that plane is sectioned again with them (below). A plane that
+        # overflows the slots wins, so the girth is NaN (and retried wide).
+        still_v, still = jax.lax.stop_gradient((v, placed))
+        estimate: dict[tuple, jax.Array] = {}
+        for k in picks:
+            (per,), counts = _section_class(k, still_v, [still[key][i] for key, i in k.rows], pick=True)
+            for j, row in enumerate(k.rows):
+                estimate[row] = jnp.where(counts[j] > k.most, jnp.inf, per[j])
+        chosen, overflow = {}, {}
+        for key in sweeps:
+            sign = 1.0 if by_section[key].extremum == "max" else -1.0
+            est = jnp.stack([estimate[(key, i)] for i in range(n_planes[key])])
+            best = jnp.argmax(jnp.where(jnp.isinf(est), jnp.inf, sign * est))
+            chosen[key] = tuple(x[best] for x in _stack(placed[key]))
+            overflow[key] = jnp.isinf(est[best])
+        sections: dict[tuple, tuple] = {}
+        for k in finals:
+            rows = [chosen[key] if key in chosen else placed[key][0] for key in k.rows]
+            out, _ = _section_class(k, v, rows)
+            for j, key in enumerate(k.rows):
+                vals = tuple(x[j] for x in out)
+                sections[key] = tuple(jnp.where(overflow[key], jnp.nan, x) for x in vals) if key in overflow else vals
+        arcs: dict[tuple, jax.Array] = {}
+        for k in link_classes:
+            ends = []
+            for key in k.rows:
+                m, link = by_link[key]
+                pos = {n: v[c.landmark_index[n]] for n in m.landmarks}
+                bulge = _bulge(jnp, m, link, pos, lambda n: _ring_normal(jnp, v, c.ring_faces[n]))
+                ends.append((pos[link[0]], pos[link[1]], bulge))
+            arc = _link_class(k, v, ends, tape_offsets(by_link[k.rows[0]][0]))
+            arcs.update({key: arc[j] for j, key in enumerate(k.rows)})
+        return jnp.stack([_evaluate_one(v, m, c, density, floor, sections, arcs) for m in ms])
+
+    return one
+
+
+def _evaluate_one(v, m: Measurement, c: Plan, density, floor, sections: dict, arcs: dict):
+    if m.kind == "weight":
+        q, f = c.volume_quads, c.volume_faces
+        a, b, cc, d = (v[q[:, i]] for i in range(4))  # four gathers: under vmap, one (Q, 4, 3) was 8x slower
+        six_v = jnp.sum(a * (jnp.cross(b, cc) + jnp.cross(cc, d)))
+        if len(f):
+            six_v = six_v + jnp.sum(v[f[:, 0]] * jnp.cross(v[f[:, 1]], v[f[:, 2]]))
+        return density * six_v / 6.0
+    if m.section_like:
+        per, breadth, depth = sections[section_key(m)]
+        return {"circumference": per, "breadth": breadth, "depth": depth}[m.kind]
+    pts = [v[c.landmark_index[n]] for n in m.landmarks]
+    if m.kind == "surface":
+        total = sum(arcs[link_key(m, link)] for link in links(m))
+        return total + (pts[-1][1] - floor if m.to_floor else 0.0)
+    if m.kind == "height":
+        if m.plane is not None:
+            return _level(pts, m.plane[1]) - floor
+        return pts[0][1] - floor if len(pts) == 1 else pts[1][1] - pts[0][1]
+    if m.horizontal:
+        pts = [p * jnp.asarray([1.0, 0.0, 1.0], dtype=p.dtype) for p in pts]
+    steps = [jnp.linalg.norm(pts[i + 1] - pts[i]) for i in range(len(pts) - 1)]
+    return sum(steps[:-1]) + m.last_fraction * steps[-1]
