@@ -179,7 +179,10 @@ def _time(fn, reps):
 def speed(t, n):
     pop = sample_population(min(n, 256), seed=1).vertices.astype(np.float32)
     bodies = np.concatenate([pop] * (-(-n // len(pop))))[:n]
+    t0 = time.perf_counter()
     measurer = Measurer(t)
+    jax.block_until_ready(measurer(bodies[0]).values())  # set-up, trace and compile, first call
+    first = time.perf_counter() - t0
     names = measurer.names
     one = measurer._ones["both"]
     d = jnp.float32(1000.0)
@@ -200,12 +203,14 @@ def speed(t, n):
     )
     print(f"  batched ({n})      {1000 * batched:8.3f} ms per body [target <= 0.3 ms: "
           f"{'met' if batched <= 0.3e-3 else 'MISSED'}]")  # fmt: skip
+    print(f"  first call (set-up and compile) {first:6.1f} s")
     print(f"  one body + gradient {1000 * single_grad:8.3f} ms")
     print(f"  batched + gradients {1000 * batched_grad:8.3f} ms per body (64 bodies, one core)")
     print(f"  reference (trimesh slices + SciPy ConvexHull + NumPy, {len(SECTIONS) + len(TAPES) + 1} of them) "
           f"{1000 * ref:8.1f} ms per body: springjax batched is {ref / batched:.0f}x faster, one body "
           f"{ref / single:.0f}x")  # fmt: skip
     return {
+        "first_call_s": first,
         "single_ms": 1000 * single,
         "batched_ms": 1000 * batched,
         "single_grad_ms": 1000 * single_grad,
