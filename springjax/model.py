@@ -25,12 +25,14 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import assets, mapping
+from . import pose as posing
 from ._typing import AnyArray
 from .dataset import load_dataset
 from .deformation import PoissonSolver, collapse_linear, deformation_matrices, evaluate_collapsed
 from .errors import ModelError
 from .measurements import SEMANTIC_PARAMETERS, measure, resolve_names
 from .population import sample_population
+from .skeleton import skeleton_for
 from .store import read_versioned, write_versioned
 from .template import Template, load_template
 
@@ -80,19 +82,64 @@ class SpringModel(eqx.Module):
     # ---- use -------------------------------------------------------------------------------
 
     def generate(
-        self, parameters: Float[AnyArray, "*batch L"], *, mapping: str = "local"
+        self,
+        parameters: Float[AnyArray, "*batch L"],
+        *,
+        mapping: str = "local",
+        pose: Float[AnyArray, "*batch 17 3"] | None = None,
     ) -> Float[Array, "*batch V 3"]:
         """Vertices (…, V, 3) for semantic parameters (…, L), metres, standing on y = 0.
 
         Args:
             parameters: (…, L) values in metres, in :attr:`parameter_names` order.
             mapping: ``"local"`` (the paper's local mapping) or ``"global"``.
+            pose: (…, 17, 3) pose parameters (:mod:`springjax.pose`: an axis-angle rotation per
+                part about its joint, the root's being the global rotation, and a translation);
+                the shaped rest body is posed by linear blend skinning with the rig's weights,
+                about its own joints (:meth:`joints`). ``None`` or zeros: the template's A-pose.
+                A posed body is not put back on the floor: its translation row places it.
+
+        Example (``model`` trained or loaded)::
+
+            pose = np.zeros((17, 3))
+            pose[5] = [0.0, 0.0, 1.2]  # the left forearm turned 69° about the elbow
+            v = model.generate(model.mean_parameters, pose=pose)  # (13380, 3)
         """
         basis, offset = self.linear_map(mapping)
         f = jnp.asarray(parameters)
         if f.shape[-1:] != (len(self.parameter_names),):
             raise ValueError(f"parameters must end in {len(self.parameter_names)} values, got shape {f.shape}")
-        return self._decode(f, basis, offset)
+        rest = self._decode(f, basis, offset)
+        if pose is None:
+            return rest
+        return posing.lbs(skeleton_for(self.template), rest, jnp.asarray(pose, dtype=rest.dtype))
+
+    def joints(self, vertices: Float[AnyArray, "*batch V 3"]) -> Float[Array, "*batch 16 3"]:
+        """Joint centres (…, 16, 3) of bodies in correspondence with the template, in part order.
+
+        J = W V with the fixed sparse regressor of :mod:`springjax.skeleton` (from the MakeHuman
+        rig's joint definitions): a joint is a convex combination of the vertices round its part
+        boundary, so it moves with the body however it is shaped, posed, moved or scaled.
+
+        Example (``model`` trained or loaded)::
+
+            j = model.joints(model.generate(model.mean_parameters))  # (16, 3)
+            elbow = j[model.template.part_index("forearm_l")]
+        """
+        return skeleton_for(self.template).joints(jnp.asarray(vertices))
+
+    def unpose(
+        self, vertices: Float[AnyArray, "*batch V 3"], pose: Float[AnyArray, "*batch 17 3"]
+    ) -> Float[Array, "*batch V 3"]:
+        """The rest bodies (…, V, 3), in the template's pose, of bodies posed with ``pose``.
+
+        The paper's pose separation for the linear-blend poser: each vertex's blended motion is
+        inverted, with the rest joints found as the fixed point of the regressor
+        (:func:`springjax.pose.unpose`). ``unpose(generate(f, pose=θ), θ)`` returns
+        ``generate(f)``.
+        """
+        v = jnp.asarray(vertices)
+        return posing.unpose(skeleton_for(self.template), v, jnp.asarray(pose, dtype=v.dtype))
 
     def generate_pca(self, coefficients: Float[AnyArray, "*batch K"]) -> Float[Array, "*batch V 3"]:
         """Vertices (…, V, 3) for PCA coefficients (…, k) (standing on y = 0)."""

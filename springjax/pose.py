@@ -1,0 +1,246 @@
+"""Posing a body: pose parameters, forward kinematics over the skeleton, and linear blend skinning.
+
+**Pose parameters** ``pose`` are a (17, 3) array (any leading batch dimensions):
+
+* rows 0–15: one axis-angle rotation per part, in :data:`springjax.template.PART_NAMES` order
+  (head, neck, upper_torso, lower_torso, upper_arm_l, forearm_l, hand_l, upper_arm_r, …): the
+  vector's direction is the axis, its length the angle in radians (right-handed), expressed in
+  the template's frame (Y up, +Z forward, +X the body's left). Row k turns part k, and everything
+  hanging from it, about part k's joint (:mod:`springjax.skeleton`), after its parent's turn;
+  the root's row (the lower torso, row 3) is the global rotation, about the pelvis centre;
+* row 16: a global translation in metres.
+
+Zero is the template's own pose (the MakeHuman A-pose), so ``pose = 0`` returns the rest body.
+
+**Forward kinematics.** With R_k = exp([θ_k]×) (Rodrigues' formula) and joints j_k of the
+shaped rest body, each part's rigid motion G_k(x) = A_k x + b_k is
+
+    G_root = T(t) · T(j_root) R_root T(−j_root),    G_k = G_parent(k) · T(j_k) R_k T(−j_k).
+
+**Linear blend skinning** (the ``"lbs"`` poser): v'_i = Σ_k w_ik G_k(v_i), with the rig's
+skinning weights w (V, 16); written as one product, the blended motion M_i = Σ_k w_ik [A_k | b_k]
+= (W [A | b])_i, applied to each vertex. :func:`unpose` inverts it per vertex,
+v_i = M_i⁻¹-applied(v'_i), which is exact where the rest joints are known.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._typing import AnyArray
+from .skeleton import Skeleton
+
+__all__ = ["EXAMPLE_POSES", "N_POSE_ROWS", "example_pose", "forward_kinematics", "lbs", "rodrigues", "unpose"]
+
+N_POSE_ROWS = 17  # 16 part rotations and a translation
+LBS_CHUNK = 4  # bodies posed side by side in a batch
+
+# A few poses to try (part -> axis-angle, radians). Left is +X, forward +Z: about +Z a left arm
+# rises (a right arm with −Z); about −X a thigh swings forward and about +X a calf bends back.
+EXAMPLE_POSES: dict[str, dict[str, tuple[float, float, float]]] = {
+    "a_pose": {},
+    "t_pose": {"upper_arm_l": (0.0, 0.0, 0.75), "upper_arm_r": (0.0, 0.0, -0.75)},
+    "arms_down": {"upper_arm_l": (0.0, 0.0, -0.65), "upper_arm_r": (0.0, 0.0, 0.65)},
+    "walk": {
+        "thigh_l": (-0.45, 0.0, 0.0),
+        "thigh_r": (0.3, 0.0, 0.0),
+        "calf_r": (0.5, 0.0, 0.0),
+        "upper_arm_l": (0.4, 0.0, -0.5),
+        "upper_arm_r": (-0.4, 0.0, 0.5),
+        "forearm_r": (-0.5, 0.0, 0.0),
+    },
+    "sit": {
+        "thigh_l": (-1.45, 0.0, 0.0),
+        "thigh_r": (-1.45, 0.0, 0.0),
+        "calf_l": (1.45, 0.0, 0.0),
+        "calf_r": (1.45, 0.0, 0.0),
+    },
+    "wave": {
+        "upper_arm_r": (0.0, 0.0, -1.9),
+        "forearm_r": (0.0, 0.0, -0.9),
+        "neck": (0.0, 0.35, 0.0),
+        "upper_torso": (0.0, 0.0, 0.08),
+    },
+}
+
+
+def example_pose(name: str, part_names: tuple[str, ...]) -> np.ndarray:
+    """The (17, 3) pose array of :data:`EXAMPLE_POSES` ``[name]`` (parts in ``part_names`` order).
+
+    >>> from springjax.template import PART_NAMES
+    >>> example_pose("t_pose", PART_NAMES)[PART_NAMES.index("upper_arm_l")]
+    array([0.  , 0.  , 0.75])
+    """
+    if name not in EXAMPLE_POSES:
+        raise ValueError(f"unknown pose {name!r}; known: {sorted(EXAMPLE_POSES)}")
+    out = np.zeros((N_POSE_ROWS, 3))
+    for part, rot in EXAMPLE_POSES[name].items():
+        out[part_names.index(part)] = rot
+    return out
+
+
+def rodrigues(theta: Float[AnyArray, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
+    """Rotation matrices (…, 3, 3) of axis-angle vectors (…, 3): R = I + sin φ K + (1 − cos φ) K².
+
+    K is the cross-product matrix of the unit axis θ/φ, φ = ‖θ‖. Written with sin φ/φ and
+    (1 − cos φ)/φ² (their Taylor series below φ = 1e-4), so R and its derivative are finite
+    and exact at θ = 0.
+    """
+    theta = jnp.asarray(theta)
+    sq = jnp.sum(theta * theta, axis=-1)
+    small = sq < 1e-8
+    safe = jnp.where(small, 1.0, sq)
+    phi = jnp.sqrt(safe)
+    a = jnp.where(small, 1.0 - sq / 6.0, jnp.sin(phi) / phi)
+    b = jnp.where(small, 0.5 - sq / 24.0, (1.0 - jnp.cos(phi)) / safe)
+    x, y, z = theta[..., 0], theta[..., 1], theta[..., 2]
+    zero = jnp.zeros_like(x)
+    k = jnp.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(*theta.shape[:-1], 3, 3)
+    eye = jnp.eye(3, dtype=theta.dtype)
+    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def forward_kinematics(
+    skeleton: Skeleton, pose: Float[AnyArray, "*batch 17 3"], joints: Float[AnyArray, "*batch 16 3"]
+) -> tuple[Float[Array, "*batch 16 3 3"], Float[Array, "*batch 16 3"]]:
+    """Each part's rigid motion ``(A (…, 16, 3, 3), b (…, 16, 3))`` for ``pose`` (…, 17, 3) and
+    rest joints (…, 16, 3): x ↦ A_k x + b_k (see the module docstring)."""
+    pose = jnp.asarray(pose)
+    if pose.shape[-2:] != (N_POSE_ROWS, 3):
+        raise ValueError(f"pose must have shape (..., {N_POSE_ROWS}, 3): 16 axis-angle rows and a translation")
+    rot = rodrigues(pose[..., :16, :])
+    a: list = [None] * 16
+    b: list = [None] * 16
+    for k in skeleton.order:
+        r, j = rot[..., k, :, :], joints[..., k, :]
+        local_b = j - jnp.einsum("...ij,...j->...i", r, j)  # T(j) R T(−j): x ↦ R x + (j − R j)
+        p = int(skeleton.parents[k])
+        if p < 0:
+            a[k], b[k] = r, local_b + pose[..., 16, :]
+        else:
+            a[k] = a[p] @ r
+            b[k] = jnp.einsum("...ij,...j->...i", a[p], local_b) + b[p]
+    return jnp.stack(a, axis=-3), jnp.stack(b, axis=-2)
+
+
+def _blended(skeleton: Skeleton, pose, joints, dtype, rows=None):
+    """Per-vertex blended motion M (…, V, 3, 4) = W [A | b] (of the vertices ``rows`` only, if given)."""
+    a, b = forward_kinematics(skeleton, pose, joints)
+    motion = jnp.concatenate([a, b[..., None]], axis=-1).reshape(*a.shape[:-2], 12)  # (…, 16, 12)
+    weights = skeleton.skin_weights if rows is None else skeleton.skin_weights[rows]
+    w = jnp.asarray(weights, dtype=motion.dtype)
+    # One product with the (V, 16) weights, not a broadcast copy of them per body.
+    return jnp.einsum("vk,...kc->...vc", w, motion).reshape(*motion.shape[:-2], w.shape[0], 3, 4)
+
+
+def lbs(
+    skeleton: Skeleton,
+    vertices: Float[AnyArray, "*batch V 3"],
+    pose: Float[AnyArray, "*batch 17 3"],
+    joints: Float[AnyArray, "*batch 16 3"] | None = None,
+) -> Float[Array, "*batch V 3"]:
+    """Posed vertices (…, V, 3) of rest bodies (…, V, 3) by linear blend skinning.
+
+    Args:
+        skeleton: the template's :class:`~springjax.skeleton.Skeleton`.
+        vertices: rest bodies in the template's pose.
+        pose: (…, 17, 3) pose parameters (module docstring).
+        joints: the rest joints; by default ``skeleton.joints(vertices)``.
+
+    Example:
+        >>> from springjax.skeleton import load_skeleton
+        >>> from springjax.template import load_template
+        >>> s, t = load_skeleton(), load_template()
+        >>> pose = jnp.zeros((17, 3)).at[10].set(jnp.array([-1.0, 0.0, 0.0]))  # left thigh forward
+        >>> v = lbs(s, t.vertices, pose)
+        >>> knee = t.part_index("calf_l")
+        >>> bool(s.joints(v)[knee, 2] > s.template_joints[knee, 2] + 0.2)  # the knee came forward
+        True
+    """
+    v = jnp.asarray(vertices)
+    pose = jnp.asarray(pose, dtype=v.dtype)
+    joints = skeleton.joints(v) if joints is None else joints
+    if v.ndim > 2 or pose.ndim > 2:
+        # A few bodies at a time, so each one's (V, 12) blended motions stay in cache.
+        lead = jnp.broadcast_shapes(v.shape[:-2], pose.shape[:-2], joints.shape[:-2])
+        flat = [jnp.broadcast_to(x, (*lead, *x.shape[-2:])).reshape(-1, *x.shape[-2:]) for x in (v, pose, joints)]
+        out = jax.lax.map(lambda a: lbs(skeleton, *a), tuple(flat), batch_size=LBS_CHUNK)
+        return out.reshape(*lead, *v.shape[-2:])
+    m = _blended(skeleton, pose, joints, v.dtype)
+    # Elementwise (one fused loop), not a batch of 3 × 3 products.
+    return m[..., 0] * v[..., 0:1] + m[..., 1] * v[..., 1:2] + m[..., 2] * v[..., 2:3] + m[..., 3]
+
+
+def unpose(
+    skeleton: Skeleton,
+    vertices: Float[AnyArray, "*batch V 3"],
+    pose: Float[AnyArray, "*batch 17 3"],
+    joints: Float[AnyArray, "*batch 16 3"] | None = None,
+    iterations: int = 4,
+) -> Float[Array, "*batch V 3"]:
+    """Rest bodies (…, V, 3) of bodies (…, V, 3) posed by :func:`lbs` with ``pose``.
+
+    Each vertex's blended motion is inverted: v = M_A⁻¹ (v' − M_b). The rest joints, unless
+    given, are not known. They are the root of F(J) = W·unpose(v', J) − J (the rest body's own
+    regressed joints), found by ``iterations`` Newton steps J ← J − (∂F/∂J)⁻¹ F(J) (a 48 × 48
+    Jacobian by forward differentiation, on the regressor's vertices only) from the posed
+    body's joints carried back through their parents' motions (a joint moves with its parent:
+    j'_k = G_parent(k)(j_k)). Newton converges quadratically from that start: 4 steps reach
+    float64 round-off for poses of half a radian per joint.
+    """
+    v = jnp.asarray(vertices)
+    pose = jnp.asarray(pose, dtype=v.dtype)
+    if v.ndim > 2 or pose.ndim > 2:  # one solve per body
+        lead = jnp.broadcast_shapes(v.shape[:-2], pose.shape[:-2])
+        vs = jnp.broadcast_to(v, (*lead, *v.shape[-2:])).reshape(-1, *v.shape[-2:])
+        ps = jnp.broadcast_to(pose, (*lead, *pose.shape[-2:])).reshape(-1, *pose.shape[-2:])
+        if joints is None:
+            out = jax.vmap(lambda x, p: unpose(skeleton, x, p, None, iterations))(vs, ps)
+        else:
+            js = jnp.broadcast_to(joints, (*lead, 16, 3)).reshape(-1, 16, 3)
+            out = jax.vmap(lambda x, p, j: unpose(skeleton, x, p, j, iterations))(vs, ps, js)
+        return out.reshape(*lead, *v.shape[-2:])
+
+    def back(j, rows=None):
+        m = _blended(skeleton, pose, j, v.dtype, rows)
+        x = v if rows is None else v[..., rows, :]
+        return jnp.einsum("...vij,...vj->...vi", jnp.linalg.inv(m[..., :3]), x - m[..., 3])
+
+    if joints is not None:
+        return back(joints)
+    # The joints read only the regressor's vertices, so the fixed point is solved on those.
+    support, index, weights = skeleton.support
+
+    def residual(j):
+        sub = back(j, support)
+        return jnp.sum(jnp.asarray(weights, v.dtype)[..., None] * sub[..., index, :], axis=-2) - j
+
+    def newton(_, j):
+        jac = jax.jacfwd(residual)(j).reshape(48, 48)
+        return j - jnp.linalg.solve(jac, residual(j).reshape(48)).reshape(16, 3)
+
+    return back(jax.lax.fori_loop(0, iterations, newton, _carried_back(skeleton, skeleton.joints(v), pose)))
+
+
+def _carried_back(skeleton: Skeleton, posed, pose):
+    """A first guess of the rest joints: the posed body's joints, each carried back through its
+    parent's motion (a joint moves with its parent part: j'_k = G_parent(k)(j_k))."""
+    rot = rodrigues(pose[..., :16, :])
+    rest: list = [None] * 16
+    a: list = [None] * 16
+    b: list = [None] * 16
+    for k in skeleton.order:
+        p = int(skeleton.parents[k])
+        if p < 0:
+            rest[k] = posed[..., k, :] - pose[..., 16, :]
+        else:
+            rest[k] = jnp.linalg.solve(a[p], (posed[..., k, :] - b[p])[..., None])[..., 0]
+        r, j = rot[..., k, :, :], rest[k]
+        local_b = j - jnp.einsum("...ij,...j->...i", r, j)
+        if p < 0:
+            a[k], b[k] = r, local_b + pose[..., 16, :]
+        else:
+            a[k] = a[p] @ r
+            b[k] = jnp.einsum("...ij,...j->...i", a[p], local_b) + b[p]
+    return jnp.stack(rest, axis=-2)
