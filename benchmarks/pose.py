@@ -1,10 +1,12 @@
-"""Posing bodies by linear blend skinning: its cost against ``generate`` alone, and what it distorts.
+"""Posing bodies, by linear blend skinning and the SCAPE way: their cost against ``generate`` alone,
+and what they distort.
 
 Run: python benchmarks/pose.py [--n 1000] [--out benchmarks/results/pose.json] [--picture docs/images/poses_lbs.png]
 
-Timings (float32, warm, this machine's cores): ``generate(f)`` against ``generate(f, pose=θ)``,
-one body and ``--n`` bodies batched (each with its own pose), and ``unpose``. Distortion, per
-example pose (:data:`springjax.pose.EXAMPLE_POSES`), on the mean body: the volume change
+Timings (float32, warm, this machine's cores): ``generate(f)`` against ``generate(f, pose=θ)``
+with each poser (``"lbs"``, ``"scape"``), one body and ``--n`` bodies batched (each with its own
+pose), and ``unpose``. Distortion, per poser and example pose
+(:data:`springjax.pose.EXAMPLE_POSES`), on the mean body: the volume change
 (divergence theorem), the largest edge-length change of the edges whose ends a single part
 carries alone (weight 1: there skinning is rigid, so it must be 0), and the mean and largest edge
 strain within 10 cm of the left shoulder and the left hip joint, where the blend is.
@@ -42,7 +44,7 @@ def _volume(v, f):
     return float(np.sum(a * np.cross(b, c)) / 6.0)
 
 
-def distortion(model, skeleton):
+def distortion(model, skeleton, poser):
     t = model.template
     f = np.asarray(t.faces)
     rest = np.asarray(model.generate(model.mean_parameters), np.float64)
@@ -60,7 +62,7 @@ def distortion(model, skeleton):
     out = {}
     for name in posing.EXAMPLE_POSES:
         theta = posing.example_pose(name, t.part_names)
-        v = np.asarray(posing.lbs(skeleton, jnp.asarray(rest), jnp.asarray(theta)))
+        v = np.asarray(model.generate(model.mean_parameters, pose=jnp.asarray(theta, jnp.float32), poser=poser))
         strain = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1) / l0 - 1
         out[name] = {
             "volume_change_pct": 100 * (_volume(v, f) / _volume(rest, f) - 1),
@@ -71,47 +73,45 @@ def distortion(model, skeleton):
     return out
 
 
-def speed(model, skeleton, n):
+def speed(model, n):
     rng = np.random.default_rng(0)
     f1 = jnp.asarray(model.mean_parameters)
     p1 = jnp.asarray(posing.example_pose("walk", model.template.part_names), jnp.float32)
     fs = jnp.asarray(model.mean_parameters + 0.01 * rng.normal(size=(n, len(f1))), jnp.float32)
     ps = jnp.asarray(rng.normal(scale=0.3, size=(n, 17, 3)), jnp.float32)
     gen = jax.jit(lambda f: model.generate(f))
-    posed = jax.jit(lambda f, p: model.generate(f, pose=p))
-    unpose = jax.jit(lambda v, p: model.unpose(v, p))
-    single = _time(lambda: gen(f1), 50)
-    single_posed = _time(lambda: posed(f1, p1), 50)
-    many = _time(lambda: gen(fs), 3) / n
-    many_posed = _time(lambda: posed(fs, ps), 3) / n
-    v1 = posed(f1, p1)
-    single_unpose = _time(lambda: unpose(v1, p1), 10)
-    return {
-        "generate_ms": 1000 * single,
-        "generate_posed_ms": 1000 * single_posed,
-        "ratio_single": single_posed / single,
-        "generate_batched_ms": 1000 * many,
-        "generate_posed_batched_ms": 1000 * many_posed,
-        "ratio_batched": many_posed / many,
-        "unpose_ms": 1000 * single_unpose,
-        "n": n,
+    out = {
+        "generate_ms": 1000 * _time(lambda: gen(f1), 50),
+        "generate_batched_ms": 1000 * _time(lambda: gen(fs), 3) / n,
     }
+    for poser in ("lbs", "scape"):
+        posed = jax.jit(lambda f, p, poser=poser: model.generate(f, pose=p, poser=poser))
+        out[f"{poser}_ms"] = 1000 * _time(lambda posed=posed: posed(f1, p1), 20)
+        out[f"{poser}_batched_ms"] = 1000 * _time(lambda posed=posed: posed(fs, ps), 2) / n
+        out[f"{poser}_ratio_single"] = out[f"{poser}_ms"] / out["generate_ms"]
+        out[f"{poser}_ratio_batched"] = out[f"{poser}_batched_ms"] / out["generate_batched_ms"]
+    unpose = jax.jit(lambda v, p: model.unpose(v, p))
+    v1 = model.generate(f1, pose=p1)
+    out["unpose_ms"] = 1000 * _time(lambda: unpose(v1, p1), 10)
+    out["n"] = n
+    return out
 
 
 def picture(model, skeleton, path):
     t = model.template
-    rest = jnp.asarray(model.generate(model.mean_parameters))
-    fig, axes = plt.subplots(1, len(posing.EXAMPLE_POSES), figsize=(3 * len(posing.EXAMPLE_POSES), 4.2))
-    for ax, name in zip(axes, posing.EXAMPLE_POSES, strict=True):
-        theta = jnp.asarray(posing.example_pose(name, t.part_names), rest.dtype)
-        v = np.asarray(posing.lbs(skeleton, rest, theta))
-        render_views([ax], v, np.asarray(t.faces), points=np.asarray(skeleton.joints(v)), views=("front",))
-        ax.set_title(name.replace("_", " "))
-        ax.autoscale()
-        ax.axis("off")
+    names = list(posing.EXAMPLE_POSES)
+    fig, axes = plt.subplots(2, len(names), figsize=(3 * len(names), 8.4))
+    for row, poser in enumerate(("lbs", "scape")):
+        for ax, name in zip(axes[row], names, strict=True):
+            theta = jnp.asarray(posing.example_pose(name, t.part_names), jnp.float32)
+            v = np.asarray(model.generate(model.mean_parameters, pose=theta, poser=poser))
+            render_views([ax], v, np.asarray(t.faces), points=np.asarray(skeleton.joints(v)), views=("front",))
+            ax.set_title(f"{name.replace('_', ' ')} ({poser})")
+            ax.autoscale()
+            ax.axis("off")
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=80)
     print(f"wrote {path}")
 
 
@@ -123,20 +123,25 @@ def main():
     args = ap.parse_args()
     model = sj.load_default_model()
     skeleton = load_skeleton()
-    out = {"speed": speed(model, skeleton, args.n), "distortion": distortion(model, skeleton)}
+    out = {"speed": speed(model, args.n), **{p: distortion(model, skeleton, p) for p in ("lbs", "scape")}}
     s = out["speed"]
-    print(f"linear blend skinning, float32, {jax.device_count()} device(s):")
-    print(f"  one body      generate {s['generate_ms']:.3f} ms, posed {s['generate_posed_ms']:.3f} ms: "
-          f"{s['ratio_single']:.2f}x [target <= 3x: {'met' if s['ratio_single'] <= 3 else 'MISSED'}]")  # fmt: skip
-    met = "met" if s["ratio_batched"] <= 3 else "MISSED"
-    print(f"  {args.n} bodies  generate {s['generate_batched_ms']:.3f} ms, posed {s['generate_posed_batched_ms']:.3f} "
-          f"ms per body: {s['ratio_batched']:.2f}x [target <= 3x: {met}]")  # fmt: skip
-    print(f"  unpose one body {s['unpose_ms']:.2f} ms")
-    print("pose        volume %  rigid max strain %  shoulder mean/max %  hip mean/max %")
-    for name, d in out["distortion"].items():
-        print(f"  {name:10s} {d['volume_change_pct']:+7.2f}  {d['rigid_max_strain_pct']:12.2e}  "
-              f"{d['shoulder_mean_strain_pct']:8.2f} / {d['shoulder_max_strain_pct']:6.2f}  "
-              f"{d['hip_mean_strain_pct']:6.2f} / {d['hip_max_strain_pct']:6.2f}")  # fmt: skip
+    print(f"posing, float32, {jax.device_count()} device(s); generate alone: one body {s['generate_ms']:.3f} ms, "
+          f"{args.n} bodies {s['generate_batched_ms']:.3f} ms per body")  # fmt: skip
+    for poser in ("lbs", "scape"):
+        for kind, ms, ratio in (
+            ("one body", "ms", "ratio_single"),
+            (f"{args.n} bodies", "batched_ms", "ratio_batched"),
+        ):
+            r = s[f"{poser}_{ratio}"]
+            print(f"  {poser:5s} {kind:12s} {s[f'{poser}_{ms}']:8.3f} ms per body: {r:6.2f}x generate "
+                  f"[target <= 3x: {'met' if r <= 3 else 'MISSED'}]")  # fmt: skip
+    print(f"  unpose (lbs) one body {s['unpose_ms']:.2f} ms")
+    for poser in ("lbs", "scape"):
+        print(f"{poser}: pose   volume %  rigid max strain %  shoulder mean/max %  hip mean/max %")
+        for name, d in out[poser].items():
+            print(f"  {name:10s} {d['volume_change_pct']:+7.2f}  {d['rigid_max_strain_pct']:12.2e}  "
+                  f"{d['shoulder_mean_strain_pct']:8.2f} / {d['shoulder_max_strain_pct']:6.2f}  "
+                  f"{d['hip_mean_strain_pct']:6.2f} / {d['hip_max_strain_pct']:6.2f}")  # fmt: skip
     picture(model, skeleton, args.picture)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))

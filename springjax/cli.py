@@ -325,6 +325,54 @@ def reshape(
 
 
 @app.command()
+def export(
+    glb: Annotated[Path | None, typer.Option("--glb", help="Write a rigged glTF 2.0 body (.glb).")] = None,
+    mesh: Annotated[Path | None, typer.Option("--mesh", help="Write the posed body as a mesh (.obj or .ply).")] = None,
+    pose: Annotated[str, typer.Option(help="A named pose (a_pose, t_pose, arms_down, walk, sit, wave).")] = "a_pose",
+    poser: Annotated[str, typer.Option(help="For --mesh: lbs or scape.")] = "lbs",
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="NAME=CHANGE of the mean body, e.g. stature=+5cm (repeat).")
+    ] = None,
+    model_path: Annotated[
+        Path | None, typer.Option("--model", help="Model file; the default model if omitted.")
+    ] = None,
+) -> None:
+    """Export a body (the mean, or reshaped with --set) in a pose: rigged as glTF, or as a posed mesh."""
+    import numpy as np
+
+    from springjax import meshfiles
+    from springjax import pose as posing
+    from springjax.deformation import solver_for
+    from springjax.export import write_glb
+    from springjax.model import SpringModel, load_default_model
+    from springjax.pose import EXAMPLE_POSES, example_pose
+    from springjax.skeleton import skeleton_for
+
+    if glb is None and mesh is None:
+        _fail("give --glb FILE.glb and/or --mesh FILE.obj")
+    if pose not in EXAMPLE_POSES:
+        _fail(f"unknown pose {pose!r}; known: {', '.join(EXAMPLE_POSES)}")
+    if poser not in ("lbs", "scape"):
+        _fail(f"--poser is lbs or scape, got {poser!r}")
+    model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
+    changes = dict(_parse_change(s) for s in set_ or [])
+    rest = model.reshape(None, changes) if changes else model.generate(model.mean_parameters)
+    theta = example_pose(pose, model.template.part_names)
+    if glb is not None:
+        write_glb(glb, np.asarray(rest), model.template.faces, skeleton_for(model.template), theta)
+        typer.echo(f"wrote {glb}: {model.template.n_vertices} vertices, 16 joints, pose {pose}")
+    if mesh is not None:
+        skeleton, t = skeleton_for(model.template), model.template
+        th = np.asarray(theta, np.asarray(rest).dtype)
+        if poser == "lbs":
+            posed = posing.lbs(skeleton, rest, th)
+        else:
+            posed = posing.scape(skeleton, t, solver_for(t), rest, th)
+        meshfiles.write_mesh(mesh, np.asarray(posed), t.faces)
+        typer.echo(f"wrote {mesh}: pose {pose} by {poser}")
+
+
+@app.command()
 def register(
     scan: Annotated[Path, typer.Argument(help="A scan (.ply/.obj, sidecars read if present), or a folder of them.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output mesh (.obj/.ply); a folder when SCAN is one.")],

@@ -55,6 +55,7 @@ __all__ = [
     "deformation_matrices",
     "evaluate_collapsed",
     "reconstruct",
+    "solver_for",
 ]
 
 
@@ -516,6 +517,11 @@ def _direct_decode_jvp(primals, tangents):
 @lru_cache(maxsize=4)
 def _cached_solver(template: Template) -> PoissonSolver:
     return PoissonSolver(template)
+
+
+def solver_for(template: Template) -> PoissonSolver:
+    """The :class:`PoissonSolver` of ``template``, factored once and kept (a few templates)."""
+    return _cached_solver(template)
 
 
 def reconstruct(template: Template, matrices: Float[AnyArray, "*batch F 3 3"]) -> Float[Array, "*batch V 3"]:

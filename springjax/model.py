@@ -28,7 +28,7 @@ from . import assets, mapping
 from . import pose as posing
 from ._typing import AnyArray
 from .dataset import load_dataset
-from .deformation import PoissonSolver, collapse_linear, deformation_matrices, evaluate_collapsed
+from .deformation import PoissonSolver, collapse_linear, deformation_matrices, evaluate_collapsed, solver_for
 from .errors import ModelError
 from .measurements import SEMANTIC_PARAMETERS, measure, resolve_names
 from .population import sample_population
@@ -87,6 +87,7 @@ class SpringModel(eqx.Module):
         *,
         mapping: str = "local",
         pose: Float[AnyArray, "*batch 17 3"] | None = None,
+        poser: str = "lbs",
     ) -> Float[Array, "*batch V 3"]:
         """Vertices (…, V, 3) for semantic parameters (…, L), metres, standing on y = 0.
 
@@ -98,6 +99,11 @@ class SpringModel(eqx.Module):
                 the shaped rest body is posed by linear blend skinning with the rig's weights,
                 about its own joints (:meth:`joints`). ``None`` or zeros: the template's A-pose.
                 A posed body is not put back on the floor: its translation row places it.
+            poser: how a ``pose`` is applied: ``"lbs"``, linear blend skinning of the shaped
+                rest body with the rig's weights, about its own joints (:meth:`joints`); or
+                ``"scape"``, the paper's route: each triangle's shape deformation turned by its
+                part's rotation (blended near the joints) and the vertices found by the
+                prefactored Poisson solve (:func:`springjax.pose.scape`).
 
         Example (``model`` trained or loaded)::
 
@@ -109,10 +115,21 @@ class SpringModel(eqx.Module):
         f = jnp.asarray(parameters)
         if f.shape[-1:] != (len(self.parameter_names),):
             raise ValueError(f"parameters must end in {len(self.parameter_names)} values, got shape {f.shape}")
+        if poser not in ("lbs", "scape"):
+            raise ValueError(f"poser must be 'lbs' or 'scape', got {poser!r}")
         rest = self._decode(f, basis, offset)
         if pose is None:
             return rest
-        return posing.lbs(skeleton_for(self.template), rest, jnp.asarray(pose, dtype=rest.dtype))
+        theta = jnp.asarray(pose, dtype=rest.dtype)
+        skeleton = skeleton_for(self.template)
+        if poser == "lbs":
+            return posing.lbs(skeleton, rest, theta)
+        lead = jnp.broadcast_shapes(rest.shape[:-2], theta.shape[:-2])
+        rests = jnp.broadcast_to(rest, (*lead, *rest.shape[-2:])).reshape(-1, *rest.shape[-2:])
+        thetas = jnp.broadcast_to(theta, (*lead, 17, 3)).reshape(-1, 17, 3)
+        solver = solver_for(self.template)
+        out = jax.vmap(lambda v, p: posing.scape(skeleton, self.template, solver, v, p))(rests, thetas)
+        return out.reshape(*lead, *rest.shape[-2:])
 
     def joints(self, vertices: Float[AnyArray, "*batch V 3"]) -> Float[Array, "*batch 16 3"]:
         """Joint centres (…, 16, 3) of bodies in correspondence with the template, in part order.

@@ -29,9 +29,11 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._typing import AnyArray
+from .deformation import PoissonSolver, deformation_matrices
 from .skeleton import Skeleton
+from .template import Template
 
-__all__ = ["EXAMPLE_POSES", "N_POSE_ROWS", "example_pose", "forward_kinematics", "lbs", "rodrigues", "unpose"]
+__all__ = ["EXAMPLE_POSES", "N_POSE_ROWS", "example_pose", "forward_kinematics", "lbs", "rodrigues", "scape", "unpose"]
 
 N_POSE_ROWS = 17  # 16 part rotations and a translation
 LBS_CHUNK = 4  # bodies posed side by side in a batch
@@ -244,3 +246,53 @@ def _carried_back(skeleton: Skeleton, posed, pose):
             a[k] = a[p] @ r
             b[k] = jnp.einsum("...ij,...j->...i", a[p], local_b) + b[p]
     return jnp.stack(rest, axis=-2)
+
+
+def _nearest_rotation(m, steps: int = 6):
+    """The rotation nearest each (…, 3, 3) matrix, by Newton's polar iteration M ← (M + M⁻ᵀ)/2.
+
+    Smooth and differentiable (unlike an SVD, whose derivative is undefined where singular
+    values repeat, as they do for a blend of rotations); a blend of rotations less than 180°
+    apart converges in a few steps.
+    """
+    for _ in range(steps):
+        m = 0.5 * (m + jnp.swapaxes(jnp.linalg.inv(m), -1, -2))
+    return m
+
+
+def scape(
+    skeleton: Skeleton,
+    template: Template,
+    solver: PoissonSolver,
+    vertices: Float[AnyArray, "V 3"],
+    pose: Float[AnyArray, "17 3"],
+    joints: Float[AnyArray, "16 3"] | None = None,
+) -> Float[Array, "V 3"]:
+    """A rest body posed the SCAPE way: rotated deformation matrices glued by the Poisson solve.
+
+    SCAPE writes a posed triangle as v = R S Q ê (paper §IV-A): the shape deformation S_k of
+    triangle k (:func:`~springjax.deformation.deformation_matrices` of the rest body), turned by
+    its part's rotation R; Q = I here (no pose correctives are learnt). Near a joint R_k is the
+    rotation nearest the blend Σ_p w̄_kp A_p of the parts' world rotations (w̄: the skinning
+    weights averaged over the triangle's corners), so the solve glues the parts smoothly instead
+    of tearing them. The prefactored :class:`~springjax.deformation.PoissonSolver` then finds
+    the vertices, y* = argmin Σ_k Σ_edges ‖R_k S_k ê − (y_b − y_a)‖², with no refactorisation
+    per pose (its derivative rules make the pose differentiable), and the body is placed so its
+    root part's vertices have the centroid the root's rigid motion gives them.
+
+    Args:
+        skeleton, template, solver: of the template.
+        vertices: (V, 3) one rest body; pose: (17, 3); joints: its rest joints (regressed by default).
+    """
+    v = jnp.asarray(vertices)
+    pose = jnp.asarray(pose, dtype=v.dtype)
+    joints = skeleton.joints(v) if joints is None else joints
+    a, b = forward_kinematics(skeleton, pose, joints)
+    faces = np.asarray(template.faces)
+    wf = jnp.asarray(skeleton.skin_weights[faces].mean(axis=1), dtype=v.dtype)  # (F, 16)
+    rot = _nearest_rotation(jnp.einsum("fk,kij->fij", wf, a))
+    s = deformation_matrices(template, v, check=False)
+    y = solver(rot @ s)
+    root = np.flatnonzero(np.asarray(template.vertex_parts) == skeleton.root)
+    placed = jnp.mean(v[root], axis=0) @ a[skeleton.root].T + b[skeleton.root]
+    return y + (placed - jnp.mean(y[root], axis=0))

@@ -8,6 +8,7 @@ import pytest
 
 import springjax as sj
 from springjax import pose as P
+from springjax.deformation import solver_for
 from springjax.skeleton import PARENT, load_skeleton, rig_joints
 from springjax.template import PART_NAMES
 
@@ -160,3 +161,34 @@ def test_model_generate_with_a_pose(small_model):
     assert bool(jnp.isfinite(ga).all() and jnp.isfinite(gp).all()) and float(jnp.abs(gp).max()) > 0
     with pytest.raises((ValueError, TypeError)):  # TypeError: the suite's run-time shape checks
         small_model.generate(f, pose=jnp.zeros((16, 3), rest.dtype))
+    with pytest.raises(ValueError, match="poser"):
+        small_model.generate(f, pose=pose, poser="smpl")
+    # The SCAPE poser, batched.
+    both = small_model.generate(fs, pose=poses, poser="scape")
+    assert both.shape == (2, 13380, 3) and bool(jnp.isfinite(both).all())
+
+
+def test_the_scape_poser_turns_each_part_and_glues_the_joints(skeleton, template, bodies):
+    solver = solver_for(template)
+    v = jnp.asarray(bodies[3])
+    np.testing.assert_allclose(P.scape(skeleton, template, solver, v, jnp.zeros((17, 3))), v, atol=1e-9)
+    theta = jnp.asarray(P.example_pose("walk", template.part_names))
+    y = np.asarray(P.scape(skeleton, template, solver, v, theta))
+    # Far from any joint a part moves rigidly: the edges its rotation alone carries keep their length.
+    w = skeleton.skin_weights
+    e = np.asarray(template.edges)
+    hand = template.part_index("hand_r")
+    rigid = (w[e[:, 0], hand] == 1) & (w[e[:, 1], hand] == 1)
+    x = np.asarray(v)
+    l0, l1 = (np.linalg.norm(p[e[rigid, 0]] - p[e[rigid, 1]], axis=1) for p in (x, y))
+    assert np.abs(l1 / l0 - 1).max() < 0.02
+    # The pose is differentiable through the Poisson solve.
+    direction = _random_pose(8)
+
+    def f(p):
+        return jnp.sum(P.scape(skeleton, template, solver, v, p)[::97] ** 2)
+
+    _, tangent = jax.jvp(f, (theta,), (direction,))
+    eps = 1e-6
+    fd = (f(theta + eps * direction) - f(theta - eps * direction)) / (2 * eps)
+    assert float(tangent) == pytest.approx(float(fd), rel=1e-6)
