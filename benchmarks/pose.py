@@ -10,6 +10,11 @@ pose), and ``unpose``. Distortion, per poser and example pose
 (divergence theorem), the largest edge-length change of the edges whose ends a single part
 carries alone (weight 1: there skinning is rigid, so it must be 0), and the mean and largest edge
 strain within 10 cm of the left shoulder and the left hip joint, where the blend is.
+
+Pose correctives (SCAPE's Q): learnt by :func:`springjax.pose.learn_pose_correctives` from the
+mean body in 40 random poses (0.35 rad per joint) posed by skinning, the only posed bodies in
+correspondence springjax can make; reported is the mean vertex error on 10 held-out poses of the
+SCAPE poser with Q against without it (R·S·Q against R·S), measured against the skinned bodies.
 """
 
 import argparse
@@ -25,6 +30,7 @@ import numpy as np
 
 import springjax as sj
 from springjax import pose as posing
+from springjax.deformation import solver_for
 from springjax.render import render_views
 from springjax.skeleton import load_skeleton
 
@@ -97,6 +103,30 @@ def speed(model, n):
     return out
 
 
+def correctives(model, skeleton, n_train=40, n_test=10):
+    t = model.template
+    rest = jnp.asarray(model.generate(model.mean_parameters))
+    rng = np.random.default_rng(1)
+    poses = np.zeros((n_train + n_test, 17, 3), np.float32)
+    poses[:, :16] = rng.normal(scale=0.35, size=(len(poses), 16, 3))
+    poses[:, skeleton.root] = 0  # the global rotation deforms nothing
+    poses = jnp.asarray(poses)
+    meshes = jax.jit(jax.vmap(lambda p: posing.lbs(skeleton, rest, p)))(poses)
+    t0 = time.perf_counter()
+    q = posing.learn_pose_correctives(skeleton, t, rest, meshes[:n_train], poses[:n_train])
+    seconds = time.perf_counter() - t0
+    solver = solver_for(t)
+    plain = jax.jit(lambda p: posing.scape(skeleton, t, solver, rest, p))
+    with_q = jax.jit(lambda p: posing.scape(skeleton, t, solver, rest, p, correctives=q))
+
+    def err(fn):
+        return float(np.mean([np.linalg.norm(np.asarray(fn(p) - y), axis=1).mean() for p, y in
+                              zip(poses[n_train:], meshes[n_train:], strict=True)]))  # fmt: skip
+
+    return {"train_poses": n_train, "test_poses": n_test, "learn_s": seconds,
+            "rs_mm": 1000 * err(plain), "rsq_mm": 1000 * err(with_q)}  # fmt: skip
+
+
 def picture(model, skeleton, path):
     t = model.template
     names = list(posing.EXAMPLE_POSES)
@@ -124,6 +154,9 @@ def main():
     model = sj.load_default_model()
     skeleton = load_skeleton()
     out = {"speed": speed(model, args.n), **{p: distortion(model, skeleton, p) for p in ("lbs", "scape")}}
+    out["correctives"] = c = correctives(model, skeleton)
+    print(f"pose correctives Q from {c['train_poses']} skinned poses ({c['learn_s']:.1f} s): held-out mean vertex "
+          f"error {c['rs_mm']:.2f} mm with R·S alone, {c['rsq_mm']:.2f} mm with R·S·Q")  # fmt: skip
     s = out["speed"]
     print(f"posing, float32, {jax.device_count()} device(s); generate alone: one body {s['generate_ms']:.3f} ms, "
           f"{args.n} bodies {s['generate_batched_ms']:.3f} ms per body")  # fmt: skip

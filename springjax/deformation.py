@@ -516,7 +516,9 @@ def _direct_decode_jvp(primals, tangents):
 
 @lru_cache(maxsize=4)
 def _cached_solver(template: Template) -> PoissonSolver:
-    return PoissonSolver(template)
+    # Built with concrete arrays even when first asked for inside a caller's jit (then kept).
+    with jax.ensure_compile_time_eval():
+        return PoissonSolver(template)
 
 
 def solver_for(template: Template) -> PoissonSolver:

@@ -23,6 +23,8 @@ skinning weights w (V, 16); written as one product, the blended motion M_i = Σ_
 v_i = M_i⁻¹-applied(v'_i), which is exact where the rest joints are known.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -33,7 +35,18 @@ from .deformation import PoissonSolver, deformation_matrices
 from .skeleton import Skeleton
 from .template import Template
 
-__all__ = ["EXAMPLE_POSES", "N_POSE_ROWS", "example_pose", "forward_kinematics", "lbs", "rodrigues", "scape", "unpose"]
+__all__ = [
+    "EXAMPLE_POSES",
+    "N_POSE_ROWS",
+    "PoseCorrectives",
+    "example_pose",
+    "forward_kinematics",
+    "lbs",
+    "learn_pose_correctives",
+    "rodrigues",
+    "scape",
+    "unpose",
+]
 
 N_POSE_ROWS = 17  # 16 part rotations and a translation
 LBS_CHUNK = 4  # bodies posed side by side in a batch
@@ -267,12 +280,14 @@ def scape(
     vertices: Float[AnyArray, "V 3"],
     pose: Float[AnyArray, "17 3"],
     joints: Float[AnyArray, "16 3"] | None = None,
+    correctives: "PoseCorrectives | None" = None,
 ) -> Float[Array, "V 3"]:
     """A rest body posed the SCAPE way: rotated deformation matrices glued by the Poisson solve.
 
     SCAPE writes a posed triangle as v = R S Q ê (paper §IV-A): the shape deformation S_k of
     triangle k (:func:`~springjax.deformation.deformation_matrices` of the rest body), turned by
-    its part's rotation R; Q = I here (no pose correctives are learnt). Near a joint R_k is the
+    its part's rotation R, after the pose-dependent deformation Q_k(θ) of ``correctives``
+    (:func:`learn_pose_correctives`; Q = I without them). Near a joint R_k is the
     rotation nearest the blend Σ_p w̄_kp A_p of the parts' world rotations (w̄: the skinning
     weights averaged over the triangle's corners), so the solve glues the parts smoothly instead
     of tearing them. The prefactored :class:`~springjax.deformation.PoissonSolver` then finds
@@ -283,16 +298,117 @@ def scape(
     Args:
         skeleton, template, solver: of the template.
         vertices: (V, 3) one rest body; pose: (17, 3); joints: its rest joints (regressed by default).
+        correctives: learnt :class:`PoseCorrectives`, or ``None`` (Q = I).
     """
     v = jnp.asarray(vertices)
     pose = jnp.asarray(pose, dtype=v.dtype)
     joints = skeleton.joints(v) if joints is None else joints
     a, b = forward_kinematics(skeleton, pose, joints)
-    faces = np.asarray(template.faces)
-    wf = jnp.asarray(skeleton.skin_weights[faces].mean(axis=1), dtype=v.dtype)  # (F, 16)
-    rot = _nearest_rotation(jnp.einsum("fk,kij->fij", wf, a))
     s = deformation_matrices(template, v, check=False)
-    y = solver(rot @ s)
+    if correctives is not None:
+        s = s @ correctives(pose)
+    y = solver(_rotations(skeleton, template, pose, joints) @ s)
     root = np.flatnonzero(np.asarray(template.vertex_parts) == skeleton.root)
     placed = jnp.mean(v[root], axis=0) @ a[skeleton.root].T + b[skeleton.root]
     return y + (placed - jnp.mean(y[root], axis=0))
+
+
+MAX_ADJACENT = 4  # pose rows one part's correctives read: its own joint and its children's
+
+
+def _adjacent_rows(skeleton: Skeleton) -> np.ndarray:
+    """(16, MAX_ADJACENT) per part, the pose rows of the joints at its ends (its own, its
+    children's), padded with −1. The root's own row is the global rotation, which deforms
+    nothing, so it is left out."""
+    out = np.full((16, MAX_ADJACENT), -1, np.int32)
+    for k in range(16):
+        rows = ([] if k == skeleton.root else [k]) + [int(c) for c in np.flatnonzero(skeleton.parents == k)]
+        out[k, : len(rows)] = rows[:MAX_ADJACENT]
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseCorrectives:
+    """SCAPE's pose-dependent deformations Q_k(θ), linear in the rotations of the part's joints.
+
+    vec(Q_k) = vec(I) + A_k φ_k(θ), with φ_k the axis-angle rows of the joints at the ends of
+    triangle k's part (:func:`_adjacent_rows`) and a constant 1: (F, 9, 3·MAX_ADJACENT + 1)
+    coefficients A. All-zero coefficients give Q = I (no correctives).
+
+    Attributes:
+        coefficients: (F, 9, 3·MAX_ADJACENT + 1) A.
+        rows: (F, MAX_ADJACENT) the pose rows each triangle reads (−1: none).
+    """
+
+    coefficients: np.ndarray
+    rows: np.ndarray
+
+    def features(self, pose):
+        """(…, F, 3·MAX_ADJACENT + 1) φ(θ): the adjacent rows (0 where none) and a 1."""
+        pose = jnp.asarray(pose)
+        rows = jnp.asarray(np.maximum(self.rows, 0))
+        picked = jnp.where(jnp.asarray(self.rows >= 0)[..., None], pose[..., rows, :], 0.0)
+        flat = picked.reshape(*picked.shape[:-2], -1)
+        return jnp.concatenate([flat, jnp.ones((*flat.shape[:-1], 1), flat.dtype)], axis=-1)
+
+    def __call__(self, pose):
+        """Q (…, F, 3, 3) for ``pose`` (…, 17, 3)."""
+        phi = self.features(pose)
+        a = jnp.asarray(self.coefficients, phi.dtype)
+        q = jnp.einsum("fcr,...fr->...fc", a, phi).reshape(*phi.shape[:-1], 3, 3)
+        return q + jnp.eye(3, dtype=phi.dtype)
+
+
+def _rotations(skeleton: Skeleton, template: Template, pose, joints):
+    """R_k (F, 3, 3): the rotation nearest the skin-weight blend of the parts' world rotations."""
+    a, _ = forward_kinematics(skeleton, pose, joints)
+    wf = jnp.asarray(skeleton.skin_weights[np.asarray(template.faces)].mean(axis=1), dtype=a.dtype)
+    return _nearest_rotation(jnp.einsum("fk,...kij->...fij", wf, a))
+
+
+def learn_pose_correctives(
+    skeleton: Skeleton,
+    template: Template,
+    rest: Float[AnyArray, "V 3"],
+    meshes: Float[AnyArray, "N V 3"],
+    poses: Float[AnyArray, "M 17 3"],  # M = N, checked below with a clear message
+    ridge: float = 1e-3,
+) -> PoseCorrectives:
+    """Fit SCAPE's pose correctives Q from one body seen in several poses (meshes in correspondence).
+
+    For posed mesh i, triangle k's deformation matrix D_k⁽ⁱ⁾ (relative to the template) is
+    modelled as R_k⁽ⁱ⁾ S_k Q_k⁽ⁱ⁾ (paper §IV-A), with S_k the rest body's and R_k⁽ⁱ⁾ the
+    blended part rotation of :func:`scape`; so the observed Q_k⁽ⁱ⁾ = S_k⁻¹ R_k⁽ⁱ⁾ᵀ D_k⁽ⁱ⁾, and
+    per triangle A_k solves the ridge least squares
+
+        min_A Σ_i ‖vec(Q_k⁽ⁱ⁾) − vec(I) − A φ_k(θ⁽ⁱ⁾)‖² + ridge·‖A‖².
+
+    **What it needs:** the same person in many poses, registered to the template (SCAPE used
+    about 70 poses of one person). No free dataset has that; from posed bodies springjax makes
+    itself, the learner recovers the pose-dependent part of that poser (see
+    ``benchmarks/pose.py``). With none given, use ``None`` for the correctives: Q = I.
+
+    Args:
+        skeleton, template: of the template. rest: (V, 3) the body in the template's pose.
+        meshes: (N, V, 3) the same body posed; poses: (N, 17, 3) their poses.
+        ridge: the penalty on the coefficients (features are radians).
+    """
+    rest = jnp.asarray(rest)
+    meshes = jnp.asarray(meshes, rest.dtype)
+    poses = jnp.asarray(poses, rest.dtype)
+    if meshes.ndim != 3 or poses.shape != (meshes.shape[0], N_POSE_ROWS, 3):
+        raise ValueError(
+            f"meshes (N, V, 3) and poses (N, {N_POSE_ROWS}, 3) must match, got {meshes.shape}, {poses.shape}"
+        )
+    joints = skeleton.joints(rest)
+    s_inv = jnp.linalg.inv(deformation_matrices(template, rest, check=False))
+    d = deformation_matrices(template, meshes, check=False)  # (N, F, 3, 3)
+    r = jax.vmap(lambda p: _rotations(skeleton, template, p, joints))(poses)
+    q = s_inv @ jnp.swapaxes(r, -1, -2) @ d - jnp.eye(3, dtype=rest.dtype)  # (N, F, 3, 3)
+    rows = _adjacent_rows(skeleton)[np.asarray(template.face_parts)]
+    zero = PoseCorrectives(np.zeros((len(rows), 9, 3 * MAX_ADJACENT + 1)), rows)
+    phi = zero.features(poses)  # (N, F, R)
+    gram = jnp.einsum("nfr,nfs->frs", phi, phi) + ridge * jnp.eye(phi.shape[-1], dtype=phi.dtype)
+    rhs = jnp.einsum("nfr,nfc->frc", phi, q.reshape(*q.shape[:-2], 9))
+    coef = jnp.linalg.solve(gram, rhs)  # (F, R, 9)
+    return PoseCorrectives(np.asarray(jnp.swapaxes(coef, -1, -2)), rows)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import springjax as sj
+from springjax import deformation
 from springjax import pose as P
 from springjax.deformation import solver_for
 from springjax.skeleton import PARENT, load_skeleton, rig_joints
@@ -163,8 +164,9 @@ def test_model_generate_with_a_pose(small_model):
         small_model.generate(f, pose=jnp.zeros((16, 3), rest.dtype))
     with pytest.raises(ValueError, match="poser"):
         small_model.generate(f, pose=pose, poser="smpl")
-    # The SCAPE poser, batched.
-    both = small_model.generate(fs, pose=poses, poser="scape")
+    # The SCAPE poser, batched and under jit (its solver is first set up inside the trace).
+    deformation._cached_solver.cache_clear()
+    both = jax.jit(lambda a, p: small_model.generate(a, pose=p, poser="scape"))(fs, poses)
     assert both.shape == (2, 13380, 3) and bool(jnp.isfinite(both).all())
 
 
@@ -192,3 +194,28 @@ def test_the_scape_poser_turns_each_part_and_glues_the_joints(skeleton, template
     eps = 1e-6
     fd = (f(theta + eps * direction) - f(theta - eps * direction)) / (2 * eps)
     assert float(tangent) == pytest.approx(float(fd), rel=1e-6)
+
+
+def test_pose_correctives_learnt_from_posed_bodies_explain_held_out_poses(skeleton, template, bodies):
+    solver = solver_for(template)
+    v = jnp.asarray(bodies[0])
+    rng = np.random.default_rng(9)
+    poses = np.zeros((16, 17, 3))
+    poses[:, :16] = rng.normal(scale=0.3, size=(16, 16, 3))
+    poses[:, 3] = 0
+    poses = jnp.asarray(poses)
+    # Bodies posed by skinning: their pose-dependent deformation is what the learner must find.
+    meshes = jax.vmap(lambda p: P.lbs(skeleton, v, p))(poses)
+    q = P.learn_pose_correctives(skeleton, template, v, meshes[:12], poses[:12])
+    assert q.coefficients.shape == (template.n_faces, 9, 3 * P.MAX_ADJACENT + 1)
+    none = P.PoseCorrectives(np.zeros_like(q.coefficients), q.rows)
+    np.testing.assert_allclose(none(poses[0]), np.broadcast_to(np.eye(3), (template.n_faces, 3, 3)))
+
+    def error(p, y, c):
+        return float(jnp.linalg.norm(P.scape(skeleton, template, solver, v, p, correctives=c) - y, axis=1).mean())
+
+    plain = np.mean([error(p, y, None) for p, y in zip(poses[12:], meshes[12:], strict=True)])
+    learnt = np.mean([error(p, y, q) for p, y in zip(poses[12:], meshes[12:], strict=True)])
+    assert learnt < 0.4 * plain, (plain, learnt)
+    with pytest.raises(ValueError, match="must match"):
+        P.learn_pose_correctives(skeleton, template, v, meshes[:3], poses[:2])
