@@ -219,3 +219,23 @@ def test_pose_correctives_learnt_from_posed_bodies_explain_held_out_poses(skelet
     assert learnt < 0.4 * plain, (plain, learnt)
     with pytest.raises(ValueError, match="must match"):
         P.learn_pose_correctives(skeleton, template, v, meshes[:3], poses[:2])
+
+
+def test_both_posers_are_differentiable_in_the_body(skeleton, template, bodies):
+    # generate is linear in f, so with these the posed body's derivative in f is checked too.
+    solver = solver_for(template)
+    v = jnp.asarray(bodies[1])
+    theta = jnp.asarray(P.example_pose("wave", template.part_names))
+    direction = jnp.asarray(np.random.default_rng(10).normal(scale=1e-2, size=v.shape))
+    for poser in (
+        lambda x: P.lbs(skeleton, x, theta),
+        lambda x: P.scape(skeleton, template, solver, x, theta),
+    ):
+
+        def f(x, poser=poser):
+            return jnp.sum(poser(x)[::89] ** 2)
+
+        _, tangent = jax.jvp(f, (v,), (direction,))
+        eps = 1e-6
+        fd = (f(v + eps * direction) - f(v - eps * direction)) / (2 * eps)
+        assert float(tangent) == pytest.approx(float(fd), rel=1e-6)
