@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import trimesh
+from _timing import warm_time
 
 import springjax as sj
 from springjax import measure_plan as plan
@@ -168,14 +169,6 @@ def robustness(n):
     return {"bodies": n, "undefined": undefined, "names": sorted(m.undefined)}
 
 
-def _time(fn, reps):
-    jax.block_until_ready(fn())
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        jax.block_until_ready(fn())
-    return (time.perf_counter() - t0) / reps
-
-
 def speed(t, n):
     pop = sample_population(min(n, 256), seed=1).vertices.astype(np.float32)
     bodies = np.concatenate([pop] * (-(-n // len(pop))))[:n]
@@ -186,13 +179,13 @@ def speed(t, n):
     names = measurer.names
     one = measurer._ones["both"]
     d = jnp.float32(1000.0)
-    single = _time(lambda: measurer(bodies[0]), 20)
-    batched = _time(lambda: measurer(bodies), 2) / n
+    single = warm_time(lambda: measurer(bodies[0]), 20)
+    batched = warm_time(lambda: measurer(bodies), 2) / n
     grad_one = jax.jit(jax.grad(lambda v: jnp.sum(one(v, d))))
-    single_grad = _time(lambda: grad_one(jnp.asarray(bodies[0])), 10)
+    single_grad = warm_time(lambda: grad_one(jnp.asarray(bodies[0])), 10)
     grad_many = jax.jit(lambda vs: jax.lax.map(grad_one, vs, batch_size=8))
     chunk = jnp.asarray(bodies[:64])
-    batched_grad = _time(lambda: grad_many(chunk), 2) / 64
+    batched_grad = warm_time(lambda: grad_many(chunk), 2) / 64
     t0 = time.perf_counter()
     for v in bodies[:5].astype(np.float64):
         _reference_all(v, t)

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
+from _timing import warm_time
 
 import springjax as sj
 from springjax import pose as posing
@@ -35,14 +36,6 @@ from springjax.render import render_views
 from springjax.skeleton import load_skeleton
 
 matplotlib.use("Agg")
-
-
-def _time(fn, reps):
-    jax.block_until_ready(fn())
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        jax.block_until_ready(fn())
-    return (time.perf_counter() - t0) / reps
 
 
 def _volume(v, f):
@@ -87,18 +80,18 @@ def speed(model, n):
     ps = jnp.asarray(rng.normal(scale=0.3, size=(n, 17, 3)), jnp.float32)
     gen = jax.jit(lambda f: model.generate(f))
     out = {
-        "generate_ms": 1000 * _time(lambda: gen(f1), 50),
-        "generate_batched_ms": 1000 * _time(lambda: gen(fs), 3) / n,
+        "generate_ms": 1000 * warm_time(lambda: gen(f1), 50),
+        "generate_batched_ms": 1000 * warm_time(lambda: gen(fs), 3) / n,
     }
     for poser in ("lbs", "scape"):
         posed = jax.jit(lambda f, p, poser=poser: model.generate(f, pose=p, poser=poser))
-        out[f"{poser}_ms"] = 1000 * _time(lambda posed=posed: posed(f1, p1), 20)
-        out[f"{poser}_batched_ms"] = 1000 * _time(lambda posed=posed: posed(fs, ps), 2) / n
+        out[f"{poser}_ms"] = 1000 * warm_time(lambda posed=posed: posed(f1, p1), 20)
+        out[f"{poser}_batched_ms"] = 1000 * warm_time(lambda posed=posed: posed(fs, ps), 2) / n
         out[f"{poser}_ratio_single"] = out[f"{poser}_ms"] / out["generate_ms"]
         out[f"{poser}_ratio_batched"] = out[f"{poser}_batched_ms"] / out["generate_batched_ms"]
     unpose = jax.jit(lambda v, p: model.unpose(v, p))
     v1 = model.generate(f1, pose=p1)
-    out["unpose_ms"] = 1000 * _time(lambda: unpose(v1, p1), 10)
+    out["unpose_ms"] = 1000 * warm_time(lambda: unpose(v1, p1), 10)
     out["n"] = n
     return out
 

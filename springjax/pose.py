@@ -128,15 +128,18 @@ def forward_kinematics(
     a: list = [None] * 16
     b: list = [None] * 16
     for k in skeleton.order:
-        r, j = rot[..., k, :, :], joints[..., k, :]
-        local_b = j - jnp.einsum("...ij,...j->...i", r, j)  # T(j) R T(−j): x ↦ R x + (j − R j)
-        p = int(skeleton.parents[k])
-        if p < 0:
-            a[k], b[k] = r, local_b + pose[..., 16, :]
-        else:
-            a[k] = a[p] @ r
-            b[k] = jnp.einsum("...ij,...j->...i", a[p], local_b) + b[p]
+        a[k], b[k] = _part_motion(skeleton, k, rot, joints[..., k, :], pose[..., 16, :], a, b)
     return jnp.stack(a, axis=-3), jnp.stack(b, axis=-2)
+
+
+def _part_motion(skeleton: Skeleton, k: int, rot, joint, translation, a: list, b: list):
+    """(A_k, b_k) of part k from its rotation, rest joint and its parent's (A, b) already in ``a``, ``b``."""
+    r = rot[..., k, :, :]
+    local_b = joint - jnp.einsum("...ij,...j->...i", r, joint)  # T(j) R T(−j): x ↦ R x + (j − R j)
+    p = int(skeleton.parents[k])
+    if p < 0:
+        return r, local_b + translation
+    return a[p] @ r, jnp.einsum("...ij,...j->...i", a[p], local_b) + b[p]
 
 
 def _blended(skeleton: Skeleton, pose, joints, dtype, rows=None):
@@ -201,8 +204,8 @@ def unpose(
     regressed joints), found by ``iterations`` Newton steps J ← J − (∂F/∂J)⁻¹ F(J) (a 48 × 48
     Jacobian by forward differentiation, on the regressor's vertices only) from the posed
     body's joints carried back through their parents' motions (a joint moves with its parent:
-    j'_k = G_parent(k)(j_k)). Newton converges quadratically from that start: 4 steps reach
-    float64 round-off for poses of half a radian per joint.
+    j'_k = G_parent(k)(j_k)). Newton converges quadratically from that start: the default 4
+    steps bring random poses of 0.4 rad per joint back to 1e-6 m (``tests/test_pose.py``).
     """
     v = jnp.asarray(vertices)
     pose = jnp.asarray(pose, dtype=v.dtype)
@@ -251,13 +254,7 @@ def _carried_back(skeleton: Skeleton, posed, pose):
             rest[k] = posed[..., k, :] - pose[..., 16, :]
         else:
             rest[k] = jnp.linalg.solve(a[p], (posed[..., k, :] - b[p])[..., None])[..., 0]
-        r, j = rot[..., k, :, :], rest[k]
-        local_b = j - jnp.einsum("...ij,...j->...i", r, j)
-        if p < 0:
-            a[k], b[k] = r, local_b + pose[..., 16, :]
-        else:
-            a[k] = a[p] @ r
-            b[k] = jnp.einsum("...ij,...j->...i", a[p], local_b) + b[p]
+        a[k], b[k] = _part_motion(skeleton, k, rot, rest[k], pose[..., 16, :], a, b)
     return jnp.stack(rest, axis=-2)
 
 
