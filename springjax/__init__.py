@@ -42,6 +42,8 @@ _EXPORTS = {
     "RegistrationSettings": "registration",
     "register": "registration",
     "register_many": "batch",
+    "sample_standing_poses": "pose_sampling",
+    "ScanSettings": "scans",
     "Scan": "scans",
     "read_scan": "scans",
     "simulate_scan": "scans",

@@ -45,14 +45,21 @@ def register_many(
     settings: RegistrationSettings | None = None,
     units: str | None = None,
     suffix: str = ".obj",
+    write: str = "posed",
+    up=None,
+    forward=None,
     retry_failed: bool = False,
     on_progress: Callable[[int, int, str], None] | None = None,
 ) -> list[Path]:
     """Register every scan (a folder's ``*.ply``/``*.obj``, or a list of files) into ``out_dir``.
 
     Each scan gives ``out_dir/NAME{suffix}`` (the mesh) and ``NAME.registration.json``
-    (success, message, stats), with ``NAME`` from :func:`output_names`, so that every scan has
-    its own outputs. Both are written atomically, the JSON last: a scan whose JSON and mesh
+    (success, message, pose, stats), with ``NAME`` from :func:`output_names`, so that every scan
+    has its own outputs. ``write`` picks the mesh: ``"posed"`` (the registered body as the scan
+    stands), ``"rest"`` (un-posed into the template's pose and frame, for training a shape model
+    from scans in different poses) or ``"both"`` (the rest body as ``NAME.rest{suffix}`` beside
+    it). ``up`` and ``forward`` are passed to :func:`~springjax.register` for every scan.
+    Both are written atomically, the JSON last: a scan whose JSON and mesh
     exist is skipped, so an interrupted run resumes where it stopped. A scan that fails to load
     or register, for whatever reason (a damaged file or sidecar, bad values), is recorded in
     its JSON (``success: false`` and the error) and the run goes on; an interruption (Ctrl-C)
@@ -73,6 +80,8 @@ def register_many(
         paths = [Path(p) for p in scans]
     if not paths:
         raise ValueError("no scans to register")
+    if write not in ("posed", "rest", "both"):
+        raise ValueError(f"write must be 'posed', 'rest' or 'both', got {write!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -90,22 +99,30 @@ def register_many(
                 on_progress(i + 1, len(paths), f"{path.name}: {status}")
             continue
         try:
-            res = register(template, path, model=model, settings=settings, units=units)
+            res = register(template, path, model=model, settings=settings, units=units, up=up, forward=forward)
         except Exception as err:  # a broken scan is recorded, whatever broke, and the run goes on
             mesh_path.unlink(missing_ok=True)  # no mesh of an earlier try stands for this failure
             record = {"scan": str(path), "success": False, "message": f"{type(err).__name__}: {err}"}
         else:
-            write_mesh(mesh_path, res.vertices, template.faces)
+            rest_path = out / (name + ".rest" + suffix)
+            if write == "both":
+                write_mesh(rest_path, res.rest_vertices, template.faces)
+            # the main mesh last: its presence (with the JSON) marks the scan done
+            write_mesh(mesh_path, res.rest_vertices if write == "rest" else res.vertices, template.faces)
             written.append(mesh_path)
             record = {
                 "scan": str(path),
                 "mesh": str(mesh_path),
+                "written": write,
                 "success": res.success,
                 "message": res.message,
                 "seconds": res.seconds,
                 "mean_residual_m": float(res.residuals.mean()),
+                "pose": res.pose.tolist(),
                 "stats": res.stats,
             }
+            if write == "both":
+                record["rest_mesh"] = str(rest_path)
         atomic_write_bytes(log_path, json.dumps(record, indent=1).encode())
         if on_progress:
             on_progress(i + 1, len(paths), f"{path.name}: {'ok' if record['success'] else record['message']}")

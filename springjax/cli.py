@@ -381,11 +381,17 @@ def register(
     ] = None,
     no_model: Annotated[bool, typer.Option("--no-model", help="Free-form rounds from the template only.")] = False,
     units: Annotated[str | None, typer.Option(help="The scan's units if not metres: mm or cm.")] = None,
+    up: Annotated[str | None, typer.Option(help="The scan's up axis if known: x, y, z or -x, -y, -z.")] = None,
+    forward: Annotated[str | None, typer.Option(help="The way the body faces if known: x, y, z or signed.")] = None,
+    write: Annotated[
+        str, typer.Option(help="posed (as the scan stands), rest (in the template's pose) or both (NAME.rest.EXT too).")
+    ] = "posed",
     retry_failed: Annotated[
         bool, typer.Option("--retry-failed", help="For a folder: register again the scans an earlier run failed on.")
     ] = False,
 ) -> None:
-    """Register the template to a raw scan (or every scan in a folder, resumably)."""
+    """Register the template to a raw scan (or every scan in a folder, resumably), with or without markers,
+    in any pose and orientation."""
     import json
 
     import numpy as np
@@ -413,12 +419,21 @@ def register(
             def show(i: int, n: int, msg: str) -> None:
                 bar.update(task, completed=i, total=n, description=msg)
 
-            paths = register_many(t, scan, out, model=model, units=units, retry_failed=retry_failed, on_progress=show)
+            paths = register_many(
+                t, scan, out, model=model, units=units, up=up, forward=forward, write=write,
+                retry_failed=retry_failed, on_progress=show,
+            )  # fmt: skip
         failed = [p.name for p in sorted(out.glob("*.registration.json")) if not json.loads(p.read_text())["success"]]
         typer.echo(f"{len(paths)} meshes in {out}" + (f"; failed: {', '.join(failed)}" if failed else ""))
         return
-    res = register_scan(t, scan, model=model, units=units, on_progress=_say)
-    meshfiles.write_mesh(out, res.vertices, t.faces)
+    if write not in ("posed", "rest", "both"):
+        _fail(f"--write must be posed, rest or both, got {write!r}")
+    res = register_scan(t, scan, model=model, units=units, up=up, forward=forward, on_progress=_say)
+    if write == "both":
+        rest_out = out.with_name(out.stem + ".rest" + out.suffix)
+        meshfiles.write_mesh(rest_out, res.rest_vertices, t.faces)
+        typer.echo(f"wrote {rest_out}: the body in the template's pose")
+    meshfiles.write_mesh(out, res.rest_vertices if write == "rest" else res.vertices, t.faces)
     fit = res.residuals[res.data_driven] * (1000 if units is None else 1)
     typer.echo(
         f"wrote {out} in {res.seconds:.1f} s: {res.data_driven.mean():.0%} of the vertices on data, "

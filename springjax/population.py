@@ -256,10 +256,16 @@ class BodyGenerator:
         if self._dense is None:
             self._dense = self.targets.toarray()
         out = np.empty((len(w), self.template.n_vertices, 3), dtype=np.float32)
+        base = self.base.astype(np.float32)
         for s in range(0, len(w), chunk):
             wc = w[s : s + chunk]
-            used = np.flatnonzero(np.abs(wc).sum(axis=0) > 0)
-            flat = wc[:, used] @ self._dense[used] + self.base.astype(np.float32)
+            # Each body by itself (its own targets, in a fixed order): a body's vertices are then
+            # the same bits whichever batch it is drawn in; a batched product is not (BLAS sums
+            # in an order that depends on the batch's shape and on the targets any body uses).
+            flat = np.empty((len(wc), base.size), dtype=np.float32)
+            for i, row in enumerate(wc):
+                used = np.flatnonzero(row)
+                flat[i] = row[used] @ self._dense[used] + base
             v = flat.reshape(len(wc), -1, 3)
             v[..., 1] -= v[..., 1].min(axis=1, keepdims=True)
             out[s : s + chunk] = v

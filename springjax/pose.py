@@ -28,7 +28,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Int
 
 from ._typing import AnyArray
 from .deformation import PoissonSolver, deformation_matrices
@@ -146,8 +146,8 @@ def _blended(skeleton: Skeleton, pose, joints, dtype, rows=None):
     """Per-vertex blended motion M (…, V, 3, 4) = W [A | b] (of the vertices ``rows`` only, if given)."""
     a, b = forward_kinematics(skeleton, pose, joints)
     motion = jnp.concatenate([a, b[..., None]], axis=-1).reshape(*a.shape[:-2], 12)  # (…, 16, 12)
-    weights = skeleton.skin_weights if rows is None else skeleton.skin_weights[rows]
-    w = jnp.asarray(weights, dtype=motion.dtype)
+    w = jnp.asarray(skeleton.skin_weights, dtype=motion.dtype)
+    w = w if rows is None else w[jnp.asarray(rows)]  # rows may be traced
     # One product with the (V, 16) weights, not a broadcast copy of them per body.
     return jnp.einsum("vk,...kc->...vc", w, motion).reshape(*motion.shape[:-2], w.shape[0], 3, 4)
 
@@ -157,6 +157,7 @@ def lbs(
     vertices: Float[AnyArray, "*batch V 3"],
     pose: Float[AnyArray, "*batch 17 3"],
     joints: Float[AnyArray, "*batch 16 3"] | None = None,
+    rows: Int[AnyArray, " R"] | None = None,
 ) -> Float[Array, "*batch V 3"]:
     """Posed vertices (…, V, 3) of rest bodies (…, V, 3) by linear blend skinning.
 
@@ -165,6 +166,8 @@ def lbs(
         vertices: rest bodies in the template's pose.
         pose: (…, 17, 3) pose parameters (module docstring).
         joints: the rest joints; by default ``skeleton.joints(vertices)``.
+        rows: pose only these template vertices; ``vertices`` then holds just those rows, in
+            this order, and ``joints`` must be given (they need the whole body).
 
     Example:
         >>> from springjax.skeleton import load_skeleton
@@ -178,14 +181,16 @@ def lbs(
     """
     v = jnp.asarray(vertices)
     pose = jnp.asarray(pose, dtype=v.dtype)
+    if rows is not None and joints is None:
+        raise ValueError("lbs(..., rows=...) needs the rest joints: pass joints=skeleton.joints(whole_body)")
     joints = skeleton.joints(v) if joints is None else joints
     if v.ndim > 2 or pose.ndim > 2:
         # A few bodies at a time, so each one's (V, 12) blended motions stay in cache.
         lead = jnp.broadcast_shapes(v.shape[:-2], pose.shape[:-2], joints.shape[:-2])
         flat = [jnp.broadcast_to(x, (*lead, *x.shape[-2:])).reshape(-1, *x.shape[-2:]) for x in (v, pose, joints)]
-        out = jax.lax.map(lambda a: lbs(skeleton, *a), tuple(flat), batch_size=LBS_CHUNK)
+        out = jax.lax.map(lambda a: lbs(skeleton, a[0], a[1], a[2], rows), tuple(flat), batch_size=LBS_CHUNK)
         return out.reshape(*lead, *v.shape[-2:])
-    m = _blended(skeleton, pose, joints, v.dtype)
+    m = _blended(skeleton, pose, joints, v.dtype, rows)
     # Elementwise (one fused loop), not a batch of 3 × 3 products.
     return m[..., 0] * v[..., 0:1] + m[..., 1] * v[..., 1:2] + m[..., 2] * v[..., 2:3] + m[..., 3]
 

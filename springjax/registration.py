@@ -3,20 +3,28 @@
 :func:`register` warps the template onto a scan in three stages, all in the template's frame
 (the scan is moved there by the first stage and the result moved back):
 
-1. **Rigid alignment from markers.** Scan markers named like template landmarks give the
-   least-squares rotation and translation (Umeyama 1991; with scale when no shape model is
-   used). Without markers: centroids, height and a few rigid ICP steps.
-2. **Coarse fit of the learned shape model** (beyond the paper; when ``model`` is given).
-   The PCA of the deformation matrices collapses to vertices y(β) = β B + c
-   (:class:`~springjax.SpringModel`), so ICP rounds solve, by Gauss–Newton with optimistix,
+1. **Rigid alignment.** Scan markers named like template landmarks, three or more, give the
+   least-squares rotation and translation (Umeyama 1991; with scale on the paper's route, no
+   model and no pose). Without markers, the scan is oriented from its points: up axis and
+   facing from its principal axes, the signs by the trimmed chamfer distance to the model's
+   mean body (:func:`springjax.registration_pose.orient`), or as given by ``up=``/``forward=``.
+2. **Pose and shape** (beyond the paper). The model body, its whitened PCA coefficients z
+   with a pose θ (:mod:`springjax.pose`, linear blend skinning with the joints regressed from
+   the shaped body), is fitted in ICP iterations by Gauss–Newton with optimistix, closest
+   points in both directions (model → scan and scan → model), trunk first, shape after pose
+   (:func:`springjax.registration_pose.fit_pose_shape`). Real scans come in their own pose;
+   this is what puts the template's arms where the scan's are before any free-form round.
+   Without a model the template's pose and scale are fitted the same way. With
+   ``fit_pose=False`` the older shape-only fit runs instead: the PCA collapses to vertices
+   y(β) = β B + c (:class:`~springjax.SpringModel`), and ICP rounds solve
 
        min_{β, ω, t}  Σ_i w_i [ (n_iᵀ(x_i − c_i))² + λ_pt ‖x_i − c_i‖² ] + δ Σ_m ‖x_m − p_m‖²
                       + λ_β ‖β / σ_β‖²,     x_i = R(ω)(y_i(β) − o) + o + t,
 
    with c_i, n_i the closest scan surface point and normal of vertex i, p_m the markers and
-   σ_β the training population's PCA spread. This puts vertices where the population says
-   they belong, which is what keeps correspondence right where the data cannot (holes,
-   hands, sliding along the surface).
+   σ_β the training population's PCA spread. Either way the population says where vertices
+   belong, which is what keeps correspondence right where the data cannot (holes, hands,
+   sliding along the surface).
 3. **Free-form rounds** (Allen et al. 2003 with Sumner–Popović-style terms). Each vertex i
    of the coarse body v⁰ gets an affine transform T_i = [I | 0] + D_i (3 × 4) acting on
    ṽ_i = [v⁰_i − o; 1], x_i = v⁰_i + D_i ṽ_i, and each round minimises
@@ -33,6 +41,14 @@
    12 × 12 block-Jacobi preconditioner: 12 unknowns per vertex (160k) are too many for a
    dense solve, and after stage 2 the corrections are small and smooth, so a few dozen CG
    steps per round suffice (``cg_max_steps``). A sparse direct factorisation was not tried.
+
+After stage 3 the body is un-posed (:func:`springjax.pose.unpose`) into the template's pose:
+``rest_vertices``, standing on the floor, what trains a shape model from scans taken in
+different poses.
+
+**Mesh scans** are welded (coincident vertices merged) before their hole boundaries are read,
+faces with a repeated corner are dropped, and a sparse mesh gets points sampled on its faces,
+so that an unwelded, degenerate-faced or 12,500-vertex mesh registers like a dense one.
 
 **Data weights** w_i are 0 (the vertex follows E_S and E_I) when the closest scan point is
 farther than ``max_distance``, when the normals disagree by more than ``max_normal_angle``,
@@ -56,13 +72,18 @@ import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
+import trimesh
 from jaxtyping import Float
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from . import mesh
 from ._typing import AnyArray
 from .errors import SolveError
+from .pose import N_POSE_ROWS, rodrigues, unpose
+from .registration_pose import fit_pose_shape, orient
 from .scans import Scan, read_scan
+from .skeleton import skeleton_for
 from .template import Template
 from .units import length_factor
 
@@ -80,7 +101,11 @@ class RegistrationSettings:
         point_weight: λ_pt, point-to-point relative to point-to-plane in E_C.
         marker_weight: δ, per marker in stage 3.
         coarse_marker_weight: δ in stage 2 (which starts from the markers alone).
-        prior_weight: λ_β, the shape-model prior in stage 2.
+        prior_weight: λ_β, the shape-model prior in stage 2 without the pose.
+        pose_iterations: ICP iterations of stage 2 with the pose
+            (:func:`springjax.registration_pose.fit_pose_shape`).
+        pose_shape_prior, pose_prior: λ_z and λ_θ of that fit (its data terms are means, so
+            these are per squared metre of mean residual).
         coarse_iterations: ICP iterations of stage 2 (after one fit to the markers alone).
             Stage 2 uses data everywhere, hands included: the model is global, and the
             robust cut-off drops what a scan lacks.
@@ -104,6 +129,9 @@ class RegistrationSettings:
     marker_weight: float = 0.05
     coarse_marker_weight: float = 1.0
     prior_weight: float = 1e-6
+    pose_iterations: int = 20
+    pose_shape_prior: float = 1e-7
+    pose_prior: float = 1e-6
     coarse_iterations: int = 6
     coarse_vertices: int = 6000
     max_distance: float = 0.05
@@ -124,7 +152,8 @@ class RegistrationSettings:
         return cls(**{**base, **changes})
 
     def __post_init__(self):
-        for name in ("identity_weight", "point_weight", "marker_weight", "prior_weight", "translation_weight"):
+        for name in ("identity_weight", "point_weight", "marker_weight", "prior_weight", "translation_weight",
+                     "pose_shape_prior", "pose_prior"):  # fmt: skip
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if any(a <= 0 for a in self.stiffness):
@@ -137,7 +166,16 @@ class RegistrationSettings:
 
 @functools.partial(
     jax.tree_util.register_dataclass,
-    data_fields=["vertices", "residuals", "data_driven", "coarse_vertices", "rotation", "translation"],
+    data_fields=[
+        "vertices",
+        "residuals",
+        "data_driven",
+        "coarse_vertices",
+        "rotation",
+        "translation",
+        "pose",
+        "rest_vertices",
+    ],
     meta_fields=["scale", "success", "message", "stats", "seconds"],
 )
 @dataclasses.dataclass(frozen=True)
@@ -156,6 +194,12 @@ class RegistrationResult:
         coarse_vertices: (V, 3) the body after stages 1–2.
         rotation, translation, scale: stage 1: template frame → scan frame is
             ``scale * x @ rotation.T + translation``.
+        pose: (17, 3) the body's pose in the scan's frame (:mod:`springjax.pose`; the root's
+            rotation and the translation include stage 1's motion), metres; the joints' rows
+            are zero when the pose was not fitted.
+        rest_vertices: (V, 3) the registered body un-posed into the template's pose and frame
+            (metres): ``lbs(skeleton, rest_vertices, pose)`` is ``vertices`` (in metres). This
+            is what trains a shape model from scans taken in different poses.
         success: the registration found the scan's surface for most of the body.
         message: why ``success`` is false (empty when it is true).
         stats: per stage and round: data fraction, mean residual, solver steps, seconds.
@@ -168,6 +212,8 @@ class RegistrationResult:
     coarse_vertices: np.ndarray
     rotation: np.ndarray
     translation: np.ndarray
+    pose: np.ndarray
+    rest_vertices: np.ndarray
     scale: float
     success: bool
     message: str
@@ -479,13 +525,40 @@ def _free_solve(d, a: _FreeTerms, degree, rtol, max_steps):
 # ---- the driver ------------------------------------------------------------------------------
 
 
-def _as_scan(scan) -> Scan:
+def _as_scan(scan, normals=None) -> Scan:
+    """A :class:`Scan` from what a user has: a Scan, a file path, a ``trimesh.Trimesh`` or
+    ``trimesh.PointCloud``, or (P, 3) points (with ``normals`` (P, 3) if known)."""
     if isinstance(scan, Scan):
-        return scan
-    if isinstance(scan, str | os.PathLike):
-        return read_scan(scan)
-    points = np.asarray(scan)
-    return Scan(points=points, normals=np.zeros_like(points, dtype=np.float32), faces=None, markers={})
+        out = scan
+    elif isinstance(scan, str | os.PathLike):
+        out = read_scan(scan)
+    elif isinstance(scan, trimesh.Trimesh):
+        v = np.asarray(scan.vertices, dtype=np.float32)
+        faces = np.asarray(scan.faces, dtype=np.int32) if len(scan.faces) else None
+        n = np.asarray(scan.vertex_normals, dtype=np.float32) if faces is not None else np.zeros_like(v)
+        out = Scan(points=v, normals=n, faces=faces, markers={})
+    elif isinstance(scan, trimesh.PointCloud):
+        v = np.asarray(scan.vertices, dtype=np.float32)
+        out = Scan(points=v, normals=np.zeros_like(v), faces=None, markers={})
+    elif isinstance(scan, trimesh.Scene):
+        raise ValueError("the scan is a trimesh.Scene of several geometries; pass one mesh (scene.to_geometry())")
+    else:
+        try:
+            points = np.asarray(scan, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            raise ValueError(
+                f"cannot read a scan from a {type(scan).__name__}: pass a Scan, a file path, a trimesh.Trimesh "
+                "or PointCloud, or (P, 3) points"
+            ) from err
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"scan points must have shape (P, 3), got {points.shape} from a {type(scan).__name__}")
+        out = Scan(points=points, normals=np.zeros_like(points, dtype=np.float32), faces=None, markers={})
+    if normals is not None:
+        n = np.asarray(normals, dtype=np.float32)
+        if n.shape != np.shape(out.points):
+            raise ValueError(f"normals must have the points' shape {np.shape(out.points)}, got {n.shape}")
+        out = dataclasses.replace(out, normals=n)
+    return out
 
 
 def _check_markers(template: Template, markers: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -504,12 +577,16 @@ def _check_markers(template: Template, markers: Mapping[str, np.ndarray]) -> dic
 
 def register(
     template: Template,
-    scan: Scan | str | os.PathLike | Float[AnyArray, "P 3"],
+    scan,
     *,
     markers: Mapping[str, np.ndarray] | None = None,
     model=None,
     settings: RegistrationSettings | None = None,
     units: str | None = None,
+    up=None,
+    forward=None,
+    normals: Float[AnyArray, "P 3"] | None = None,
+    fit_pose: bool | None = None,
     on_progress: Callable[[str], None] | None = None,
     throw: bool = False,
 ) -> RegistrationResult:
@@ -517,21 +594,39 @@ def register(
 
     Args:
         template: the template (:func:`springjax.load_template`).
-        scan: a :class:`~springjax.Scan`, a scan file (PLY/OBJ, with sidecars), or (P, 3) points.
-        markers: landmark name -> scan position; defaults to the scan's own markers.
+        scan: a :class:`~springjax.Scan`, a scan file (PLY/OBJ, with sidecars), a
+            ``trimesh.Trimesh`` or ``trimesh.PointCloud``, or (P, 3) points.
+        markers: landmark name -> scan position; defaults to the scan's own markers. Three or
+            more place the template by them; with fewer the scan is oriented from its points
+            (:func:`springjax.registration_pose.orient`).
         model: a :class:`~springjax.SpringModel` for the coarse shape fit (stage 2); without
-            one the free-form rounds start from the marker-aligned template.
+            one the template's pose and scale are fitted, then the free-form rounds.
         settings: :class:`RegistrationSettings` (default: ``RegistrationSettings()`` with a
             model, :meth:`RegistrationSettings.without_model` without).
         units: the scan's units when not metres (``"mm"``, ``"cm"``); a scan that looks like
             millimetres is an error unless this is given.
+        up, forward: the scan's up axis and the body's facing, if known (``"z"``, ``"-y"`` or a
+            3-vector in the scan's frame); found from the points otherwise. Used without markers.
+        normals: (P, 3) normals of ``scan`` given as points (estimated when absent).
+        fit_pose: fit the pose with the shape (stage 2); ``False`` keeps the template's pose
+            (the shape-only coarse fit, for scans known to stand in it). By default: with a
+            model and three or more markers, the shape-only fit runs first and the pose is
+            fitted only if that leaves more than 3% of the scan over 3 cm from the body; with
+            a model and no markers, always; on the paper's route (no model, with markers),
+            never: the free-form rounds go from the marker-aligned template.
         on_progress: called with a short message per stage and round.
         throw: raise :class:`springjax.SolveError` when the registration does not succeed, as
             optimistix's ``throw=True`` does. By default the result says so instead
             (``success`` and ``message``).
 
     Returns:
-        A :class:`RegistrationResult` in the scan's frame (metres).
+        A :class:`RegistrationResult` in the scan's frame (metres), with the pose and the
+        un-posed body.
+
+    Raises:
+        ValueError: on input that is not a body scan in a way that can be told before fitting:
+            bad shapes, NaN, too few points, wrong units, unknown markers, a scan with no
+            dominant axis to stand on.
 
     Example::
 
@@ -542,7 +637,7 @@ def register(
     if settings is None:
         settings = RegistrationSettings() if model is not None else RegistrationSettings.without_model()
     say = on_progress or (lambda msg: None)
-    scan = _as_scan(scan)
+    scan = _as_scan(scan, normals)
     points, unit_scale = _check_points(np.asarray(scan.points), units)
     markers = _check_markers(template, scan.markers if markers is None else markers)
     markers = {k: p * unit_scale for k, p in markers.items()}
@@ -552,23 +647,63 @@ def register(
     eligible = np.ones(template.n_vertices, dtype=bool)
     for region in settings.data_free_regions:
         eligible[template.regions[region]] = False
+    skeleton = skeleton_for(template)
+    space = _shape_space(template, model)
+    auto_pose = fit_pose is None
+    if fit_pose is None:
+        fit_pose = model is not None or len(markers) < 3
 
     # Stage 1: rigid (or similarity) alignment, template frame -> scan frame.
-    s, r, tr = _align(template, points, markers, with_scale=model is None)
+    stats: list[dict] = []
+    if len(markers) >= 3:
+        s, r, tr = _align(template, points, markers, with_scale=model is None and not fit_pose)
+    else:
+        markers = {}  # one or two markers cannot place a body; the points can
+        to = time.perf_counter()
+        rot, shift, info = orient(points, space[1].reshape(-1, 3)[::3], up=up, forward=forward)
+        s, r, tr = 1.0, rot.T, -rot.T @ shift
+        stats.append({"stage": "orient", **info, "seconds": time.perf_counter() - to})
     inv = lambda p: ((p - tr) @ r) / s  # noqa: E731 - scan frame -> template frame
     local, scan_stats = _prepare_scan(template, inv(points), scan, r, settings)
-    stats: list[dict] = [scan_stats]
+    stats.insert(0, scan_stats)
     marker_names = sorted(markers)
     marker_idx = np.array([template.landmarks[k] for k in marker_names], dtype=np.int32)
     marker_pos = np.stack([inv(markers[k]) for k in marker_names]) if markers else np.zeros((0, 3))
-    base = _rigid_icp(template, local, settings, eligible) if not markers else template.vertices.astype(np.float64)
     say("aligned")
 
-    # Stage 2: coarse fit of the shape model.
-    if model is not None:
+    # Stage 2: pose and shape (or shape alone) of the model, or the template's pose and scale.
+    pose = np.zeros((N_POSE_ROWS, 3))
+    if auto_pose and model is not None and len(markers) >= 3:
+        # Markers place a body standing in the template's pose so well that the shape alone
+        # fits it; the pose is fitted only when that leaves part of the scan unexplained.
         base, coarse_stats = _coarse_fit(template, model, local, marker_idx, marker_pos, settings)
+        coarse_stats["unexplained"] = _unexplained(local, base)
         stats.append(coarse_stats)
+        fit_pose = coarse_stats["unexplained"] > POSE_NEEDED_SHARE
+    if fit_pose:
+        signed = not scan_stats["estimated_normals"]
+        fit = fit_pose_shape(
+            template, skeleton, *space, local.points, local.normals, local.tree, marker_idx=marker_idx,
+            marker_pos=marker_pos, shape_prior=settings.pose_shape_prior if model is not None else 0.0,
+            pose_prior=settings.pose_prior, iterations=settings.pose_iterations,
+            max_normal_angle=settings.max_normal_angle, point_weight=settings.point_weight, signed_normals=signed,
+        )  # fmt: skip
+        base, pose = fit.vertices, fit.pose
+        stats.append(fit.stats)
+        if not signed:  # estimated normals were oriented by the rest template; now by the posed body
+            _, near = cKDTree(base).query(local.points, workers=-1)
+            flip = np.einsum("ij,ij->i", local.normals, mesh.vertex_normals(base, template.faces)[near]) < 0
+            local.normals[flip] *= -1
+        say("pose and shape fitted")
+    elif model is not None:
+        if not auto_pose:
+            base, coarse_stats = _coarse_fit(template, model, local, marker_idx, marker_pos, settings)
+            stats.append(coarse_stats)
         say("shape model fitted")
+    elif markers:
+        base = template.vertices.astype(np.float64)
+    else:
+        base = _rigid_icp(template, local, settings, eligible)
 
     # Stage 3: free-form rounds.
     x, free_stats = _free_form(template, base, local, marker_idx, marker_pos, settings, eligible, say)
@@ -577,6 +712,13 @@ def register(
     residuals, data, message = _diagnose(template, x, local, settings, eligible, s)
     if throw and message:
         raise SolveError(message)
+    tu = time.perf_counter()
+    rest = np.asarray(_unpose(skeleton, jnp.asarray(x, jnp.float32), jnp.asarray(pose, jnp.float32)), np.float64)
+    stats.append({"stage": "unpose", "seconds": time.perf_counter() - tu})
+    # Where a rest body stands is a convention (the pose's translation can carry it anywhere):
+    # on the floor (lowest vertex at y = 0), centred left to right, as the population's bodies.
+    shift = np.array([-rest[:, 0].mean(), -rest[:, 1].min(), 0.0])
+    rest, pose = rest + shift, pose - np.concatenate([np.zeros((16, 3)), shift[None]])
     to_scan = lambda p: s * p @ r.T + tr  # noqa: E731
     return RegistrationResult(
         vertices=to_scan(x) / unit_scale,
@@ -585,12 +727,39 @@ def register(
         coarse_vertices=to_scan(base) / unit_scale,
         rotation=r,
         translation=tr / unit_scale,
+        pose=_pose_in_scan_frame(skeleton, pose, rest, s, r, tr),
+        rest_vertices=s * rest,
         scale=s,
         success=not message,
         message=message,
         stats=stats,
         seconds=time.perf_counter() - t0,
     )
+
+
+_unpose = jax.jit(unpose, static_argnums=0)
+
+
+def _shape_space(template: Template, model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(basis (k, 3V), offset (3V,), std (k,)) of stage 2's bodies y(z) = (z σ) B + c: the
+    model's PCA, or without a model the template itself as one column, so z is its scale − 1."""
+    if model is not None:
+        return np.asarray(model.pca_basis), np.asarray(model.pca_offset), np.asarray(model.pca_std)
+    v = template.vertices.astype(np.float64).reshape(1, -1)
+    return v, v[0], np.ones(1)
+
+
+def _pose_in_scan_frame(skeleton, pose, rest, s, r, tr) -> np.ndarray:
+    """The template-frame ``pose`` of ``rest`` composed with stage 1's x ↦ s R x + t, so that it
+    poses ``s · rest`` straight into the scan's frame: the root turns by R R₀ and the translation
+    becomes R (j + s t₀) + t − j with j the scaled body's root joint (forward kinematics)."""
+    out = np.array(pose, dtype=np.float64)
+    root = skeleton.root
+    j = s * np.asarray(skeleton.joints(jnp.asarray(rest, jnp.float32)), np.float64)[root]
+    r0 = np.asarray(rodrigues(jnp.asarray(pose[root], jnp.float32)), np.float64)
+    out[root] = Rotation.from_matrix(r @ r0).as_rotvec()
+    out[16] = r @ (j + s * pose[16]) + tr - j
+    return out
 
 
 def _align(
@@ -614,31 +783,90 @@ def _prepare_scan(
 ) -> tuple["_PreparedScan", dict]:
     """The scan in the template frame: its spatial index, normals (the file's, rotated, or
     estimated from 16 neighbours and oriented like the nearest template normal) and hole
-    boundaries; and the stage's statistics."""
+    boundaries; and the stage's statistics. A mesh is welded first (vertices at one position
+    are one vertex, so an unwelded mesh's every edge is not a hole's rim), faces with a repeated
+    corner are dropped, and a sparse mesh gets points sampled on its faces (:func:`_densify`)."""
     ts = time.perf_counter()
-    tree = cKDTree(local_points)
     normals = np.asarray(scan.normals, dtype=np.float64)
     norm = np.linalg.norm(normals, axis=1)
     estimated = not (np.isfinite(norm).all() and (norm > 0.5).all())
+    if not estimated:
+        normals = (normals / norm[:, None]) @ r
+    faces = scan.faces if scan.faces is not None and len(scan.faces) else None
+    added = 0
+    if faces is not None:
+        local_points, normals, boundary, added = _densify(local_points, None if estimated else normals, faces)
+        estimated = normals is None
+    tree = cKDTree(local_points)
     knn = None
-    if estimated or scan.faces is None:
+    if estimated or faces is None:
         _, knn = tree.query(local_points, k=16, workers=-1)
     if estimated:
         assert knn is not None  # queried above whenever the normals are estimated
         normals = _estimate_normals(local_points, knn)
         _, near = cKDTree(template.vertices).query(local_points, workers=-1)
         normals[np.einsum("ij,ij->i", normals, template.vertex_normals[near]) < 0] *= -1
-    else:
-        normals = (normals / norm[:, None]) @ r
-    boundary = _boundary_points(local_points, normals, scan.faces, knn, settings.boundary_threshold)
+    if faces is None:
+        boundary = _boundary_points(local_points, normals, None, knn, settings.boundary_threshold)
     stats = {
         "stage": "scan",
         "points": len(local_points),
+        "points_sampled_on_faces": added,
         "boundary_points": int(boundary.sum()),
         "estimated_normals": bool(estimated),
         "seconds": time.perf_counter() - ts,
     }
     return _PreparedScan(local_points, normals, boundary, tree), stats
+
+
+DENSE_SPACING = 0.005  # metres: a mesh whose median edge is longer gets points sampled on its faces
+
+
+def _densify(points: np.ndarray, normals: np.ndarray | None, faces: np.ndarray):
+    """A mesh scan as points for the closest-point terms: (points, normals or ``None``, hole
+    boundary flags, how many points were added).
+
+    Welding merges vertices that coincide (to 10 µm); the hole boundary is then the vertices on
+    edges with one face. Faces with a repeated corner after welding are dropped; faces of zero
+    area but three corners stay (they close the surface's topology). Where the median edge is
+    longer than :data:`DENSE_SPACING`, points are drawn on the faces by area, one per
+    ``DENSE_SPACING``², with normals interpolated from the corners' (when known), so that the
+    nearest scan point of a template vertex lies on the surface, not a centimetre away at a
+    vertex; a sample on a face touching the boundary is a boundary point."""
+    faces = np.asarray(faces, dtype=np.int64)
+    if faces.min() < 0 or faces.max() >= len(points):
+        raise ValueError(f"the scan's faces index vertices 0..{faces.max()}, but it has {len(points)}")
+    _, weld = np.unique(np.round(points / 1e-5).astype(np.int64), axis=0, return_inverse=True)
+    weld = weld.ravel()
+    fw = weld[faces]
+    proper = (fw[:, 0] != fw[:, 1]) & (fw[:, 1] != fw[:, 2]) & (fw[:, 0] != fw[:, 2])
+    fw, faces = fw[proper], faces[proper]
+    edges = np.sort(np.concatenate([fw[:, [0, 1]], fw[:, [1, 2]], fw[:, [2, 0]]]), axis=1)
+    key, counts = np.unique(edges, axis=0, return_counts=True)
+    on_rim = np.zeros(weld.max() + 1, dtype=bool)
+    on_rim[key[counts == 1].ravel()] = True
+    boundary = on_rim[weld]
+    if not len(faces):
+        return points, normals, boundary, 0
+    a, b, c = points[faces[:, 0]], points[faces[:, 1]], points[faces[:, 2]]
+    if np.median(np.linalg.norm(b - a, axis=1)) <= DENSE_SPACING:
+        return points, normals, boundary, 0
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    n = int(min(area.sum() / DENSE_SPACING**2, 400_000))
+    if n == 0 or area.sum() <= 0:
+        return points, normals, boundary, 0
+    rng = np.random.default_rng(0)
+    face = rng.choice(len(faces), size=n, p=area / area.sum())
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+    bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
+    new = np.einsum("pk,pkj->pj", bary, points[faces[face]])
+    new_normals = None
+    if normals is not None:
+        new_normals = np.einsum("pk,pkj->pj", bary, normals[faces[face]])
+        new_normals /= np.maximum(np.linalg.norm(new_normals, axis=1, keepdims=True), 1e-12)
+        new_normals = np.concatenate([normals, new_normals])
+    rim = boundary[faces[face]].any(axis=1)
+    return np.concatenate([points, new]), new_normals, np.concatenate([boundary, rim]), n
 
 
 def _rigid_icp(
@@ -763,6 +991,18 @@ def _free_form(
     return x, stats
 
 
+UNEXPLAINED_DISTANCE = 0.03  # metres from the nearest registered vertex (they are about 1 cm apart)
+UNEXPLAINED_SHARE = 0.02  # of the scan's points, past which a registration is no success
+POSE_NEEDED_SHARE = 0.03  # of the scan's points left unexplained by the shape-only fit to markers
+
+
+def _unexplained(local: "_PreparedScan", x: np.ndarray) -> float:
+    """The share of the scan's points (up to 20,000 of them, evenly) farther than
+    :data:`UNEXPLAINED_DISTANCE` from every vertex of ``x``."""
+    sample = local.points[:: max(1, len(local.points) // 20_000)]
+    return float((cKDTree(x).query(sample, workers=-1)[0] > UNEXPLAINED_DISTANCE).mean())
+
+
 def _diagnose(
     template: Template,
     x: np.ndarray,
@@ -773,7 +1013,8 @@ def _diagnose(
 ) -> tuple[np.ndarray, np.ndarray, str]:
     """Does this look like a registered body? Each vertex's residual |nᵀ(x − c)| (scan units
     × ``scale``), which vertices had data in the last round, and a message when too few found
-    scan surface (< 60%) or the median residual is over 5 mm ("" otherwise)."""
+    scan surface (< 60%), the median residual is over 5 mm, or more than 2% of the scan is
+    over 3 cm from every registered vertex ("" otherwise)."""
     c, n, w, _ = _correspond(
         x, mesh.vertex_normals(x, template.faces), local, settings, eligible, settings.final_max_distance
     )
@@ -781,6 +1022,8 @@ def _diagnose(
     data = w > 0
     frac = float(data[eligible].mean())
     med = float(np.median(residuals[eligible]))
+    # The other direction: scan left unexplained (a limb put elsewhere leaves its points far).
+    far = _unexplained(local, x)
     message = ""
     if frac < 0.6:
         message = (
@@ -789,6 +1032,11 @@ def _diagnose(
         )
     elif med > 0.005:
         message = f"the median vertex is {med * 1000:.1f} mm from the scan: the registration did not converge"
+    elif far > UNEXPLAINED_SHARE:
+        message = (
+            f"{far:.0%} of the scan lies more than {UNEXPLAINED_DISTANCE * 100:.0f} cm from the registered body: "
+            "a limb was put elsewhere, or the scan holds more than one body (floor, clutter: crop it first)"
+        )
     return residuals, data, message
 
 

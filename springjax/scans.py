@@ -13,10 +13,16 @@ scanner delivers, keeping everything needed to score a registration against the 
   ``max_hole_fraction`` of the surface is an error;
 * **noise** — isotropic Gaussian, ``noise`` metres (1 mm by default);
 * **outliers** — optional, ``outlier_fraction`` of extra points uniform in the bounding box;
-* **rigid motion** — a random rotation of at most ``max_rotation_deg`` about a random axis
+* **pose** — optional: the body is posed by linear blend skinning (:func:`springjax.pose.lbs`)
+  before it is scanned; :func:`springjax.pose_sampling.sample_standing_poses` draws the poses
+  people stand in;
+* **orientation** — the scanner's frame: ``up`` (``"y"``, the template's, or ``"z"``), the
+  body turned about its vertical axis by ``facing_deg`` (``None``: a random facing);
+* **rigid motion** — then a random rotation of at most ``max_rotation_deg`` about a random axis
   and a translation of at most ``max_translation`` per axis, applied to samples and markers;
 * **markers** — the template landmarks on the body, each with its own Gaussian noise
-  (``marker_noise``), like CAESAR's 73 markers.
+  (``marker_noise``), like CAESAR's 73 markers; ``markers=False`` gives none, as most
+  scanners (phones, depth cameras, booths) do.
 
 The ground truth (:class:`ScanTruth`) holds the source vertices, the rigid motion, for each
 scan sample the source face and barycentric coordinates of its noise-free origin, which
@@ -29,12 +35,15 @@ import json
 import os
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 import trimesh
 from jaxtyping import Float
 
 from . import mesh
 from ._typing import AnyArray
+from .pose import N_POSE_ROWS, lbs
+from .skeleton import skeleton_for
 from .store import atomic_write_bytes, npz_bytes, read_npz
 from .template import Template, load_template
 
@@ -54,13 +63,17 @@ class ScanTruth:
     """What the simulator knows and a scanner would not.
 
     Attributes:
-        source_vertices: (V, 3) the body the scan was made of (before the rigid motion).
+        source_vertices: (V, 3) the body the scan was made of, posed if it was (before the
+            orientation and rigid motion).
         rotation: (3, 3), translation: (3,): scan = source @ rotation.T + translation.
         face_index: (P,) source face of each sample's noise-free origin (−1 for outliers).
         barycentric: (P, 3) barycentric coordinates of that origin in the source face.
         near_hole: (P,) the sample lies within ``boundary_band`` of a hole's edge.
         is_outlier: (P,) the sample is an added outlier.
         vertex_in_hole: (V,) the template vertex lies inside a hole (no data there).
+        rest_vertices: (V, 3) the body in the template's pose (equal to ``source_vertices``
+            for an unposed scan).
+        pose: (17, 3) the pose it was scanned in (zeros for an unposed scan).
     """
 
     source_vertices: np.ndarray
@@ -71,6 +84,8 @@ class ScanTruth:
     near_hole: np.ndarray
     is_outlier: np.ndarray
     vertex_in_hole: np.ndarray
+    rest_vertices: np.ndarray | None = None  # absent from truth files written before poses
+    pose: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +119,15 @@ def _random_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
     angle = np.deg2rad(rng.uniform(-max_deg, max_deg))
     k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+
+
+# scanner frame <- template frame (Y up): a Z-up scanner turns +Y onto +Z (about +X by 90°)
+_UP = {"y": np.eye(3), "z": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])}
+
+
+def _about_y(degrees: float) -> np.ndarray:
+    c, s = np.cos(np.deg2rad(degrees)), np.sin(np.deg2rad(degrees))
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
 def _sample_surface(v, f, n, rng):
@@ -141,6 +165,9 @@ class ScanSettings:
         boundary_band: samples this close to a hole boundary are marked ``near_hole``, metres.
         max_hole_fraction: the most of the surface the holes may remove.
         marker_noise: sd of each marker's Gaussian noise, metres.
+        up: the scanner's up axis, ``"y"`` (the template's frame) or ``"z"``.
+        facing_deg: the body's turn about its vertical axis, degrees (``None``: uniform random).
+        markers: give the scan markers (``False``: none, as most scanners).
         max_rotation_deg: the rigid motion's largest rotation, degrees.
         max_translation: its largest translation per axis, metres.
         outlier_fraction: extra points uniform in the bounding box, as a share of the samples.
@@ -156,6 +183,9 @@ class ScanSettings:
     boundary_band: float = 0.01
     max_hole_fraction: float = 0.2
     marker_noise: float = 0.002
+    up: str = "y"
+    facing_deg: float | None = 0.0
+    markers: bool = True
     max_rotation_deg: float = 5.0
     max_translation: float = 0.05
     outlier_fraction: float = 0.0
@@ -163,6 +193,10 @@ class ScanSettings:
     def __post_init__(self):
         if self.kind not in ("points", "mesh"):
             raise ValueError(f"kind must be 'points' or 'mesh', got {self.kind!r}")
+        if self.up not in ("y", "z"):
+            raise ValueError(f"up must be 'y' or 'z', got {self.up!r}")
+        if self.facing_deg is not None and not np.isfinite(self.facing_deg):
+            raise ValueError(f"facing_deg must be finite or None, got {self.facing_deg}")
         if self.n_points < 1000:
             raise ValueError(f"n_points must be at least 1000, got {self.n_points}")
         for name in ("noise", "marker_noise", "outlier_fraction"):
@@ -179,6 +213,7 @@ def simulate_scan(
     seed: int = 0,
     settings: ScanSettings | None = None,
     template: Template | None = None,
+    pose: Float[AnyArray, "17 3"] | None = None,
 ) -> Scan:
     """Simulate a raw body scan of ``vertices`` (V, 3), in correspondence with the template.
 
@@ -190,6 +225,8 @@ def simulate_scan(
         seed: the scan's random stream (noise, holes' samples, rigid motion, markers).
         settings: a :class:`ScanSettings` (default: ``ScanSettings()``).
         template: the template the body corresponds to (the default template).
+        pose: (17, 3) pose parameters (:mod:`springjax.pose`) to scan the body in; ``None``
+            scans it in the template's pose. Posing uses the template's skeleton.
 
     Example:
         >>> from springjax.population import sample_population
@@ -205,6 +242,13 @@ def simulate_scan(
         raise ValueError(f"vertices must have shape ({t.n_vertices}, 3), got {v.shape}")
     if not np.isfinite(v).all():
         raise ValueError("vertices contain NaN or Inf")
+    rest = v
+    theta = np.zeros((N_POSE_ROWS, 3))
+    if pose is not None:
+        theta = np.asarray(pose, dtype=np.float64)
+        if theta.shape != (N_POSE_ROWS, 3) or not np.isfinite(theta).all():
+            raise ValueError(f"pose must be a finite ({N_POSE_ROWS}, 3) array, got shape {theta.shape}")
+        v = np.asarray(lbs(skeleton_for(t), jnp.asarray(v), jnp.asarray(theta)), dtype=np.float64)
     holes = DEFAULT_HOLES if s.holes is None else s.holes
     for name, (lm, _) in holes.items():
         if lm not in t.landmarks:
@@ -273,13 +317,16 @@ def simulate_scan(
         near = np.concatenate([near, np.zeros(n_out, dtype=bool)])
         is_out[-n_out:] = True
 
-    rot = _random_rotation(rng, s.max_rotation_deg)
+    facing = rng.uniform(0.0, 360.0) if s.facing_deg is None else s.facing_deg
+    rot = _random_rotation(rng, s.max_rotation_deg) @ _UP[s.up] @ _about_y(facing)
     trans = rng.uniform(-s.max_translation, s.max_translation, size=3)
     pts = pts @ rot.T + trans
     normals = normals @ rot.T
     markers = {
         name: (v[i] + rng.normal(scale=s.marker_noise, size=3)) @ rot.T + trans for name, i in t.landmarks.items()
     }
+    if not s.markers:
+        markers = {}
     truth = ScanTruth(
         source_vertices=v.astype(np.float32),
         rotation=rot,
@@ -289,6 +336,8 @@ def simulate_scan(
         near_hole=near,
         is_outlier=is_out,
         vertex_in_hole=vertex_in_hole,
+        rest_vertices=rest.astype(np.float32),
+        pose=theta,
     )
     meta = {
         "seed": seed,
@@ -299,6 +348,10 @@ def simulate_scan(
         "holes": {k: list(val) for k, val in holes.items()},
         "sole_holes": s.sole_holes,
         "marker_noise": s.marker_noise,
+        "up": s.up,
+        "facing_deg": float(facing),
+        "markers": s.markers,
+        "posed": pose is not None,
         "max_rotation_deg": s.max_rotation_deg,
         "max_translation": s.max_translation,
         "outlier_fraction": s.outlier_fraction,

@@ -117,7 +117,7 @@ def test_registration_reaches_the_truth(template, model, body, kind):
     # holes and hands follow the smoothness term, not data
     assert not res.data_driven[template.regions["hands"]].any()
     assert res.data_driven[in_hole].mean() < 0.2 and res.data_driven.mean() > 0.5
-    assert [s["stage"] for s in res.stats] == ["scan", "coarse", "free", "free", "free"]
+    assert [s["stage"] for s in res.stats] == ["scan", "coarse", "free", "free", "free", "unpose"]
 
 
 @pytest.mark.slow
@@ -173,7 +173,7 @@ def test_something_that_is_not_a_body_is_flagged(template):
     assert not res.success and "body" in res.message
     # A result is a pytree of NumPy arrays, as a fit's is.
     leaves = jax.tree_util.tree_leaves(res)
-    assert len(leaves) == 6 and all(isinstance(a, np.ndarray) for a in leaves)
+    assert len(leaves) == 8 and all(isinstance(a, np.ndarray) for a in leaves)
     with pytest.raises(SolveError, match="is this a body scan"):
         register(template, pts, settings=settings, throw=True)
 
@@ -190,8 +190,15 @@ def test_register_many_resumes(template, model, body, tmp_path):
     (scans / "bad_sidecar.truth.npz").write_bytes(b"PK\x03\x04 truncated")
     out = tmp_path / "out"
     seen = []
-    paths = register_many(template, scans, out, model=model, on_progress=lambda i, n, msg: seen.append(msg))
+    paths = register_many(
+        template, scans, out, model=model, write="both", on_progress=lambda i, n, msg: seen.append(msg)
+    )
     assert sorted(p.name for p in paths) == ["s0.obj", "s1.obj"] and len(seen) == 4
+    record = json.loads((out / "s0.registration.json").read_text())
+    assert (out / "s0.rest.obj").is_file() and record["rest_mesh"].endswith("s0.rest.obj")
+    assert np.asarray(record["pose"]).shape == (17, 3)
+    with pytest.raises(ValueError, match="write must be"):
+        register_many(template, scans, out, model=model, write="posed_and_rest")
     assert json.loads((out / "broken.registration.json").read_text())["success"] is False
     damaged = json.loads((out / "bad_sidecar.registration.json").read_text())
     assert damaged["success"] is False and damaged["message"].startswith("BadZipFile")
@@ -221,4 +228,6 @@ def test_register_many_gives_scans_that_share_a_stem_their_own_outputs(template,
     records = {p.name: json.loads(p.read_text()) for p in out.glob("*.registration.json")}
     assert sorted(records) == ["p.obj.registration.json", "p.ply.registration.json"]
     assert {Path(r["scan"]).name for r in records.values()} == {"p.ply", "p.obj"}
-    assert all(r["success"] for r in records.values())
+    # p.obj reads p.ply's sidecar (sidecars go by stem), so it is registered with another scan's
+    # markers; the unexplained-scan check calls that a failure, as it is. p.ply itself succeeds.
+    assert records["p.ply.registration.json"]["success"], records["p.ply.registration.json"]["message"]
