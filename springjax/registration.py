@@ -81,7 +81,7 @@ from . import mesh
 from ._typing import AnyArray
 from .errors import SolveError
 from .pose import N_POSE_ROWS, rodrigues, unpose
-from .registration_pose import fit_pose_shape, orient
+from .registration_pose import _subset, fit_pose_shape, orient
 from .scans import Scan, read_scan
 from .skeleton import skeleton_for
 from .template import Template
@@ -266,14 +266,10 @@ def _estimate_normals(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return vecs[:, :, 0]
 
 
-def _boundary_points(points, normals, faces, idx, threshold) -> np.ndarray:
-    """Scan points on a hole's edge: mesh boundary vertices, or (point clouds) points whose
-    neighbours, seen in the tangent plane, leave an angular gap wider than ``threshold``°."""
-    if faces is not None and len(faces):
-        flag = np.zeros(len(points), dtype=bool)
-        for loop in mesh.boundary_loops(faces):
-            flag[loop] = True
-        return flag
+def _boundary_points(points, normals, idx, threshold) -> np.ndarray:
+    """Point-cloud scan points on a hole's edge: those whose neighbours, seen in the tangent
+    plane, leave an angular gap wider than ``threshold``° (a mesh's are read from its faces,
+    :func:`_densify`)."""
     nb = points[idx[:, 1:]] - points[:, None, :]
     helper = np.where(np.abs(normals[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
     a = np.cross(normals, helper)
@@ -372,17 +368,6 @@ def _coarse_solve(unknowns, terms: _CoarseTerms, full_basis, full_offset):
     sol: optx.Solution = optx.least_squares(_coarse_residuals, solver, unknowns, args=terms, max_steps=3, throw=False)
     x = _coarse_vertices(sol.value, full_basis, full_offset, terms.std, terms.origin)
     return sol.value, x, sol.stats["num_steps"]
-
-
-def _coarse_subset(template: Template, n: int, keep: np.ndarray) -> np.ndarray:
-    """``n`` vertices drawn by area (so the dense head and hands do not dominate), plus ``keep``."""
-    if n >= template.n_vertices:
-        return np.arange(template.n_vertices)
-    area = np.zeros(template.n_vertices)
-    np.add.at(area, template.faces.ravel(), np.repeat(template.face_areas / 3.0, 3))
-    rng = np.random.default_rng(0)
-    pick = rng.choice(template.n_vertices, size=n, replace=False, p=area / area.sum())
-    return np.union1d(pick, keep)
 
 
 # ---- stage 3: free-form affine transforms ---------------------------------------------------
@@ -807,7 +792,7 @@ def _prepare_scan(
         _, near = cKDTree(template.vertices).query(local_points, workers=-1)
         normals[np.einsum("ij,ij->i", normals, template.vertex_normals[near]) < 0] *= -1
     if faces is None:
-        boundary = _boundary_points(local_points, normals, None, knn, settings.boundary_threshold)
+        boundary = _boundary_points(local_points, normals, knn, settings.boundary_threshold)
     stats = {
         "stage": "scan",
         "points": len(local_points),
@@ -841,10 +826,9 @@ def _densify(points: np.ndarray, normals: np.ndarray | None, faces: np.ndarray):
     fw = weld[faces]
     proper = (fw[:, 0] != fw[:, 1]) & (fw[:, 1] != fw[:, 2]) & (fw[:, 0] != fw[:, 2])
     fw, faces = fw[proper], faces[proper]
-    edges = np.sort(np.concatenate([fw[:, [0, 1]], fw[:, [1, 2]], fw[:, [2, 0]]]), axis=1)
-    key, counts = np.unique(edges, axis=0, return_counts=True)
     on_rim = np.zeros(weld.max() + 1, dtype=bool)
-    on_rim[key[counts == 1].ravel()] = True
+    for loop in mesh.boundary_loops(fw):
+        on_rim[loop] = True
     boundary = on_rim[weld]
     if not len(faces):
         return points, normals, boundary, 0
@@ -897,7 +881,7 @@ def _coarse_fit(
     ts = time.perf_counter()
     f32 = jnp.float32
     faces = template.faces
-    sub = _coarse_subset(template, settings.coarse_vertices, marker_idx)
+    sub = _subset(template, settings.coarse_vertices, marker_idx, per_part=0)
     cols = (3 * sub[:, None] + np.arange(3)).ravel()
     full_basis = jnp.asarray(model.pca_basis, dtype=f32)
     full_offset = jnp.asarray(model.pca_offset, dtype=f32)

@@ -90,7 +90,7 @@ def test_point_cloud_hole_boundary_is_found():
     pts = np.c_[p, np.zeros(len(p))]
     normals = np.tile([0.0, 0.0, 1.0], (len(p), 1))
     _, idx = registration.cKDTree(pts).query(pts, k=16)
-    flag = registration._boundary_points(pts, normals, None, idx, 150.0)
+    flag = registration._boundary_points(pts, normals, idx, 150.0)
     r = np.linalg.norm(p, axis=1)
     assert flag[r < 0.31].mean() > 0.5 and flag[r > 0.99].mean() > 0.5
     assert flag[(r > 0.4) & (r < 0.9)].mean() < 0.01
