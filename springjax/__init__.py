@@ -13,6 +13,7 @@ from ._version import __version__ as __version__
 _EXPORTS = {
     "AssetError": "errors",
     "DatasetError": "errors",
+    "InputError": "errors",
     "ModelError": "errors",
     "SolveError": "errors",
     "SpringjaxError": "errors",

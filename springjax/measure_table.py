@@ -26,6 +26,8 @@ import dataclasses
 import difflib
 from collections.abc import Mapping, Sequence
 
+from .errors import InputError
+
 __all__ = [
     "MEASUREMENTS",
     "PARAMETER_PARTS",
@@ -386,7 +388,7 @@ def _canonical(name) -> str:
     if key not in _ALIASES:
         close = difflib.get_close_matches(key, list(_ALIASES), n=3, cutoff=0.5)
         hint = f" Did you mean {', '.join(close)}?" if close else ""
-        raise ValueError(f"unknown measurement {name!r}.{hint} See springjax.measurements.measurement_names().")
+        raise InputError(f"unknown measurement {name!r}.{hint} See springjax.measurements.measurement_names().")
     return _ALIASES[key]
 
 
@@ -423,18 +425,18 @@ def check_one_name_per_quantity(names: Sequence[str] | Mapping[str, object]) -> 
     Two targets on one quantity contradict each other (or repeat each other); a fit must get one.
 
     Raises:
-        ValueError: naming the clashing names and the quantity they both name.
+        InputError: (a ``ValueError``) naming the clashing names and the quantity they both name.
 
     Example:
         >>> check_one_name_per_quantity(["calf", "waist"])
-        >>> check_one_name_per_quantity(["calf", "calf_girth"])
+        >>> check_one_name_per_quantity(["calf", "calf_girth"])  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        ValueError: 'calf' and 'calf_girth' are names of one measurement, calf_circumference: give one of them
+        springjax.errors.InputError: 'calf' and 'calf_girth' are names of one measurement, calf_circumference: ...
     """
     seen: dict[str, str] = {}
     for n in names:
         canon = _canonical(n)
         if canon in seen:
-            raise ValueError(f"{seen[canon]!r} and {n!r} are names of one measurement, {canon}: give one of them")
+            raise InputError(f"{seen[canon]!r} and {n!r} are names of one measurement, {canon}: give one of them")
         seen[canon] = str(n)

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float
 
+from . import validate
 from ._limits import SETUPS
 from ._threads import run_calls
 from ._typing import AnyArray
@@ -42,7 +43,6 @@ from .measure_table import (
 )
 from .sections import edge_neighbours, hull_arc, section_extents
 from .template import Template, load_template
-from .units import body_height_hint
 
 __all__ = [
     "DEFAULT_DENSITY",
@@ -174,25 +174,6 @@ def _in_chunks(fn, flat: jax.Array, density: jax.Array) -> jax.Array:
     return parts[0] if len(parts) == 1 else jnp.concatenate(parts)
 
 
-def _check(vertices, template: Template):
-    shape = jnp.shape(vertices)
-    if len(shape) < 2 or shape[-2:] != (template.n_vertices, 3):
-        raise ValueError(f"vertices must have shape (..., {template.n_vertices}, 3) to match the template, got {shape}")
-    if isinstance(vertices, jax.core.Tracer):
-        return
-    v = np.asarray(vertices)
-    if not np.issubdtype(v.dtype, np.floating):
-        raise ValueError(f"vertices must be floating point, got {v.dtype}")
-    if not np.isfinite(v).all():
-        raise ValueError("vertices contain NaN or Inf values")
-    height = v[..., 1].max(axis=-1) - v[..., 1].min(axis=-1)
-    if (height > 3.0).any() or (height < 0.3).any():
-        bad = float(np.ravel(height)[np.argmax(np.abs(np.log(np.ravel(height) / 1.7)))])
-        raise ValueError(
-            f"a body is {bad:g} tall, which looks like the wrong unit{body_height_hint(bad)}; expected metres"
-        )
-
-
 class Measurer:
     """Measurements of bodies in correspondence with one template, set up once and then called.
 
@@ -260,12 +241,11 @@ class Measurer:
             ValueError: wrong shape, NaN, a unit that looks wrong, a density out of range, an
                 unknown ``on_undefined``; with ``on_undefined="raise"``, an undefined measurement.
         """
-        if on_undefined not in ("warn", "raise", "ignore"):
-            raise ValueError(f"on_undefined must be 'warn', 'raise' or 'ignore', got {on_undefined!r}")
+        validate.choice(on_undefined, "on_undefined", ("warn", "raise", "ignore"))
         t = self.template
-        _check(vertices, t)
-        if not 100 <= float(density) <= 5000:
-            raise ValueError(f"density must be in kg/m³ (a body is about 1000), got {density}")
+        validate.bodies(vertices, t)
+        if not isinstance(density, jax.core.Tracer):
+            validate.number(density, "density", low=100, high=5000, hint=" (kg/m³; a body is about 1000)")
         v = jnp.asarray(vertices)
         if not jnp.issubdtype(v.dtype, jnp.floating):
             v = v.astype(jnp.float32)
@@ -336,6 +316,6 @@ def measure(
         ['natural_waist_circumference', 'stature']
     """
     t = template or load_template()
-    canon = resolve_names(names)
+    canon = resolve_names(validate.name_list(names))
     measurer = SETUPS.get("measure", t, canon, lambda: Measurer(t, canon))
     return measurer(vertices, density=density, on_undefined=on_undefined)

@@ -238,7 +238,7 @@ def test_bad_inputs(template):
         M.measure(v * 100)
     with pytest.raises(ValueError, match="wrong unit"):
         M.measure(v * 0.1)
-    with pytest.raises(ValueError, match="density must be in kg/m³"):
+    with pytest.raises(ValueError, match="density must be a finite number"):
         M.measure(v, "weight", density=1.0)
 
 

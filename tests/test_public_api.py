@@ -12,6 +12,7 @@ EXPECTED = {
     "AssetError",
     "Dataset",
     "DatasetError",
+    "InputError",
     "FitResult",
     "Fitter",
     "Measurer",
@@ -65,7 +66,7 @@ def test_version():
 
 
 def test_errors_share_one_base():
-    for name in ("AssetError", "DatasetError", "ModelError", "SolveError"):
+    for name in ("AssetError", "DatasetError", "InputError", "ModelError", "SolveError"):
         assert issubclass(getattr(sj, name), sj.SpringjaxError), name
 
 
