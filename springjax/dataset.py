@@ -36,7 +36,7 @@ from .store import atomic_write_bytes, read_versioned, write_versioned
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "Dataset", "DatasetError", "build_dataset", "load_dataset", "save_dataset"]
 
 FORMAT_NAME = "springjax-dataset"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the hash covers the whole file
 
 
 def _settings_dict(settings: SamplerSettings) -> dict:
@@ -64,7 +64,7 @@ def save_dataset(path: str | Path, population: Population, *, settings: SamplerS
         "phenotype_names": np.array(PHENOTYPE_NAMES),
         "edit_names": np.array(population.edit_names),
     }
-    return write_versioned(path, arrays, meta, hashed=["vertices"], hash_key="vertices_sha256")
+    return write_versioned(path, arrays, meta, hash_key="sha256")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,7 +85,7 @@ def load_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
     """Read a dataset file as a :class:`Dataset` (the population and its metadata).
 
     Checks the format name and version, the array shapes, and (``verify=True``) the
-    vertices' content hash.
+    whole file's content hash (every member with its name, and the metadata).
 
     Raises:
         DatasetError: the file is missing, not a dataset, truncated, from another format
@@ -99,8 +99,8 @@ def load_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
         what="springjax dataset (truncated or damaged?)",
         missing="no dataset file at {path}; build one with `springjax dataset build --out {path}`",
         outdated="Rebuild it with `springjax dataset build`.",
-        hashed=["vertices"] if verify else [],
-        hash_key="vertices_sha256",
+        required=("n", "seed"),
+        verify=verify,
     )
     v = arrays.get("vertices")
     n = meta.get("n")

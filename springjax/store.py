@@ -5,8 +5,9 @@ Three pieces, used by the dataset, model, scan and cache files alike:
 * :func:`atomic_write_bytes` — a temporary file in the same folder, then a rename: a reader
   never sees a half-written file, and an interrupted write leaves the old one.
 * :func:`write_versioned` / :func:`read_versioned` — an uncompressed ``.npz`` whose ``meta``
-  member (JSON) names its format and version and holds the sha256 of its arrays. The read
-  checks all three and raises the caller's error type with the command that fixes it.
+  member (JSON) names its format and version and holds the sha256 of the whole file (every
+  array with its name, dtype and shape, and the rest of the metadata). The read checks all
+  three and raises the caller's error type with the command that fixes it.
 * :class:`FileCache` — arrays derived from the data (parsed targets, geodesic distances),
   keyed by what they are derived from. A cache that cannot be read is rebuilt; one that
   cannot be written only costs the rebuild next time.
@@ -83,24 +84,33 @@ def read_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return arrays
 
 
-def content_hash(arrays: Iterable[np.ndarray]) -> str:
-    """sha256 (hex) of the arrays' bytes, one after another, in C order."""
+def content_hash(arrays: Mapping[str, np.ndarray], meta: Mapping | None = None) -> str:
+    """sha256 (hex) of a file's whole content: every array's name, dtype, shape and bytes (in
+    name order, C order), then ``meta`` as canonical JSON (sorted keys).
+
+    A renamed, reordered, retyped or edited member, or an edited metadata value, changes it.
+
+    >>> a = {"x": np.arange(3)}
+    >>> content_hash(a, {"v": 1}) == content_hash(a, {"v": 2})
+    False
+    """
     h = hashlib.sha256()
-    for a in arrays:
-        h.update(np.ascontiguousarray(a).tobytes())
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(json.dumps([name, a.dtype.str, list(a.shape)]).encode())
+        h.update(a.tobytes())
+    h.update(json.dumps(meta if meta is not None else {}, sort_keys=True).encode())
     return h.hexdigest()
 
 
-def write_versioned(
-    path: str | os.PathLike, arrays: Mapping[str, np.ndarray], meta: Mapping, *, hashed: Iterable[str], hash_key: str
-) -> Path:
+def write_versioned(path: str | os.PathLike, arrays: Mapping[str, np.ndarray], meta: Mapping, *, hash_key: str) -> Path:
     """Write ``arrays`` and a JSON ``meta`` member as one ``.npz``, atomically.
 
-    ``meta[hash_key]`` is set to :func:`content_hash` of the arrays named in ``hashed``, so
-    :func:`read_versioned` can tell a damaged file. ``meta`` should carry ``format`` and
-    ``version``.
+    ``meta[hash_key]`` is set to :func:`content_hash` of all the arrays and the rest of
+    ``meta``, so :func:`read_versioned` can tell a damaged or edited file. ``meta`` should
+    carry ``format`` and ``version``.
     """
-    meta = {**meta, hash_key: content_hash(arrays[k] for k in hashed)}
+    meta = {**meta, hash_key: content_hash(arrays, meta)}
     return atomic_write_bytes(path, npz_bytes({"meta": np.array(json.dumps(meta)), **arrays}))
 
 
@@ -113,7 +123,8 @@ def read_versioned(
     what: str,
     missing: str,
     outdated: str,
-    hashed: Iterable[str] = (),
+    required: Iterable[str] = (),
+    verify: bool = True,
     hash_key: str = "sha256",
 ) -> tuple[dict, dict[str, np.ndarray]]:
     """Read a file written by :func:`write_versioned`: ``(meta, arrays)``, checked.
@@ -124,12 +135,13 @@ def read_versioned(
         what: the file's kind in messages, e.g. ``"springjax model (damaged?)"``.
         missing: the message for a missing file (``{path}`` is filled in).
         outdated: the message's end for another format or version, e.g. the command that rebuilds it.
-        hashed, hash_key: the arrays whose :func:`content_hash` must equal ``meta[hash_key]``
-            (none: no content check).
+        required: metadata keys the caller reads (a file without one is an ``error``, not a
+            ``KeyError``).
+        verify: check the :func:`content_hash` of the whole file against ``meta[hash_key]``.
 
     Raises:
-        error: the file is missing, unreadable, of another format or version, or its content
-            does not match its hash.
+        error: the file is missing, unreadable, of another format or version, lacks a
+            required metadata key, or its content does not match its hash.
     """
     path = Path(path)
     if not path.is_file():
@@ -139,17 +151,20 @@ def read_versioned(
         meta = json.loads(str(arrays.pop("meta")))
     except _UNREADABLE as err:
         raise error(f"{path} is not a readable {what}: {err}") from err
+    if not isinstance(meta, dict):
+        raise error(f"{path} is not a readable {what}: its metadata is a {type(meta).__name__}, not a mapping")
     if meta.get("format") != format or meta.get("version") != version:
         raise error(
-            f"{path} is {meta.get('format')!r} format version {meta.get('version')}; this springjax reads "
-            f"{format!r} format version {version}. {outdated}"
+            f"{path} is {meta.get('format')!r} format version {meta.get('version')!r}; this springjax reads "
+            f"{format!r} format version {version!r}. {outdated}"
         )
-    hashed = tuple(hashed)
-    if hashed:
-        if any(k not in arrays for k in hashed):
-            raise error(f"{path} lacks the members {[k for k in hashed if k not in arrays]}")
-        if content_hash(arrays[k] for k in hashed) != meta.get(hash_key):
-            raise error(f"{path}: array data does not match its recorded hash (damaged file)")
+    lacking = [k for k in required if k not in meta]
+    if lacking:
+        raise error(f"{path} is not a readable {what}: its metadata lacks {lacking}")
+    if verify:
+        rest = {k: v for k, v in meta.items() if k != hash_key}
+        if content_hash(arrays, rest) != meta.get(hash_key):
+            raise error(f"{path}: its content does not match its recorded hash (damaged or edited file)")
     return meta, arrays
 
 
