@@ -46,9 +46,10 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from . import validate
 from ._limits import SETUPS
 from ._threads import run_calls
-from .errors import SolveError
+from .errors import InputError, SolveError
 from .fit_solver import FitLevenbergMarquardt, last_jacobian
 from .measurements import (
     DEFAULT_DENSITY,
@@ -65,6 +66,10 @@ from .units import PLAUSIBLE, unit_hint
 __all__ = ["FitLevenbergMarquardt", "FitResult", "Fitter", "fit_measurements"]
 
 _CHUNK = 16  # people per compiled batch
+
+# How far beyond the training population's 1st–99th percentile range (as a share of its
+# width, on each side) a fitted parameter may lie before the fit is called implausible.
+RANGE_MARGIN = 0.25
 
 
 @functools.partial(
@@ -105,8 +110,11 @@ class FitResult:
         uncertainty: ``{unstated measurement: (…)}`` Gauss–Newton standard deviation.
         prior_distance: (…) Mahalanobis distance ‖z‖ of the fitted parameters from the
             training population (in standard deviations).
-        implausible: (…) bool, prior_distance > 5: the targets were met (or nearly) only by
-            extrapolating far beyond the bodies the model was trained on.
+        implausible: (…) bool, the fitted body lies beyond the bodies the model was trained on:
+            a semantic parameter, target or predicted measurement outside the training
+            population's 1st–99th percentile range widened by :data:`RANGE_MARGIN` of its width
+            on each side, or prior_distance > 5.
+            Its measurements are then an extrapolation of the model, not a body it has seen.
         message: why ``success`` is false for some fits (empty when every fit converged).
     """
 
@@ -143,26 +151,32 @@ class FitResult:
 def _check_targets(targets: Mapping[str, object]) -> tuple[tuple[str, ...], jax.Array]:
     """The canonical target names and the (…, T) target values, after checking that every value
     is finite, positive and plausible for a body in metres / kilograms (:mod:`springjax.units`)."""
+    if targets is not None and not isinstance(targets, Mapping):
+        raise InputError(f"targets must be a mapping {{name: value}}, e.g. {{'stature': 1.78}}, got {targets!r}")
     if not targets:
-        raise ValueError("no targets given: pass at least one measurement, e.g. {'stature': 1.78}")
+        raise InputError("no targets given: pass at least one measurement, e.g. {'stature': 1.78}")
     check_one_name_per_quantity(list(targets))
     names = resolve_names(list(targets))
     vals = [np.asarray(v, dtype=np.float32) for v in targets.values()]
     try:
         stacked = np.stack(np.broadcast_arrays(*vals), axis=-1)
     except ValueError as err:
-        raise ValueError(f"target values must share one batch shape: {[v.shape for v in vals]}") from err
+        raise InputError(f"target values must share one batch shape: {[v.shape for v in vals]}") from err
+    if stacked.size == 0:
+        raise InputError(
+            f"the target values are empty arrays (batch shape {stacked.shape[:-1]}): give one person or more"
+        )
     for name, arr in zip(names, vals, strict=True):
         unit = MEASUREMENTS[name].unit
         lo, hi = PLAUSIBLE[unit]
         if not np.isfinite(arr).all():
-            raise ValueError(f"target {name} is not a finite number")
+            raise InputError(f"target {name} is not a finite number")
         if (arr <= 0).any():
-            raise ValueError(f"target {name} must be positive, got {arr.min():g}")
+            raise InputError(f"target {name} must be positive, got {arr.min():g}")
         if (arr > hi).any() or (arr < lo).any():
             bad = float(arr.max() if (arr > hi).any() else arr.min())
             hint = unit_hint(bad, unit)
-            raise ValueError(
+            raise InputError(
                 f"target {name} = {bad:g} {unit} is outside the plausible range [{lo}, {hi}] {unit}.{hint}"
             )
     return names, jnp.asarray(stacked)
@@ -208,45 +222,40 @@ class Fitter:
         model: SpringModel,
         target_names: str | tuple[str, ...] | list[str],
         *,
-        tolerances: Mapping[str, float] | None = None,
-        prior_weight: float = 1.0,
+        tolerances: Mapping[str, float | int] | None = None,
+        prior_weight: float | int = 1.0,
         n_residual: int = 40,
-        residual_scale: float = 1.0,
+        residual_scale: float | int = 1.0,
         mapping: str = "local",
         solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
         max_steps: int = 60,
         uncertainty_for: str | tuple[str, ...] | list[str] | None = None,
     ):
-        requested = [target_names] if isinstance(target_names, str) else list(target_names)
+        if not isinstance(model, SpringModel):
+            raise InputError(
+                f"model must be a SpringModel (springjax.load_default_model()), got {type(model).__name__}"
+            )
+        requested = list(validate.name_list(target_names, "target_names") or ())
         if not requested:
-            raise ValueError("no targets given: pass at least one measurement, e.g. {'stature': 1.78}")
+            raise InputError("no targets given: pass at least one measurement, e.g. {'stature': 1.78}")
         check_one_name_per_quantity(requested)
         names = resolve_names(requested)
         tol = {n: (0.1 if MEASUREMENTS[n].unit == "kg" else 1e-3) for n in names}
+        if tolerances is not None and not isinstance(tolerances, Mapping):
+            raise InputError(f"tolerances must be a mapping {{name: tolerance}}, got {type(tolerances).__name__}")
         for k, v in (tolerances or {}).items():
             canon = resolve_names(k)[0]
             if canon not in names:
-                raise ValueError(f"a tolerance is given for {k!r}, which is not a target")
-            if not v > 0:
-                raise ValueError(f"tolerance of {k!r} must be > 0, got {v}")
-            tol[canon] = float(v)
-        if not isinstance(model, SpringModel):
-            raise ValueError(
-                f"model must be a SpringModel (springjax.load_default_model()), got {type(model).__name__}"
-            )
-        if not (np.isfinite(prior_weight) and prior_weight > 0):
-            raise ValueError(f"prior_weight must be a finite number > 0, got {prior_weight}")
-        if not (np.isfinite(residual_scale) and residual_scale > 0):
-            raise ValueError(f"residual_scale must be a finite number > 0, got {residual_scale}")
-        if not isinstance(n_residual, int | np.integer) or n_residual < 0:
-            raise ValueError(f"n_residual must be an integer >= 0, got {n_residual!r}")
-        if not isinstance(max_steps, int | np.integer) or max_steps < 1:
-            raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
-        model.linear_map(mapping)  # a clear error for an unknown mapping
+                raise InputError(f"a tolerance is given for {k!r}, which is not a target")
+            tol[canon] = validate.number(v, f"tolerance of {k!r}", low=0, low_open=True)
+        prior_weight = validate.number(prior_weight, "prior_weight", low=0, low_open=True)
+        residual_scale = validate.number(residual_scale, "residual_scale", low=0, low_open=True)
+        n_residual = int(validate.number(n_residual, "n_residual", low=0, integer=True))
+        max_steps = int(validate.number(max_steps, "max_steps", low=1, integer=True))
+        validate.choice(mapping, "mapping", ("local", "global"))
+        uncertainty_for = validate.name_list(uncertainty_for, "uncertainty_for")
         if uncertainty_for is None:
             uncertainty_for = tuple(n for n in TAPE_MEASURES if n not in names)
-        elif isinstance(uncertainty_for, str):  # one name, not its letters
-            uncertainty_for = (uncertainty_for,)
         self.model = model
         self.names = names
         self.unstated = tuple(n for n in resolve_names(list(uncertainty_for)) if n not in names)
@@ -260,6 +269,7 @@ class Fitter:
             int(max_steps),
             jax.dtypes.canonicalize_dtype(jnp.float64),  # the default float dtype: the solve's (_FitProblem)
         )
+        self._bounds = _bounds(model, (*model.parameter_names, *self.names, *self.unstated))
         self.programs: _Programs = SETUPS.get(
             "fit", model, (names, self.unstated, settings), lambda: _programs(model, names, self.unstated, settings)
         )
@@ -286,7 +296,7 @@ class Fitter:
         """The fits of checked targets (:func:`_check_targets`), columns named by ``names``."""
         if names != self.names:
             if sorted(names) != sorted(self.names):
-                raise ValueError(f"this Fitter fits {list(self.names)}; the targets given are {list(names)}")
+                raise InputError(f"this Fitter fits {list(self.names)}; the targets given are {list(names)}")
             target_vec = target_vec[..., [names.index(n) for n in self.names]]
         tol_vec = jnp.asarray([self.tolerances[n] for n in self.names], jnp.float32)
         lead = target_vec.shape[:-1]
@@ -296,7 +306,9 @@ class Fitter:
         # solve's program they cost several times their separate cost.
         *out, x, jac = _in_chunks(p.one, p.chunk, (flat,), (tol_vec,))
         pred, sd = _in_chunks(p.spread_one, p.spread_chunk, (x, jac)) if self.unstated else (x[:, :0],) * 2
-        fields = jax.device_get(_assemble(tuple(out), pred, sd, target_vec, tol_vec, self.names, self.unstated, lead))
+        fields = jax.device_get(
+            _assemble(tuple(out), pred, sd, target_vec, tol_vec, self._bounds, self.names, self.unstated, lead)
+        )
         # Name-keyed results answer to aliases too: fit.predicted["inseam"].
         fields = {k: ByName(x) if isinstance(x, dict) else x for k, x in fields.items()}
         message = _failures(np.asarray(fields["success"]), self.programs.max_steps)
@@ -309,10 +321,10 @@ def fit_measurements(
     model: SpringModel,
     targets: Mapping[str, object],
     *,
-    tolerances: Mapping[str, float] | None = None,
-    prior_weight: float = 1.0,
+    tolerances: Mapping[str, float | int] | None = None,
+    prior_weight: float | int = 1.0,
     n_residual: int = 40,
-    residual_scale: float = 1.0,
+    residual_scale: float | int = 1.0,
     mapping: str = "local",
     solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
     max_steps: int = 60,
@@ -362,13 +374,23 @@ def _failures(success: np.ndarray, max_steps: int) -> str:
     return f"{len(bad)} of {success.size} fits did not converge within {max_steps} solver steps (people {which})"
 
 
+def _bounds(model: SpringModel, names: tuple[str, ...]) -> jax.Array:
+    """(2, N) the range beyond which a fit is implausible, for each of ``names``: the training
+    population's 1st–99th percentiles widened by :data:`RANGE_MARGIN` of their width."""
+    where = {n: i for i, n in enumerate(model.info["range_names"])}
+    lo, hi = np.asarray(model.range_measurements, np.float64)[:, [where[n] for n in names]]
+    width = hi - lo
+    return jnp.asarray(np.stack([lo - RANGE_MARGIN * width, hi + RANGE_MARGIN * width]), jnp.float32)
+
+
 @functools.partial(jax.jit, static_argnames=("names", "unstated", "lead"))
-def _assemble(out, pred, sd, target_vec, tol_vec, names, unstated, lead) -> dict:
+def _assemble(out, pred, sd, target_vec, tol_vec, bounds, names, unstated, lead) -> dict:
     """The :class:`FitResult` fields from the flat solver outputs, in one program (built
     eagerly, the per-measurement dictionaries were a hundred small dispatches)."""
     out = jax.tree_util.tree_map(lambda a: a.reshape(*lead, *a.shape[1:]), (*out, pred, sd))
     verts, params, b, achieved, ok, steps, dist, pred, sd = out
     ach = {n: achieved[..., i] for i, n in enumerate(names)}
+    every = jnp.concatenate([params, achieved.astype(params.dtype), pred.astype(params.dtype)], axis=-1)
     res = {n: ach[n] - target_vec[..., i].astype(ach[n].dtype) for i, n in enumerate(names)}
     return dict(
         vertices=verts,
@@ -382,7 +404,8 @@ def _assemble(out, pred, sd, target_vec, tol_vec, names, unstated, lead) -> dict
         predicted={n: pred[..., i] for i, n in enumerate(unstated)},
         uncertainty={n: sd[..., i] for i, n in enumerate(unstated)},
         prior_distance=dist,
-        implausible=dist > 5.0,
+        implausible=(dist > 5.0)
+        | ((every < bounds[0].astype(every.dtype)) | (every > bounds[1].astype(every.dtype))).any(axis=-1),
     )
 
 

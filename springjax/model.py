@@ -15,7 +15,7 @@ Generated bodies are placed on the floor (lowest vertex at y = 0), like the trai
 
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import equinox as eqx
@@ -24,17 +24,18 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import assets, mapping
+from . import assets, mapping, validate
 from . import pose as posing
 from ._typing import AnyArray
 from .dataset import load_dataset
 from .deformation import PoissonSolver, collapse_linear, deformation_matrices, evaluate_collapsed, solver_for
-from .errors import ModelError
-from .measurements import SEMANTIC_PARAMETERS, measure, resolve_names
+from .errors import InputError, ModelError
+from .measurements import MEASUREMENTS, SEMANTIC_PARAMETERS, measure, resolve_names
 from .population import sample_population
 from .skeleton import skeleton_for
 from .store import read_versioned, write_versioned
 from .template import Template, load_template
+from .units import unit_hint
 
 __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_model"]
 
@@ -44,7 +45,10 @@ __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_mo
 # 5: the measurement table follows ISO 8559-1 / ISO 7250-1: the thigh circumference is the largest
 # girth below the crotch and the ankle circumference the smallest above the malleolus (sweeps), so
 # the semantic parameters changed again.
-MODEL_FORMAT_VERSION = 5
+MODEL_FORMAT_VERSION = 6  # 6: the population's measurement ranges; the hash covers the whole file
+
+# Bodies (an even subsample of the training set) whose measurements give the model's ranges.
+RANGE_BODIES = 600
 
 
 class SpringModel(eqx.Module):
@@ -55,6 +59,10 @@ class SpringModel(eqx.Module):
         mean_parameters: (L,) mean over the training bodies (metres).
         std_parameters: (L,) their standard deviation.
         cov_parameters: (L, L) their covariance (the fitting prior).
+        range_measurements: (2, M) the 1st and 99th percentiles of every measurement (the
+            names in ``info["range_names"]``) over the training bodies (up to
+            :data:`RANGE_BODIES` of them): what a fit calls ``implausible`` beyond
+            (:func:`springjax.fit_measurements`).
         global_basis, global_offset: collapsed global mapping, vertices = f @ B + c.
         local_basis, local_offset: collapsed local mapping.
         pca_basis, pca_offset: collapsed PCA: vertices = β @ B + c (β: PCA coefficients).
@@ -67,6 +75,7 @@ class SpringModel(eqx.Module):
     mean_parameters: jax.Array
     std_parameters: jax.Array
     cov_parameters: jax.Array
+    range_measurements: jax.Array
     global_basis: jax.Array
     global_offset: jax.Array
     local_basis: jax.Array
@@ -117,6 +126,8 @@ class SpringModel(eqx.Module):
             raise ValueError(f"parameters must end in {len(self.parameter_names)} values, got shape {f.shape}")
         if poser not in ("lbs", "scape"):
             raise ValueError(f"poser must be 'lbs' or 'scape', got {poser!r}")
+        if not isinstance(f, jax.core.Tracer) and not bool(jnp.isfinite(f).all()):
+            raise InputError("parameters contain NaN or Inf values")
         rest = self._decode(f, basis, offset)
         if pose is None:
             return rest
@@ -193,11 +204,10 @@ class SpringModel(eqx.Module):
         Args:
             mapping: ``"local"`` (the paper's local mapping) or ``"global"``.
         """
+        validate.choice(mapping, "mapping", ("local", "global"))
         if mapping == "local":
             return self.local_basis, self.local_offset
-        if mapping == "global":
-            return self.global_basis, self.global_offset
-        raise ValueError(f"mapping must be 'local' or 'global', got {mapping!r}")
+        return self.global_basis, self.global_offset
 
     def parameters_from_dict(
         self, values: dict[str, float], base: Float[AnyArray, "*batch L"] | None = None
@@ -211,7 +221,7 @@ class SpringModel(eqx.Module):
     def reshape(
         self,
         parameters: Float[AnyArray, "*batch L"] | None = None,
-        changes: dict[str, float] | None = None,
+        changes: Mapping[str, float | int | AnyArray] | None = None,
         *,
         mapping: str = "local",
     ) -> Float[Array, "*batch V 3"]:
@@ -226,6 +236,8 @@ class SpringModel(eqx.Module):
         f = jnp.asarray(self.mean_parameters if parameters is None else parameters)
         delta = jnp.zeros_like(f)
         for name, val in (changes or {}).items():
+            if not isinstance(val, jax.core.Tracer):
+                _check_change(name, val)
             delta = delta.at[..., self._index(name)].add(val)
         return self.generate(f + delta, mapping=mapping)
 
@@ -317,6 +329,10 @@ class SpringModel(eqx.Module):
         t0 = time.perf_counter()
         say(f"measuring {n} bodies")
         params = np.asarray(jnp.stack([v for v in measure(verts, SEMANTIC_PARAMETERS, template=t).values()], axis=1))
+        step = -(-n // RANGE_BODIES)
+        every = np.stack(
+            [np.asarray(x) for x in measure(verts[::step], template=t, on_undefined="ignore").values()], axis=1
+        )
         times["measure_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         say("deformation matrices")
@@ -358,12 +374,14 @@ class SpringModel(eqx.Module):
             "explained_variance": float((sing**2).sum()),
             "times": times,
             "mask_density": float(phi[:, :-1].mean()),
+            "range_names": list(MEASUREMENTS),
         }
         f32 = jnp.float32
         model = cls(
             mean_parameters=jnp.asarray(params.mean(axis=0), f32),
             std_parameters=jnp.asarray(params.std(axis=0), f32),
             cov_parameters=jnp.asarray(np.cov(params.T), f32),
+            range_measurements=jnp.asarray(np.nanpercentile(every, [1, 99], axis=0), f32),
             global_basis=jnp.asarray(gb, f32),
             global_offset=jnp.asarray(gc, f32),
             local_basis=jnp.asarray(lb, f32),
@@ -387,6 +405,7 @@ class SpringModel(eqx.Module):
         "mean_parameters",
         "std_parameters",
         "cov_parameters",
+        "range_measurements",
         "global_basis",
         "global_offset",
         "local_basis",
@@ -407,7 +426,7 @@ class SpringModel(eqx.Module):
             "n_vertices": self.template.n_vertices,
             "info": self.info,
         }
-        return write_versioned(path, arrays, meta, hashed=self._ARRAYS, hash_key="sha256")
+        return write_versioned(path, arrays, meta, hash_key="sha256")
 
     @classmethod
     def load(cls, path: str | Path, *, template: Template | None = None) -> "SpringModel":
@@ -420,8 +439,15 @@ class SpringModel(eqx.Module):
             what="springjax model (damaged?)",
             missing="no model file at {path}; train one with `springjax train --out {path}`",
             outdated="Retrain it with `springjax train`.",
-            hashed=cls._ARRAYS,
+            required=("n_vertices", "parameter_names", "info"),
         )
+        lacking = [k for k in cls._ARRAYS if k not in arrays]
+        if lacking:
+            raise ModelError(f"{path} is not a readable springjax model: it lacks the arrays {lacking}")
+        if tuple(meta["parameter_names"]) != SEMANTIC_PARAMETERS:
+            raise ModelError(
+                f"{path} names its parameters {meta['parameter_names']}, not springjax's {list(SEMANTIC_PARAMETERS)}"
+            )
         t = template or load_template()
         if meta["n_vertices"] != t.n_vertices or arrays["local_basis"].shape[1] != 3 * t.n_vertices:
             raise ModelError(f"{path} was trained for a template of {meta['n_vertices']} vertices, not {t.n_vertices}")
@@ -431,6 +457,20 @@ class SpringModel(eqx.Module):
             template=t,
             info=meta["info"],
         )
+
+
+def _check_change(name: str, value) -> None:
+    """A reshape's change must be finite metres: more than 1 m is a wrong unit, not an edit."""
+    try:
+        size = np.abs(np.asarray(value, dtype=np.float64))
+    except (TypeError, ValueError) as err:
+        raise InputError(f"the change of {name!r} must be a number in metres, got {value!r}") from err
+    if not np.isfinite(size).all():
+        raise InputError(f"the change of {name!r} must be a finite number in metres, got {value!r}")
+    if (size > 1.0).any():
+        biggest = float(size.max())
+        hint = unit_hint(biggest, "m") or " No body part changes that much."
+        raise InputError(f"the change of {name!r} is {biggest:g} m.{hint}")
 
 
 def load_default_model(

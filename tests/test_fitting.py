@@ -55,6 +55,21 @@ def test_unreachable_and_implausible_targets_are_reported_not_crashed(model):
     assert bool(held.missed["stature"]) and float(held.residuals["stature"]) < -0.1
 
 
+def test_implausible_holds_at_the_population_extremes(model, small_population):
+    """The training population's own extremes (tallest, shortest, heaviest, lightest) fit as
+    plausible; a stature beyond its range by more than the margin is implausible."""
+    names = ["stature", "chest_circumference", "natural_waist_circumference", "hip_circumference", "weight"]
+    every = measure(small_population.vertices, names)
+    picks = sorted({int(np.argmax(every["stature"])), int(np.argmin(every["stature"])),
+                    int(np.argmax(every["weight"])), int(np.argmin(every["weight"]))})  # fmt: skip
+    targets = {n: jnp.asarray(np.asarray(every[n])[picks]) for n in names}
+    extremes = fit_measurements(model, targets, uncertainty_for=())
+    assert not np.asarray(extremes.implausible).any(), np.asarray(extremes.prior_distance)
+    lo, hi = np.asarray(model.range_measurements)[:, model.info["range_names"].index("stature")]
+    beyond = fit_measurements(model, {"stature": float(hi + 0.5 * (hi - lo))}, uncertainty_for=())
+    assert bool(beyond.implausible)
+
+
 def test_bad_targets_fail_before_solving(model):
     with pytest.raises(ValueError, match="Did you mean stature"):
         fit_measurements(model, {"statue": 1.7})
@@ -234,7 +249,7 @@ def test_a_fitter_fits_its_own_targets_only(model):
         fitter({"stature": 1.7})
     with pytest.raises(ValueError, match="no targets given"):
         Fitter(model, [])
-    with pytest.raises(ValueError, match="mapping must be 'local' or 'global'"):
+    with pytest.raises(ValueError, match="mapping must be one of 'local', 'global'"):
         Fitter(model, ["stature"], mapping="pca")
     # The same model and settings share one set of compiled programs.
     assert Fitter(model, ["waist", "stature"], uncertainty_for=()).programs is not None

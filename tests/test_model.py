@@ -103,7 +103,7 @@ def test_pca_reconstructs_its_own_data():
 def test_bad_inputs(model):
     with pytest.raises(ValueError, match="must end in 23 values"):
         model.generate(jnp.zeros(5))
-    with pytest.raises(ValueError, match="mapping must be 'local' or 'global'"):
+    with pytest.raises(ValueError, match="mapping must be one of 'local', 'global'"):
         model.generate(model.mean_parameters, mapping="pca")
     with pytest.raises(ValueError, match="Did you mean calf_circumference"):
         model.reshape(None, {"calf_circumferense": 0.05})
