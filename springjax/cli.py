@@ -92,6 +92,28 @@ def _fail(message: str) -> NoReturn:
     raise typer.Exit(code=1)
 
 
+def _option(value, flag: str, **limits):
+    """``value`` checked by :func:`springjax.validate.number` under its option's name (``--seed``)."""
+    from springjax import validate
+
+    return validate.number(value, flag, **limits)
+
+
+def _writable(path: Path, flag: str, suffixes: tuple[str, ...] = (".obj", ".ply")) -> Path:
+    """Check an output file's option before any work: a known suffix, not a folder, and a
+    folder to put it in that exists or can be made and is writable."""
+    if suffixes and path.suffix.lower() not in suffixes:
+        _fail(f"{flag} {path}: give a file ending in {' or '.join(suffixes)}")
+    if path.is_dir():
+        _fail(f"{flag} {path} is a folder; give a file name")
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir() or not os.access(folder, os.W_OK):
+        _fail(f"{flag} {path}: cannot write in {folder}")
+    return path
+
+
 @app.command()
 def info() -> None:
     """Versions, where the data lives, and template statistics."""
@@ -133,6 +155,7 @@ def template(
     from springjax import meshfiles
     from springjax.render import PART_COLOURS
 
+    _writable(out, "--out")
     t = springjax.load_template()
     colours = PART_COLOURS[t.face_parts] if out.suffix.lower() == ".ply" else None  # one colour per part
     meshfiles.write_mesh(out, t.vertices, t.faces, face_colours=colours)
@@ -160,6 +183,11 @@ def dataset_build(
     from springjax.dataset import build_dataset
     from springjax.population import SamplerSettings
 
+    _writable(out, "--out", (".npz",))
+    _option(n, "--n", low=1, integer=True)
+    _option(seed, "--seed", low=0, integer=True)
+    _option(chunk, "--chunk", low=1, integer=True)
+    _option(asymmetry, "--asymmetry", low=0)
     settings = SamplerSettings(sex=sex, asymmetry_sd=asymmetry)
     t0 = time.perf_counter()
     columns = (TextColumn("bodies"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
@@ -209,6 +237,11 @@ def scan_simulate(
     from springjax.dataset import load_dataset
     from springjax.scans import ScanSettings, simulate_scan, write_scan
 
+    _writable(out, "--out", (".ply",))
+    _option(seed, "--seed", low=0, integer=True)
+    _option(n_points, "--n-points", low=2000, integer=True)
+    _option(noise_mm, "--noise-mm", low=0, high=50)
+    _option(outliers, "--outliers", low=0, high=0.5)
     pop = load_dataset(dataset)
     if not 0 <= index < len(pop):
         _fail(f"--index {index} is out of range: the dataset has {len(pop)} bodies (0..{len(pop) - 1})")
@@ -274,6 +307,9 @@ def train(
     """Train a SPRING model (PCA, global and local mapping) on a dataset."""
     from springjax.model import SpringModel
 
+    _writable(out, "--out", (".npz",))
+    _option(components, "--components", low=1, integer=True)
+    _option(epsilon, "--epsilon", low=0, low_open=True)
     t0 = time.perf_counter()
     model = SpringModel.train(dataset, n_components=components, epsilon=epsilon, on_progress=_say)
     model.save(out)
@@ -313,6 +349,9 @@ def reshape(
     from springjax import meshfiles
     from springjax.model import SpringModel, load_default_model
 
+    _writable(out, "--out")
+    if mapping not in ("local", "global"):
+        _fail(f"--mapping must be local or global, got {mapping!r}")
     changes = dict(_parse_change(s) for s in set_)
     model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
     v0 = model.generate(model.mean_parameters, mapping=mapping)
@@ -354,6 +393,10 @@ def export(
         _fail(f"unknown pose {pose!r}; known: {', '.join(EXAMPLE_POSES)}")
     if poser not in ("lbs", "scape"):
         _fail(f"--poser is lbs or scape, got {poser!r}")
+    if glb is not None:
+        _writable(glb, "--glb", (".glb",))
+    if mesh is not None:
+        _writable(mesh, "--mesh")
     model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
     changes = dict(_parse_change(s) for s in set_ or [])
     rest = model.reshape(None, changes) if changes else model.generate(model.mean_parameters)
@@ -403,6 +446,15 @@ def register(
     from springjax.registration import register as register_scan
     from springjax.template import load_template
 
+    if write not in ("posed", "rest", "both"):
+        _fail(f"--write must be posed, rest or both, got {write!r}")
+    if not scan.exists():
+        _fail(f"no scan file or folder at {scan}")
+    if scan.is_dir():
+        if out.exists() and not out.is_dir():
+            _fail(f"--out {out} is a file; SCAN is a folder, so give a folder for the meshes")
+    else:
+        _writable(out, "--out")
     t = load_template()
     model = None if no_model else (SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say))
     if scan.is_dir():
@@ -426,8 +478,6 @@ def register(
         failed = [p.name for p in sorted(out.glob("*.registration.json")) if not json.loads(p.read_text())["success"]]
         typer.echo(f"{len(paths)} meshes in {out}" + (f"; failed: {', '.join(failed)}" if failed else ""))
         return
-    if write not in ("posed", "rest", "both"):
-        _fail(f"--write must be posed, rest or both, got {write!r}")
     res = register_scan(t, scan, model=model, units=units, up=up, forward=forward, on_progress=_say)
     if write == "both":
         rest_out = out.with_name(out.stem + ".rest" + out.suffix)
@@ -541,13 +591,20 @@ def fit(
     targets = {k: _parse_value(k, v) for k, v in given.items() if v is not None}
     if not targets:
         _fail("give at least one measurement, e.g. --stature 178cm --waist 86cm")
+    _writable(out, "--out")
     model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
     result = fit_measurements(model, targets)
     meshfiles.write_mesh(out, np.asarray(result.vertices), model.template.faces)
     _render_png(out.with_suffix(".png"), [result.vertices], model.template.faces, ["fitted body"])
     typer.echo(result.table(targets))
     if bool(result.implausible):
-        typer.secho(f"warning: the fit is {float(result.prior_distance):.1f} sd from the training population", err=True)
+        typer.secho(
+            f"warning: this body lies beyond the training population (a measurement outside its range, or "
+            f"{float(result.prior_distance):.1f} sd from its mean): its shape is the model's extrapolation",
+            err=True,
+        )
+    if not bool(result.success):
+        typer.secho(f"warning: {result.message}", err=True)
     typer.echo(f"wrote {out} and {out.with_suffix('.png')}")
 
 

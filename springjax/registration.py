@@ -77,9 +77,9 @@ from jaxtyping import Float
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from . import mesh
+from . import mesh, validate
 from ._typing import AnyArray
-from .errors import SolveError
+from .errors import InputError, SolveError
 from .pose import N_POSE_ROWS, rodrigues, unpose
 from .registration_pose import _subset, fit_pose_shape, orient
 from .scans import Scan, read_scan
@@ -153,15 +153,13 @@ class RegistrationSettings:
 
     def __post_init__(self):
         for name in ("identity_weight", "point_weight", "marker_weight", "prior_weight", "translation_weight",
-                     "pose_shape_prior", "pose_prior"):  # fmt: skip
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if any(a <= 0 for a in self.stiffness):
-            raise ValueError(f"stiffness values must be > 0, got {self.stiffness}")
-        if not 0 < self.final_max_distance <= self.max_distance:
-            raise ValueError("need 0 < final_max_distance <= max_distance")
-        if self.neighbours < 1:
-            raise ValueError(f"neighbours must be >= 1, got {self.neighbours}")
+                     "pose_shape_prior", "pose_prior", "coarse_marker_weight"):  # fmt: skip
+            validate.number(getattr(self, name), name, low=0)
+        for a in self.stiffness:
+            validate.number(a, "each stiffness value", low=0, low_open=True)
+        validate.number(self.max_distance, "max_distance", low=0, low_open=True)
+        validate.number(self.final_max_distance, "final_max_distance", low=0, low_open=True, high=self.max_distance)
+        validate.number(self.neighbours, "neighbours", low=1, integer=True)
 
 
 @functools.partial(
@@ -513,6 +511,10 @@ def _free_solve(d, a: _FreeTerms, degree, rtol, max_steps):
 def _as_scan(scan, normals=None) -> Scan:
     """A :class:`Scan` from what a user has: a Scan, a file path, a ``trimesh.Trimesh`` or
     ``trimesh.PointCloud``, or (P, 3) points (with ``normals`` (P, 3) if known)."""
+    if scan is None:
+        raise InputError(
+            "scan must be a Scan, a file path, a trimesh.Trimesh or PointCloud, or (P, 3) points; got None"
+        )
     if isinstance(scan, Scan):
         out = scan
     elif isinstance(scan, str | os.PathLike):
@@ -546,7 +548,7 @@ def _as_scan(scan, normals=None) -> Scan:
     return out
 
 
-def _check_markers(template: Template, markers: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+def _check_markers(template: Template, markers: Mapping[str, object]) -> dict[str, np.ndarray]:
     out = {}
     for name, pos in markers.items():
         if name not in template.landmarks:
@@ -564,7 +566,7 @@ def register(
     template: Template,
     scan,
     *,
-    markers: Mapping[str, np.ndarray] | None = None,
+    markers: Mapping[str, object] | None = None,
     model=None,
     settings: RegistrationSettings | None = None,
     units: str | None = None,
@@ -619,13 +621,23 @@ def register(
         res.success, float(np.mean(res.residuals)) < 0.002  # (True, True)
     """
     t0 = time.perf_counter()
+    if not isinstance(template, Template):
+        raise InputError(f"template must be a Template (springjax.load_template()), got {type(template).__name__}")
+    if model is not None and not (hasattr(model, "pca_basis") and hasattr(model, "local_basis")):
+        raise InputError(f"model must be a SpringModel or None, got {type(model).__name__}")
+    if settings is not None and not isinstance(settings, RegistrationSettings):
+        raise InputError(f"settings must be a RegistrationSettings or None, got {type(settings).__name__}")
+    if markers is not None and not isinstance(markers, Mapping):
+        raise InputError(f"markers must be a mapping {{landmark: (3,) position}}, got {type(markers).__name__}")
+    if fit_pose is not None and not isinstance(fit_pose, bool):
+        raise InputError(f"fit_pose must be True, False or None (decide from the scan), got {fit_pose!r}")
     if settings is None:
         settings = RegistrationSettings() if model is not None else RegistrationSettings.without_model()
     say = on_progress or (lambda msg: None)
     scan = _as_scan(scan, normals)
     points, unit_scale = _check_points(np.asarray(scan.points), units)
-    markers = _check_markers(template, scan.markers if markers is None else markers)
-    markers = {k: p * unit_scale for k, p in markers.items()}
+    placed = _check_markers(template, scan.markers if markers is None else markers)
+    placed = {k: p * unit_scale for k, p in placed.items()}
     for region in settings.data_free_regions:
         if region not in template.regions:
             raise ValueError(f"unknown template region {region!r}; known: {', '.join(sorted(template.regions))}")
@@ -636,14 +648,14 @@ def register(
     space = _shape_space(template, model)
     auto_pose = fit_pose is None
     if fit_pose is None:
-        fit_pose = model is not None or len(markers) < 3
+        fit_pose = model is not None or len(placed) < 3
 
     # Stage 1: rigid (or similarity) alignment, template frame -> scan frame.
     stats: list[dict] = []
-    if len(markers) >= 3:
-        s, r, tr = _align(template, points, markers, with_scale=model is None and not fit_pose)
+    if len(placed) >= 3:
+        s, r, tr = _align(template, points, placed, with_scale=model is None and not fit_pose)
     else:
-        markers = {}  # one or two markers cannot place a body; the points can
+        placed = {}  # one or two markers cannot place a body; the points can
         to = time.perf_counter()
         rot, shift, info = orient(points, space[1].reshape(-1, 3)[::3], up=up, forward=forward)
         s, r, tr = 1.0, rot.T, -rot.T @ shift
@@ -651,14 +663,14 @@ def register(
     inv = lambda p: ((p - tr) @ r) / s  # noqa: E731 - scan frame -> template frame
     local, scan_stats = _prepare_scan(template, inv(points), scan, r, settings)
     stats.insert(0, scan_stats)
-    marker_names = sorted(markers)
+    marker_names = sorted(placed)
     marker_idx = np.array([template.landmarks[k] for k in marker_names], dtype=np.int32)
-    marker_pos = np.stack([inv(markers[k]) for k in marker_names]) if markers else np.zeros((0, 3))
+    marker_pos = np.stack([inv(placed[k]) for k in marker_names]) if placed else np.zeros((0, 3))
     say("aligned")
 
     # Stage 2: pose and shape (or shape alone) of the model, or the template's pose and scale.
     pose = np.zeros((N_POSE_ROWS, 3))
-    if auto_pose and model is not None and len(markers) >= 3:
+    if auto_pose and model is not None and len(placed) >= 3:
         # Markers place a body standing in the template's pose so well that the shape alone
         # fits it; the pose is fitted only when that leaves part of the scan unexplained.
         base, coarse_stats = _coarse_fit(template, model, local, marker_idx, marker_pos, settings)
@@ -685,7 +697,7 @@ def register(
             base, coarse_stats = _coarse_fit(template, model, local, marker_idx, marker_pos, settings)
             stats.append(coarse_stats)
         say("shape model fitted")
-    elif markers:
+    elif placed:
         base = template.vertices.astype(np.float64)
     else:
         base = _rigid_icp(template, local, settings, eligible)
@@ -997,11 +1009,15 @@ def _diagnose(
 ) -> tuple[np.ndarray, np.ndarray, str]:
     """Does this look like a registered body? Each vertex's residual |nᵀ(x − c)| (scan units
     × ``scale``), which vertices had data in the last round, and a message when too few found
-    scan surface (< 60%), the median residual is over 5 mm, or more than 2% of the scan is
+    scan surface (< 60%, within the final correspondence distance or twice the scan's point
+    spacing, whichever is larger), the median residual is over 5 mm, or more than 2% of the scan is
     over 3 cm from every registered vertex ("" otherwise)."""
-    c, n, w, _ = _correspond(
-        x, mesh.vertex_normals(x, template.faces), local, settings, eligible, settings.final_max_distance
-    )
+    # A sparse scan's nearest point to a vertex may lie a point spacing away, however well
+    # the surface fits: the coverage window is at least twice the scan's point spacing.
+    probe = local.points[:: max(1, len(local.points) // 5000)]
+    spacing = float(np.median(local.tree.query(probe, k=2, workers=-1)[0][:, 1]))
+    window = max(settings.final_max_distance, 2.0 * spacing)
+    c, n, w, _ = _correspond(x, mesh.vertex_normals(x, template.faces), local, settings, eligible, window)
     residuals = scale * np.abs(np.einsum("ij,ij->i", n, x - c))
     data = w > 0
     frac = float(data[eligible].mean())
@@ -1012,7 +1028,7 @@ def _diagnose(
     if frac < 0.6:
         message = (
             f"only {frac:.0%} of the template found scan surface within "
-            f"{settings.final_max_distance * 100:.1f} cm: is this a body scan, in metres, with markers that match?"
+            f"{window * 100:.1f} cm: is this a body scan, in metres, with markers that match?"
         )
     elif med > 0.005:
         message = f"the median vertex is {med * 1000:.1f} mm from the scan: the registration did not converge"

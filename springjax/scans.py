@@ -33,6 +33,7 @@ a hole.
 import dataclasses
 import json
 import os
+import zipfile
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -40,8 +41,9 @@ import numpy as np
 import trimesh
 from jaxtyping import Float
 
-from . import mesh
+from . import mesh, validate
 from ._typing import AnyArray
+from .errors import InputError
 from .pose import N_POSE_ROWS, lbs
 from .skeleton import skeleton_for
 from .store import atomic_write_bytes, npz_bytes, read_npz
@@ -236,7 +238,13 @@ def simulate_scan(
         (3, ['acromion_l', 'acromion_r'])
     """
     t = template or load_template()
+    validate.bodies(vertices, t)
+    if np.ndim(vertices) != 2:
+        raise InputError(f"vertices must be one body (V, 3), got shape {np.shape(vertices)}")
+    validate.number(seed, "seed", low=0, integer=True)
     s = settings or ScanSettings()
+    if not isinstance(s, ScanSettings):
+        raise InputError(f"settings must be a ScanSettings, got {type(s).__name__}")
     v = np.asarray(vertices, dtype=np.float64)
     if v.shape != (t.n_vertices, 3):
         raise ValueError(f"vertices must have shape ({t.n_vertices}, 3), got {v.shape}")
@@ -391,8 +399,27 @@ def _ply_bytes(points: np.ndarray, normals: np.ndarray, faces: np.ndarray | None
 
 
 def _sidecars(path: Path) -> tuple[Path, Path]:
+    """``SCAN.markers.json`` and ``SCAN.truth.npz`` beside ``SCAN.ply``, the names
+    :func:`write_scan` gives them."""
     stem = path.with_suffix("")
     return stem.with_name(stem.name + ".markers.json"), stem.with_name(stem.name + ".truth.npz")
+
+
+def _sidecars_of(path: Path) -> tuple[Path | None, Path | None]:
+    """The sidecars that belong to the scan file ``path``, or ``None`` for each it has none.
+
+    ``NAME.EXT.markers.json`` (named by the whole file name) belongs to ``NAME.EXT``. The
+    stem's ``NAME.markers.json`` belongs to ``NAME.ply`` (:func:`write_scan` writes only PLY),
+    and to another ``NAME.EXT`` only where no ``NAME.ply`` lies beside it: ``p.obj`` must not
+    read the markers of ``p.ply``.
+    """
+    ply_beside = path.suffix.lower() != ".ply" and any(path.with_suffix(e).is_file() for e in (".ply", ".PLY"))
+
+    def pick(own: Path, of_stem: Path) -> Path | None:
+        return own if own.is_file() else (None if ply_beside else of_stem)
+
+    mj, tz = _sidecars(path)
+    return pick(path.with_name(path.name + ".markers.json"), mj), pick(path.with_name(path.name + ".truth.npz"), tz)
 
 
 def write_scan(path: str | os.PathLike, scan: Scan) -> Path:
@@ -413,11 +440,38 @@ def write_scan(path: str | os.PathLike, scan: Scan) -> Path:
     return path
 
 
+def _read_markers(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+    """The markers and metadata of a ``.markers.json`` sidecar, checked."""
+    want = 'a JSON object {"markers": {name: [x, y, z], ...}, "meta": {...}}'
+    try:
+        side = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise ValueError(f"{path} is not readable JSON ({err}); it should hold {want}") from err
+    if not isinstance(side, dict) or not isinstance(side.get("markers", {}), dict):
+        raise ValueError(f"{path} holds a {type(side).__name__}; it should hold {want}")
+    markers = {}
+    for name, m in side.get("markers", {}).items():
+        p = np.asarray(m, dtype=object)
+        if p.shape != (3,) or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in p):
+            raise ValueError(f"{path}: marker {name!r} must be 3 numbers [x, y, z], got {m!r}")
+        markers[name] = p.astype(np.float64)
+    meta = side.get("meta", {})
+    return markers, meta if isinstance(meta, dict) else {}
+
+
 def read_scan(path: str | os.PathLike) -> Scan:
     """Read a scan: a PLY/OBJ mesh or point cloud (via trimesh), plus sidecars if present.
 
     Normals come from the file when it has them; otherwise ``normals`` are estimated later by
-    whoever needs them (registration), and are returned here as zeros.
+    whoever needs them (registration), and are returned here as zeros. The sidecars read are
+    ``NAME.EXT.markers.json`` / ``.truth.npz`` where they exist, else the stem's
+    ``NAME.markers.json`` / ``NAME.truth.npz`` (:func:`write_scan`'s names) unless a
+    ``NAME.ply`` beside the file owns them.
+
+    Raises:
+        ValueError: the file is missing or unreadable, holds a scene, has faces naming
+            vertices it does not have, or a sidecar is damaged or malformed (the message
+            names the file).
     """
     path = Path(path)
     if not path.is_file():
@@ -431,6 +485,10 @@ def read_scan(path: str | os.PathLike) -> Scan:
         points = np.asarray(loaded.vertices, dtype=np.float32)
         if len(loaded.faces):
             faces = np.asarray(loaded.faces, dtype=np.int32)
+            if faces.min() < 0 or faces.max() >= len(points):
+                raise ValueError(
+                    f"{path} has faces that name vertex {int(faces.max())}, but it has {len(points)} vertices"
+                )
             mesh_normals = loaded.vertex_normals
     elif isinstance(loaded, trimesh.PointCloud):
         points = np.asarray(loaded.vertices, dtype=np.float32)
@@ -442,13 +500,15 @@ def read_scan(path: str | os.PathLike) -> Scan:
         normals = np.stack([ply["nx"], ply["ny"], ply["nz"]], axis=1).astype(np.float32)
     elif mesh_normals is not None:
         normals = np.asarray(mesh_normals, dtype=np.float32)
-    mj, tz = _sidecars(path)
-    markers, meta = {}, {}
-    if mj.is_file():
-        side = json.loads(mj.read_text())
-        markers = {k: np.asarray(m, dtype=np.float64) for k, m in side.get("markers", {}).items()}
-        meta = side.get("meta", {})
+    mj, tz = _sidecars_of(path)
+    markers: dict[str, np.ndarray] = {}
+    meta: dict = {}
+    if mj is not None and mj.is_file():
+        markers, meta = _read_markers(mj)
     truth = None
-    if tz.is_file():
-        truth = ScanTruth(**read_npz(tz))
+    if tz is not None and tz.is_file():
+        try:
+            truth = ScanTruth(**read_npz(tz))
+        except (OSError, EOFError, KeyError, TypeError, ValueError, zipfile.BadZipFile) as err:
+            raise ValueError(f"{tz} is not a readable scan truth file (truncated or damaged?): {err}") from err
     return Scan(points=points, normals=normals, faces=faces, markers=markers, truth=truth, meta=meta)

@@ -45,7 +45,7 @@ def test_template_export_obj_and_ply(tmp_path, template):
 def test_template_bad_suffix(tmp_path):
     res = runner.invoke(app, ["template", "--out", str(tmp_path / "t.stl")])
     assert res.exit_code == 1
-    assert "unsupported mesh format '.stl'" in res.output
+    assert "give a file ending in .obj or .ply" in res.output
 
 
 def test_console_script_entry_point():

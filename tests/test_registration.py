@@ -3,6 +3,11 @@
 
 import dataclasses
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import jax
@@ -185,7 +190,7 @@ def test_register_many_resumes(template, model, body, tmp_path):
     for i in range(2):
         write_scan(scans / f"s{i}.ply", simulate_scan(body, seed=i, settings=ScanSettings(n_points=30_000)))
     (scans / "broken.ply").write_bytes(b"not a ply")
-    # A readable scan with a damaged sidecar (a truncated truth.npz: BadZipFile, not ValueError).
+    # A readable scan with a damaged sidecar (a truncated truth.npz), recorded with the file named.
     write_scan(scans / "bad_sidecar.ply", simulate_scan(body, seed=9, settings=ScanSettings(n_points=5_000)))
     (scans / "bad_sidecar.truth.npz").write_bytes(b"PK\x03\x04 truncated")
     out = tmp_path / "out"
@@ -201,7 +206,7 @@ def test_register_many_resumes(template, model, body, tmp_path):
         register_many(template, scans, out, model=model, write="posed_and_rest")
     assert json.loads((out / "broken.registration.json").read_text())["success"] is False
     damaged = json.loads((out / "bad_sidecar.registration.json").read_text())
-    assert damaged["success"] is False and damaged["message"].startswith("BadZipFile")
+    assert damaged["success"] is False and "truth.npz is not a readable scan truth file" in damaged["message"]
     assert json.loads((out / "s0.registration.json").read_text())["success"] is True
     # an interrupted run: one result lost; the rerun redoes only that one
     (out / "s1.registration.json").unlink()
@@ -228,6 +233,57 @@ def test_register_many_gives_scans_that_share_a_stem_their_own_outputs(template,
     records = {p.name: json.loads(p.read_text()) for p in out.glob("*.registration.json")}
     assert sorted(records) == ["p.obj.registration.json", "p.ply.registration.json"]
     assert {Path(r["scan"]).name for r in records.values()} == {"p.ply", "p.obj"}
-    # p.obj reads p.ply's sidecar (sidecars go by stem), so it is registered with another scan's
-    # markers; the unexplained-scan check calls that a failure, as it is. p.ply itself succeeds.
+    # p.ply owns the stem's sidecars (its markers); p.obj does not read them, so it is
+    # registered without markers: oriented from its points.
     assert records["p.ply.registration.json"]["success"], records["p.ply.registration.json"]["message"]
+    obj_stages = [s["stage"] for s in records["p.obj.registration.json"]["stats"]]
+    assert "orient" in obj_stages and "orient" not in [s["stage"] for s in records["p.ply.registration.json"]["stats"]]
+
+
+# Run register_many in a process of its own (the one a test kills).
+_DRIVER = """
+import sys
+import springjax as sj
+from springjax.registration import RegistrationSettings
+model = sj.SpringModel.load(sys.argv[3])
+settings = RegistrationSettings(stiffness=(10.0, 3.0), coarse_iterations=2)
+sj.register_many(sj.load_template(), sys.argv[1], sys.argv[2], model=model, settings=settings)
+"""
+
+
+@pytest.mark.slow
+def test_register_many_killed_and_rerun_loses_nothing(body, small_model_file, tmp_path):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    for i in range(4):
+        scan = simulate_scan(body, seed=i, settings=ScanSettings(n_points=4000, markers=True))
+        write_scan(scans / f"s{i}.ply", scan)
+    run = [sys.executable, "-c", _DRIVER, str(scans)]
+    killed, whole = tmp_path / "killed", tmp_path / "whole"
+    # The three runs share a compile cache: the later two load what the first compiled.
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax")}
+    proc = subprocess.Popen([*run, str(killed), str(small_model_file)], env=env)
+    try:
+        deadline = time.monotonic() + 600
+        while not list(killed.glob("*.registration.json")) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)  # kill -9, mid-run: the second scan is being registered or written
+    finally:
+        proc.wait()
+    done_at_kill = len(list(killed.glob("*.registration.json")))
+    assert 1 <= done_at_kill < 4
+    subprocess.run([*run, str(killed), str(small_model_file)], check=True, env=env)  # the rerun
+    subprocess.run([*run, str(whole), str(small_model_file)], check=True, env=env)  # never interrupted
+    visible = lambda folder: sorted(p.name for p in folder.iterdir() if not p.name.startswith("."))  # noqa: E731
+    assert (
+        visible(killed)
+        == visible(whole)
+        == sorted([f"s{i}.obj" for i in range(4)] + [f"s{i}.registration.json" for i in range(4)])
+    )
+    for i in range(4):
+        a, b = (json.loads((f / f"s{i}.registration.json").read_text()) for f in (killed, whole))
+        assert a["success"] and b["success"] and a["message"] == b["message"]
+        np.testing.assert_array_equal(
+            trimesh.load(killed / f"s{i}.obj", process=False).vertices,
+            trimesh.load(whole / f"s{i}.obj", process=False).vertices,
+        )

@@ -94,7 +94,7 @@ def test_bad_inputs(body):
         S.simulate_scan(body, settings=S.ScanSettings(holes={"x": ("navel", 0.05)}, n_points=5000))
     with pytest.raises(ValueError, match="kind must be"):
         S.simulate_scan(body, settings=S.ScanSettings(kind="voxels"))
-    with pytest.raises(ValueError, match=r"shape \(13380, 3\)"):
+    with pytest.raises(ValueError, match=r"shape \(\.\.\., 13380, 3\)"):
         S.simulate_scan(body[:10])
     bad = body.copy()
     bad[0, 0] = np.nan
