@@ -254,11 +254,15 @@ class Fitter:
         max_steps = int(validate.number(max_steps, "max_steps", low=1, integer=True))
         validate.choice(mapping, "mapping", ("local", "global"))
         uncertainty_for = validate.name_list(uncertainty_for, "uncertainty_for")
-        if uncertainty_for is None:
-            uncertainty_for = tuple(n for n in TAPE_MEASURES if n not in names)
+        # The default predictions are of the whole tape-measure set, targets included, in one
+        # program that every target set shares (_spread_programs); the targets' are dropped.
+        spread = (
+            TAPE_MEASURES if uncertainty_for is None else tuple(dict.fromkeys(resolve_names(list(uncertainty_for))))
+        )
         self.model = model
         self.names = names
-        self.unstated = tuple(n for n in resolve_names(list(uncertainty_for)) if n not in names)
+        self.unstated = tuple(n for n in spread if n not in names)
+        self._picked = np.asarray([spread.index(n) for n in self.unstated], np.int32)
         self.tolerances = tol
         settings = _Settings(
             mapping,
@@ -270,8 +274,16 @@ class Fitter:
             jax.dtypes.canonicalize_dtype(jnp.float64),  # the default float dtype: the solve's (_FitProblem)
         )
         self._bounds = _bounds(model, (*model.parameter_names, *self.names, *self.unstated))
+        factor = bool(self.unstated)
         self.programs: _Programs = SETUPS.get(
-            "fit", model, (names, self.unstated, settings), lambda: _programs(model, names, self.unstated, settings)
+            "fit", model, (names, factor, settings), lambda: _programs(model, names, settings, factor)
+        )
+        # The predictions depend on the affine body only (not the prior weight, solver or steps).
+        body = settings._replace(prior_weight=1.0, solver=_DEFAULT_SOLVER, max_steps=1)
+        self.spread: _Spread | None = (
+            SETUPS.get("spread", model, (spread, body), lambda: _spread_programs(model, spread, body))
+            if self.unstated
+            else None
         )
 
     def __call__(self, targets: Mapping[str, object], *, throw: bool = False) -> "FitResult":
@@ -304,8 +316,12 @@ class Fitter:
         p = self.programs
         # The unstated predictions run after the solve, as programs of their own: inside the
         # solve's program they cost several times their separate cost.
-        *out, x, jac = _in_chunks(p.one, p.chunk, (flat,), (tol_vec,))
-        pred, sd = _in_chunks(p.spread_one, p.spread_chunk, (x, jac)) if self.unstated else (x[:, :0],) * 2
+        *out, x, r = _in_chunks(p.one, p.chunk, (flat,), (tol_vec,))
+        if self.spread is None:
+            pred, sd = (x[:, :0],) * 2
+        else:
+            pred, sd = _in_chunks(self.spread.one, self.spread.chunk, (x, r))
+            pred, sd = _take_columns(pred, sd, self._picked)
         fields = jax.device_get(
             _assemble(tuple(out), pred, sd, target_vec, tol_vec, self._bounds, self.names, self.unstated, lead)
         )
@@ -381,6 +397,12 @@ def _bounds(model: SpringModel, names: tuple[str, ...]) -> jax.Array:
     lo, hi = np.asarray(model.range_measurements, np.float64)[:, [where[n] for n in names]]
     width = hi - lo
     return jnp.asarray(np.stack([lo - RANGE_MARGIN * width, hi + RANGE_MARGIN * width]), jnp.float32)
+
+
+@jax.jit
+def _take_columns(pred: jax.Array, sd: jax.Array, picked: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The unstated measurements' columns of the shared predictions (one dispatch)."""
+    return pred[:, picked], sd[:, picked]
 
 
 @functools.partial(jax.jit, static_argnames=("names", "unstated", "lead"))
@@ -462,15 +484,12 @@ def _in_chunks(one, many, batched: tuple, shared: tuple = ()):
 
 
 class _Programs(NamedTuple):
-    """The programs of one fit set-up: ``core`` (one person, unbatched), and over a leading
-    batch axis ``one`` (a batch of one), ``chunk`` (:data:`_CHUNK` people), and the same pair
-    for the predictions of the unstated measurements."""
+    """The solve programs of one fit set-up: ``core`` (one person, unbatched), and over a
+    leading batch axis ``one`` (a batch of one) and ``chunk`` (:data:`_CHUNK` people)."""
 
     core: Callable
     one: Callable
     chunk: Callable
-    spread_one: Callable
-    spread_chunk: Callable
     max_steps: int
 
 
@@ -519,10 +538,10 @@ class _FitProblem:
     optimistix builds parts of its operators in it, and the residuals must match them).
     """
 
-    def __init__(self, model: SpringModel, names: tuple, unstated: tuple, settings: _Settings):
+    def __init__(self, model: SpringModel, names: tuple, settings: _Settings, *, factor: bool = False):
         dt = settings.dtype
         k_res = settings.n_residual
-        self.names, self.unstated, self.settings = names, unstated, settings
+        self.names, self.factor, self.settings = names, factor, settings
         self.n_par = n_par = len(model.mean_parameters)
         self.n_vert = n_vert = model.template.n_vertices
         cov = np.asarray(model.cov_parameters, np.float64)
@@ -557,7 +576,7 @@ class _FitProblem:
         # so it is a cubic form in x instead, shared by every target set of this model and these
         # unknowns (it does not depend on the targets).
         self.evaluators = {}
-        for n in dict.fromkeys(names + unstated):
+        for n in names:
             if n == "weight":
                 key = (settings.mapping, k_res, settings.residual_scale, dt)
                 faces = _padded_faces(np.asarray(model.template.faces))
@@ -651,48 +670,80 @@ class _FitProblem:
         f = self.fbar + self.chol @ x[: self.n_par]
         ok = sol.result == optx.RESULTS.successful
         b = x[self.n_par :] * self.sigma_b
-        jac = last_jacobian(sol) if self.unstated else jnp.zeros((0, x.size), dt)
-        if jac is None:  # a solver that keeps no Jacobian of its last step
-            jac = jax.jacrev(lambda y: residual(y, (target, tol))[0])(x)
+        r = jnp.zeros((0, x.size), dt)
+        if self.factor:
+            jac = last_jacobian(sol)
+            if jac is None:  # a solver that keeps no Jacobian of its last step
+                jac = jax.jacrev(lambda y: residual(y, (target, tol))[0])(x)
+            r = self.triangular_factor(jac)
         # sol.aux: the values the solve measured at x, measure() of the returned body to rounding.
-        return self.full_body(x), f, b, sol.aux, ok, sol.stats["num_steps"], jnp.linalg.norm(x[: self.n_par]), x, jac
+        return self.full_body(x), f, b, sol.aux, ok, sol.stats["num_steps"], jnp.linalg.norm(x[: self.n_par]), x, r
 
-    def spread(self, x, jac):
-        """The unstated measurements at x and their Gauss–Newton sd σ_u = ‖R⁻ᵀ g_u‖ (J = QR).
+    def triangular_factor(self, jac):
+        """R of J = QR, with the residual directions' prior rows rescaled to the uncertainties'
+        prior (module docstring): (n_x, n_x) whatever the number of targets, so the predictions
+        that use it (:class:`_Spread`) are one program for every target set.
 
         JᵀJ ⪰ w·I (the prior rows), so it is invertible, but in float32 its condition (~1e5:
         targets weigh 1/τ = 1000/m) makes a pseudo-inverse drop the prior's eigenvalues as
         noise; R has the square root of that condition.
         """
-        pred, g = self.values_and_gradients(x, self.unstated)
         k_res = self.settings.n_residual
         jac = jac.at[jac.shape[0] - k_res :].multiply(self.b_rows_scale[:, None])
-        r = jnp.linalg.qr(jac, mode="r")
-        sd = jnp.linalg.norm(jax.scipy.linalg.solve_triangular(r, g.T, trans="T", lower=False), axis=0)
-        return pred, sd
+        return jnp.linalg.qr(jac, mode="r")
 
 
-def _programs(model: SpringModel, names: tuple, unstated: tuple, settings: _Settings) -> _Programs:
-    """The compiled programs of one :class:`_FitProblem`.
+def _programs(model: SpringModel, names: tuple, settings: _Settings, factor: bool) -> _Programs:
+    """The compiled solve programs of one :class:`_FitProblem`.
 
     A chunk of people is solved one after another (``lax.map``) on a CPU, and vmapped on an
     accelerator: a vmapped solve steps until its slowest person has converged, which on a
-    CPU costs more than it saves. The predictions go one after another on a CPU too: vmapped,
-    each section's ``lax.cond`` between slot counts runs both branches.
+    CPU costs more than it saves.
     """
-    problem = _FitProblem(model, names, unstated, settings)
+    problem = _FitProblem(model, names, settings, factor=factor)
     residual = problem.residual_fn()
     core = jax.jit(lambda target, tol: problem.solve(residual, target, tol))
     size = None if jax.default_backend() == "cpu" else _CHUNK
-
-    def batch_of_one(*outs):
-        return jax.tree_util.tree_map(lambda y: y[None], outs)
-
     return _Programs(
         core=core,
-        one=jax.jit(lambda t, tol: batch_of_one(*core(t[0], tol))),
+        one=jax.jit(lambda t, tol: _batch_of_one(*core(t[0], tol))),
         chunk=jax.jit(lambda t, tol: jax.lax.map(lambda ti: core(ti, tol), t, batch_size=size)),
-        spread_one=jax.jit(lambda x, jac: batch_of_one(*problem.spread(x[0], jac[0]))),
-        spread_chunk=jax.jit(lambda x, jac: jax.lax.map(lambda a: problem.spread(*a), (x, jac), batch_size=size)),
         max_steps=settings.max_steps,
+    )
+
+
+def _batch_of_one(*outs):
+    return jax.tree_util.tree_map(lambda y: y[None], outs)
+
+
+class _Spread(NamedTuple):
+    """The compiled predictions of a set of measurements with their uncertainties, over a
+    leading batch axis: ``one`` (a batch of one) and ``chunk`` (:data:`_CHUNK` people)."""
+
+    one: Callable
+    chunk: Callable
+
+
+def _spread_programs(model: SpringModel, spread: tuple, settings: _Settings) -> _Spread:
+    """The predictions of ``spread`` at a solution x and their Gauss–Newton sd
+    σ_u = ‖R⁻ᵀ g_u‖, with R from :meth:`_FitProblem.triangular_factor` and g_u = ∂u/∂x.
+
+    They depend on the model, the affine body v(x) and ``spread`` only, not on the targets:
+    every target set shares one program (the targets' own entries are computed and dropped).
+    Tracing and compiling the values and gradients of the tape-measure set is the larger part
+    of a first fit, so this is what makes a new target set cheap. The predictions go one
+    person after another on a CPU: vmapped, each section's ``lax.cond`` between slot counts
+    runs both branches.
+    """
+    problem = _FitProblem(model, spread, settings)
+
+    def one_person(x, r):
+        pred, g = problem.values_and_gradients(x, spread)
+        sd = jnp.linalg.norm(jax.scipy.linalg.solve_triangular(r, g.T, trans="T", lower=False), axis=0)
+        return pred, sd
+
+    size = None if jax.default_backend() == "cpu" else _CHUNK
+    return _Spread(
+        one=jax.jit(lambda x, r: _batch_of_one(*one_person(x[0], r[0]))),
+        chunk=jax.jit(lambda x, r: jax.lax.map(lambda a: one_person(*a), (x, r), batch_size=size)),
     )
