@@ -45,46 +45,11 @@ def _setup(
     """Keep XLA's compiled programs between runs, in the springjax cache (``jax/``).
 
     A fit compiles its solve on first use; every later ``springjax fit`` or ``demo`` in a new
-    process then loads it from disk instead. ``JAX_COMPILATION_CACHE_DIR`` set by the user
-    takes precedence.
+    process then loads it from disk instead (:mod:`springjax.compile_cache`).
     """
-    import jax
+    from springjax.compile_cache import use_compile_cache
 
-    from springjax import assets
-
-    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        folder = assets.cache_dir() / "jax"
-        _prune_compile_cache(folder, COMPILE_CACHE_MAX_BYTES)
-        jax.config.update("jax_compilation_cache_dir", str(folder))
-
-
-COMPILE_CACHE_MAX_BYTES = 1 << 30
-"""The compile cache is trimmed to this size (1 GiB) when a command starts, oldest first."""
-
-
-def _prune_compile_cache(folder: Path, max_bytes: int) -> list[Path]:
-    """Delete the least recently used files of ``folder`` until the rest fit in ``max_bytes``.
-
-    Every new jax release, model format or batch size adds programs to the cache and none is
-    ever replaced, so without this it only grows. "Used" is the later of a file's access and
-    modification times. A program deleted while another process reads it stays readable to
-    that process (POSIX); a later run just compiles it again. Returns the deleted paths.
-
-    >>> _prune_compile_cache(Path("/nonexistent"), 1 << 30)
-    []
-    """
-    try:
-        entries = [(p, p.stat()) for p in folder.iterdir() if p.is_file()]
-    except OSError:  # no cache yet, or unreadable: nothing to trim
-        return []
-    entries.sort(key=lambda e: max(e[1].st_atime, e[1].st_mtime), reverse=True)
-    kept, deleted = 0, []
-    for path, st in entries:
-        kept += st.st_size
-        if kept > max_bytes:
-            path.unlink(missing_ok=True)
-            deleted.append(path)
-    return deleted
+    use_compile_cache()
 
 
 def _fail(message: str) -> NoReturn:
@@ -538,9 +503,7 @@ _FIT_OPTIONS = (
 
 @app.command()
 def fit(
-    out: Annotated[
-        Path, typer.Option("--out", "-o", help="Output mesh (.obj or .ply); a .png render is written beside it.")
-    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output mesh (.obj or .ply).")],
     stature: Annotated[str | None, typer.Option(help="e.g. 178cm")] = None,
     chest: Annotated[str | None, typer.Option(help="chest / bust circumference")] = None,
     underbust: Annotated[str | None, typer.Option()] = None,
@@ -558,8 +521,9 @@ def fit(
     model_path: Annotated[
         Path | None, typer.Option("--model", help="Model file; the default model if omitted.")
     ] = None,
+    png: Annotated[bool, typer.Option("--png", help="Also write a front and side render beside the mesh.")] = False,
 ) -> None:
-    """Fit a body to tape measurements; print target / achieved / error and write mesh + PNG."""
+    """Fit a body to tape measurements; print target / achieved / error and write the mesh (and a PNG with --png)."""
     import numpy as np
 
     from springjax import meshfiles
@@ -595,7 +559,8 @@ def fit(
     model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
     result = fit_measurements(model, targets)
     meshfiles.write_mesh(out, np.asarray(result.vertices), model.template.faces)
-    _render_png(out.with_suffix(".png"), [result.vertices], model.template.faces, ["fitted body"])
+    if png:
+        _render_png(out.with_suffix(".png"), [result.vertices], model.template.faces, ["fitted body"])
     typer.echo(result.table(targets))
     if bool(result.implausible):
         typer.secho(
@@ -605,7 +570,7 @@ def fit(
         )
     if not bool(result.success):
         typer.secho(f"warning: {result.message}", err=True)
-    typer.echo(f"wrote {out} and {out.with_suffix('.png')}")
+    typer.echo(f"wrote {out}" + (f" and {out.with_suffix('.png')}" if png else ""))
 
 
 @app.command()

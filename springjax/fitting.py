@@ -191,8 +191,10 @@ class Fitter:
     jit-compiled solve and prediction programs (compiled on first use, once for one person and
     once for a chunk of :data:`_CHUNK`). A Fitter built with the same model (the same object)
     and settings shares those programs with the others: they are kept in
-    :data:`springjax._limits.SETUPS`. :func:`fit_measurements` is the one-shot form; a service
-    that fits many people keeps a Fitter.
+    :data:`springjax._limits.SETUPS`. The predictions of the default ``uncertainty_for`` (the
+    tape-measure set) are one program for every target set, so a new set compiles its solve
+    only. :func:`fit_measurements` is the one-shot form; a service that fits many people keeps
+    a Fitter.
 
     Args:
         model: a :class:`~springjax.SpringModel`.

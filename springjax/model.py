@@ -27,6 +27,7 @@ from jaxtyping import Array, Float
 from . import assets, mapping, validate
 from . import pose as posing
 from ._typing import AnyArray
+from .compile_cache import use_compile_cache
 from .dataset import load_dataset
 from .deformation import PoissonSolver, collapse_linear, deformation_matrices, evaluate_collapsed, solver_for
 from .errors import InputError, ModelError
@@ -479,8 +480,11 @@ def load_default_model(
     """The default model: trained once on ``sample_population(n, seed)`` and cached.
 
     The file lives in the springjax cache (``model-default-n{n}-s{seed}-v{version}.npz``);
-    later calls load it in well under a second.
+    later calls load it in well under a second. Loading it also turns on JAX's persistent
+    compilation cache (:func:`springjax.compile_cache.use_compile_cache`), so the programs a
+    first fit or measure compiles are loaded, not compiled, by the next process.
     """
+    use_compile_cache()
     path = assets.cache_dir() / f"model-default-n{n}-s{seed}-v{MODEL_FORMAT_VERSION}.npz"
     if path.is_file():
         try:

@@ -10,7 +10,8 @@ import trimesh
 from typer.testing import CliRunner
 
 from springjax import store
-from springjax.cli import _prune_compile_cache, app
+from springjax.cli import app
+from springjax.compile_cache import prune as _prune_compile_cache
 from springjax.population import sample_population
 from springjax.scans import ScanSettings, simulate_scan, write_scan
 
@@ -110,7 +111,9 @@ def test_fit_and_demo_commands(tmp_path, small_model_file):
     out = tmp_path / "me.obj"
     res = runner.invoke(app, ["fit", "--model", str(model), "--stature", "172cm", "--out", str(out)])
     assert res.exit_code == 0, res.output
-    assert "stature" in res.output and out.is_file() and out.with_suffix(".png").is_file()
+    assert "stature" in res.output and out.is_file() and not out.with_suffix(".png").exists()
+    res = runner.invoke(app, ["fit", "--model", str(model), "--stature", "172cm", "--png", "--out", str(out)])
+    assert res.exit_code == 0 and out.with_suffix(".png").is_file(), res.output
     res = runner.invoke(app, ["fit", "--model", str(model), "--stature", "172", "--out", str(out)])
     assert res.exit_code == 1 and "needs a number with a unit" in res.output
     res = runner.invoke(app, ["demo", "--model", str(model), "--out", str(tmp_path / "demo")])

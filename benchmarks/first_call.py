@@ -1,0 +1,196 @@
+"""Time to first result: each case in a fresh Python process, with the default model cached.
+
+Run: python benchmarks/first_call.py [--out benchmarks/results/first_call.json] [--skip-register]
+
+A user's first call in a new process pays for imports, set-up, tracing and XLA compilation;
+the other benchmarks time warm programs only. Each case here starts a new interpreter
+(``subprocess``) and times, inside it, from before the import to after the result:
+
+- ``import springjax`` alone, and up to a loaded default model;
+- the first fit of five different target sets, one process each: with no persistent compile
+  cache (``SPRINGJAX_COMPILE_CACHE=0``: every first fit before this cache was turned on), and
+  with one fresh cache folder shared by the five processes in turn (the first compiles the
+  predictions every target set shares, the others load them and compile their own solve),
+  then the first set once more (a set used before); each also timed again in its process (warm);
+- ``springjax fit`` with three targets, wall time of the whole command: first with an empty
+  compile cache (a set never used before), then again with that cache (a set used before);
+- ``springjax demo`` run twice with one compile cache: the second is the warm figure;
+- the first ``measure`` of the tape set, and the first ``register`` of a simulated scan.
+
+The figures are printed against the targets of the time-to-first-result issue: each first fit
+≤ 2 s, ``springjax fit`` ≤ 6 s never used / ≤ 3 s used before, ``springjax demo`` warm ≤ 8 s.
+The baseline is the first call itself against the same call warm, measured in the same run.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+SETS = {
+    "stature, chest, waist": {"stature": 1.78, "chest": 1.00, "waist": 0.86},
+    "stature, weight": {"stature": 1.65, "weight": 60.0},
+    "stature, hips, inseam": {"stature": 1.70, "hips": 1.00, "inseam": 0.80},
+    "chest, waist, hips, thigh": {"chest": 0.95, "waist": 0.80, "hips": 1.02, "thigh": 0.58},
+    "stature, neck, upper arm, wrist, calf": {
+        "stature": 1.82,
+        "neck": 0.39,
+        "upper_arm": 0.32,
+        "wrist": 0.17,
+        "calf": 0.38,
+    },
+}
+
+# The child's code: times from before the import, prints one JSON line.
+_FIT = """
+import json, time
+t0 = time.perf_counter()
+import springjax as sj
+t_import = time.perf_counter()
+model = sj.load_default_model()
+t_model = time.perf_counter()
+fit = sj.fit_measurements(model, TARGETS)
+t_first = time.perf_counter()
+fit = sj.fit_measurements(model, TARGETS)
+t_warm = time.perf_counter()
+print(json.dumps({"import": t_import - t0, "model": t_model - t_import, "first_fit": t_first - t_model,
+                  "warm_fit": t_warm - t_first, "success": bool(fit.success)}))
+"""
+
+_IMPORT = """
+import json, time
+t0 = time.perf_counter()
+import springjax
+print(json.dumps({"import": time.perf_counter() - t0}))
+"""
+
+_MEASURE = """
+import json, time
+t0 = time.perf_counter()
+import springjax as sj
+model = sj.load_default_model()
+body = model.generate(model.mean_parameters)
+t1 = time.perf_counter()
+m = sj.measure(body)
+float(m["stature"])
+t2 = time.perf_counter()
+m = sj.measure(body)
+float(m["stature"])
+print(json.dumps({"setup": t1 - t0, "first_measure": t2 - t1, "warm_measure": time.perf_counter() - t2}))
+"""
+
+_REGISTER = """
+import json, time
+t0 = time.perf_counter()
+import springjax as sj
+model = sj.load_default_model()
+body = sj.sample_population(1, seed=5, start=3000).vertices[0]
+scan = sj.simulate_scan(body, seed=1)
+t1 = time.perf_counter()
+result = sj.register(model.template, scan, model=model)
+t2 = time.perf_counter()
+print(json.dumps({"setup": t1 - t0, "first_register": t2 - t1, "success": bool(result.success)}))
+"""
+
+
+def child(code: str, env: dict | None = None) -> dict:
+    """Run ``code`` in a fresh interpreter and return the JSON it prints last."""
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, **(env or {})}, check=False
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(f"the child process failed:\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def command(args: list[str], env: dict) -> float:
+    """Wall seconds of one ``springjax`` command in a fresh process."""
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-m", "springjax", *args],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **env},
+        check=False,
+    )
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"springjax {' '.join(args)} failed:\n{proc.stderr[-3000:]}")
+    return wall
+
+
+def verdict(value: float, target: float) -> str:
+    return f"{value:6.2f} s  (target ≤ {target:g} s: {'met' if value <= target else f'missed, {value / target:.1f}×'})"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--skip-register", action="store_true", help="leave out the first register (about a minute)")
+    args = ap.parse_args()
+    no_cache = {"SPRINGJAX_COMPILE_CACHE": "0", "JAX_COMPILATION_CACHE_DIR": ""}
+    results: dict = {}
+
+    # Build or load the default model once, outside the timed processes.
+    child("import springjax as sj, json; sj.load_default_model(); print(json.dumps({}))")
+
+    imp = min(child(_IMPORT)["import"] for _ in range(3))
+    results["import"] = imp
+    print(f"import springjax                         {verdict(imp, 1.0)}")
+
+    def fits(kind: str, env: dict, sets: list[str]) -> None:
+        results[kind] = {}
+        print(f"\nfirst fits, {kind}:")
+        for label in sets:
+            r = child(_FIT.replace("TARGETS", repr(SETS[label])), env)
+            results[kind][label] = r
+            print(
+                f"  {{{label}}}: {verdict(r['first_fit'], 2.0)}; warm {r['warm_fit'] * 1000:.1f} ms "
+                f"({r['first_fit'] / r['warm_fit']:.0f}× the warm fit); "
+                f"import {r['import']:.2f} s, model {r['model']:.2f} s"
+            )
+
+    fits("no compile cache (baseline)", no_cache, list(SETS))
+    with tempfile.TemporaryDirectory() as tmp:
+        shared = {"JAX_COMPILATION_CACHE_DIR": str(Path(tmp) / "jax")}
+        fits("one fresh compile cache, in turn (the last: a set used before)", shared, [*SETS, next(iter(SETS))])
+    print()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        cache = {"JAX_COMPILATION_CACHE_DIR": str(tmp / "jax")}
+        fit_args = ["fit", "--stature", "178cm", "--chest", "100cm", "--waist", "86cm", "--out", str(tmp / "me.obj")]
+        never = command(fit_args, cache)
+        before = command(fit_args, cache)
+        results["cli_fit"] = {"never_used": never, "used_before": before}
+        print(f"springjax fit, a set never used before   {verdict(never, 6.0)}")
+        print(f"springjax fit, a set used before         {verdict(before, 3.0)}")
+        demo_args = ["demo", "--out", str(tmp / "demo")]
+        cold = command(demo_args, cache)
+        warm = command(demo_args, cache)
+        results["cli_demo"] = {"first": cold, "warm": warm}
+        print(f"springjax demo, first                    {cold:6.2f} s")
+        print(f"springjax demo, warm                     {verdict(warm, 8.0)}")
+
+    m = child(_MEASURE, no_cache)
+    results["measure"] = m
+    print(
+        f"first measure (all measurements)         {m['first_measure']:6.2f} s; warm {m['warm_measure'] * 1000:.1f} ms "
+        f"({m['first_measure'] / m['warm_measure']:.0f}× the warm call)"
+    )
+    if not args.skip_register:
+        r = child(_REGISTER, no_cache)
+        results["register"] = r
+        print(f"first register of a simulated scan       {r['first_register']:6.2f} s (success {r['success']})")
+
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
