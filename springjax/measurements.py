@@ -247,8 +247,6 @@ class Measurer:
         if not isinstance(density, jax.core.Tracer):
             validate.number(density, "density", low=100, high=5000, hint=" (kg/m³; a body is about 1000)")
         v = jnp.asarray(vertices)
-        if not jnp.issubdtype(v.dtype, jnp.floating):
-            v = v.astype(jnp.float32)
         d = jnp.asarray(density, dtype=v.dtype)
         lead = v.shape[:-2]
         flat = v.reshape(-1, t.n_vertices, 3)

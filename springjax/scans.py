@@ -246,10 +246,6 @@ def simulate_scan(
     if not isinstance(s, ScanSettings):
         raise InputError(f"settings must be a ScanSettings, got {type(s).__name__}")
     v = np.asarray(vertices, dtype=np.float64)
-    if v.shape != (t.n_vertices, 3):
-        raise ValueError(f"vertices must have shape ({t.n_vertices}, 3), got {v.shape}")
-    if not np.isfinite(v).all():
-        raise ValueError("vertices contain NaN or Inf")
     rest = v
     theta = np.zeros((N_POSE_ROWS, 3))
     if pose is not None:
