@@ -7,13 +7,14 @@ the other benchmarks time warm programs only. Each case here starts a new interp
 (``subprocess``) and times, inside it, from before the import to after the result:
 
 - ``import springjax`` alone, and up to a loaded default model;
-- the first fit of five different target sets, one process each: with no persistent compile
-  cache (``SPRINGJAX_COMPILE_CACHE=0``: every first fit before this cache was turned on), and
-  with one fresh cache folder shared by the five processes in turn (the first compiles the
-  predictions every target set shares, the others load them and compile their own solve),
-  then the first set once more (a set used before); each also timed again in its process (warm);
-- ``springjax fit`` with three targets, wall time of the whole command: first with an empty
-  compile cache (a set never used before), then again with that cache (a set used before);
+- the first fit of five different target sets, one process each, by the previous path (a
+  program per target set, ``solver=FitLevenbergMarquardt()``: a solver other than the default
+  object still takes it) with one fresh compile cache shared by the five in turn; then by the
+  shared programs (one solve over the whole measurement table, one prediction program): once
+  with empty caches (the first fit ever, as when the default model is built), then the five
+  sets with those caches; each also timed again in its process (warm);
+- ``springjax fit`` with three targets, wall time of the whole command, with those caches: a
+  set never used before, then the same set again;
 - ``springjax demo`` run twice with one compile cache: the second is the warm figure;
 - the first ``measure`` of the tape set, and the first ``register`` of a simulated scan.
 
@@ -53,9 +54,10 @@ import springjax as sj
 t_import = time.perf_counter()
 model = sj.load_default_model()
 t_model = time.perf_counter()
-fit = sj.fit_measurements(model, TARGETS)
+from springjax.fit_solver import FitLevenbergMarquardt
+fit = sj.fit_measurements(model, TARGETS, **KW)
 t_first = time.perf_counter()
-fit = sj.fit_measurements(model, TARGETS)
+fit = sj.fit_measurements(model, TARGETS, **KW)
 t_warm = time.perf_counter()
 print(json.dumps({"import": t_import - t0, "model": t_model - t_import, "first_fit": t_first - t_model,
                   "warm_fit": t_warm - t_first, "success": bool(fit.success)}))
@@ -142,11 +144,11 @@ def main() -> None:
     results["import"] = imp
     print(f"import springjax                         {verdict(imp, 1.0)}")
 
-    def fits(kind: str, env: dict, sets: list[str]) -> None:
+    def fits(kind: str, env: dict, sets: list[str], kw: str = "{}") -> None:
         results[kind] = {}
         print(f"\nfirst fits, {kind}:")
         for label in sets:
-            r = child(_FIT.replace("TARGETS", repr(SETS[label])), env)
+            r = child(_FIT.replace("TARGETS", repr(SETS[label])).replace("KW", kw), env)
             results[kind][label] = r
             print(
                 f"  {{{label}}}: {verdict(r['first_fit'], 2.0)}; warm {r['warm_fit'] * 1000:.1f} ms "
@@ -154,16 +156,21 @@ def main() -> None:
                 f"import {r['import']:.2f} s, model {r['model']:.2f} s"
             )
 
-    fits("no compile cache (baseline)", no_cache, list(SETS))
     with tempfile.TemporaryDirectory() as tmp:
-        shared = {"JAX_COMPILATION_CACHE_DIR": str(Path(tmp) / "jax")}
-        fits("one fresh compile cache, in turn (the last: a set used before)", shared, [*SETS, next(iter(SETS))])
-    print()
-
+        previous = {"JAX_COMPILATION_CACHE_DIR": str(Path(tmp) / "jax")}
+        fits(
+            "previous path, a program per target set (baseline)",
+            previous,
+            list(SETS),
+            "{'solver': FitLevenbergMarquardt()}",
+        )
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         cache = {"JAX_COMPILATION_CACHE_DIR": str(tmp / "jax")}
-        fit_args = ["fit", "--stature", "178cm", "--chest", "100cm", "--waist", "86cm", "--out", str(tmp / "me.obj")]
+        fits("shared programs, empty caches (the first fit ever)", cache, list(SETS)[:1])
+        fits("shared programs, those caches", cache, list(SETS))
+        print()
+        fit_args = ["fit", "--stature", "176cm", "--chest", "98cm", "--hips", "101cm", "--out", str(tmp / "me.obj")]
         never = command(fit_args, cache)
         before = command(fit_args, cache)
         results["cli_fit"] = {"never_used": never, "used_before": before}

@@ -7,16 +7,29 @@ compiling it again. springjax turns that cache on for the default model and the 
 line, in its own cache folder, unless the user chose a folder already
 (``JAX_COMPILATION_CACHE_DIR`` or ``jax.config``'s ``jax_compilation_cache_dir``) or turned
 it off with ``SPRINGJAX_COMPILE_CACHE=0``.
+
+A compiled program is found in that cache by the hash of the program, so a process must first
+trace and lower the program to look it up, and for a fit that is most of the time it takes.
+:func:`exported` skips that as well: it keeps the lowered program itself
+(:func:`jax.export.export`, serialized) in :func:`program_dir`, under a key that names
+everything it was built from; a later process deserializes it and compiles it, which is a hit
+in the compilation cache. ``SPRINGJAX_COMPILE_CACHE=0`` turns this store off too.
 """
 
+import hashlib
 import os
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
+import jaxlib
+from jax import export
 
-from . import assets
+from . import _version, assets
+from .store import atomic_write_bytes
 
-__all__ = ["ENV_SWITCH", "MAX_BYTES", "prune", "use_compile_cache"]
+__all__ = ["ENV_SWITCH", "MAX_BYTES", "code_key", "enabled", "exported", "program_dir", "prune", "use_compile_cache"]
 
 ENV_SWITCH = "SPRINGJAX_COMPILE_CACHE"
 """Set to ``0`` to keep springjax from turning JAX's persistent compilation cache on."""
@@ -32,7 +45,7 @@ def use_compile_cache() -> Path | None:
     Returns:
         The folder in use (the user's own where one is set), or ``None`` when it is off.
     """
-    if os.environ.get(ENV_SWITCH, "1").strip() == "0":
+    if not enabled():
         return None
     current = getattr(jax.config, "jax_compilation_cache_dir", None)
     if current:
@@ -66,3 +79,59 @@ def prune(folder: Path, max_bytes: int) -> list[Path]:
             path.unlink(missing_ok=True)
             deleted.append(path)
     return deleted
+
+
+def enabled() -> bool:
+    """Whether springjax keeps programs between processes (:data:`ENV_SWITCH` is not ``0``)."""
+    return os.environ.get(ENV_SWITCH, "1").strip() != "0"
+
+
+def program_dir() -> Path:
+    """The folder of the exported programs and their data: ``springjax-programs`` inside the
+    compilation cache's folder, where one is in use (clearing that cache clears both), else
+    ``cache_dir()/programs``."""
+    current = getattr(jax.config, "jax_compilation_cache_dir", None)
+    return Path(current) / "springjax-programs" if current else assets.cache_dir() / "programs"
+
+
+def code_key() -> str:
+    """A hash of what an exported program's meaning depends on besides its inputs: springjax's
+    own source (a changed measurement must not load the old program), the jax and jaxlib
+    versions, the backend and ``XLA_FLAGS``."""
+    h = hashlib.sha256()
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    setup = (_version.__version__, jax.__version__, jaxlib.__version__, jax.default_backend())
+    h.update(repr((*setup, os.environ.get("XLA_FLAGS", ""))).encode())
+    return h.hexdigest()[:16]
+
+
+# The lapack kernels that jax.export does not yet list as stable; the program is only ever
+# loaded by the jax and jaxlib that wrote it (code_key), so their stability does not matter.
+_UNLISTED = [export.DisabledSafetyCheck.custom_call(f"lapack_{t}ormqr_ffi") for t in "sd"]
+
+
+def exported(key: str | None, build: Callable[[], Callable], *args) -> Any:
+    """``jax.jit(build())`` for arguments shaped like ``args``, through the program store.
+
+    With ``key`` (which must name everything ``build()`` depends on, :func:`code_key`
+    included), the lowered program is read from ``program_dir()/KEY.jaxexport``, or exported
+    there first; the returned function compiles it on its first call (a hit in the
+    compilation cache when a process compiled it before). With ``key=None``, or the store
+    turned off, it is ``jax.jit(build())``. A damaged or unreadable file is exported again.
+    """
+    if key is None or not enabled():
+        return jax.jit(build())
+    path = program_dir() / f"{key}.jaxexport"
+    try:
+        program = export.deserialize(bytearray(path.read_bytes()))
+    except Exception:  # absent, truncated or from another format: export it anew
+        specs = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), args)
+        program = export.export(jax.jit(build()), disabled_checks=_UNLISTED)(*specs)
+        try:
+            prune(path.parent, MAX_BYTES)
+            atomic_write_bytes(path, bytes(program.serialize()))
+        except OSError:  # a read-only cache: this process still has the program
+            pass
+    return jax.jit(program.call)

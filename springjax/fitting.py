@@ -28,7 +28,7 @@ The uncertainty of an unstated measurement u is the Gauss–Newton estimate
 σ_u = √(g_uᵀ (JᵀJ)⁻¹ g_u), with J = ∂r/∂x and g_u = ∂u/∂x at the solution: the spread of u
 over the bodies that fit the targets about as well, under the prior. For it the residual
 directions' prior sd is only the part of each PCA coefficient's sd that the semantic
-parameters leave unexplained (:func:`_unexplained_std`; the solve's prior counts the shared
+parameters leave unexplained (:func:`~springjax.fit_problem.unexplained_std`; the solve's prior counts the shared
 part twice). ``benchmarks/fitting.py`` measures how well these uncertainties are calibrated.
 
 A :class:`Fitter` is set up once for a model and a set of target names (it holds the compiled
@@ -38,34 +38,35 @@ its one-shot form.
 
 import dataclasses
 import functools
+import os
 from collections.abc import Callable, Mapping
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from . import validate
+from . import compile_cache, validate
+from . import model as model_module
 from ._limits import SETUPS
 from ._threads import run_calls
 from .errors import InputError, SolveError
-from .fit_solver import FitLevenbergMarquardt, last_jacobian
-from .measurements import (
-    DEFAULT_DENSITY,
-    MEASUREMENTS,
-    TAPE_MEASURES,
-    ByName,
-    check_one_name_per_quantity,
-    resolve_names,
-    restricted_evaluator,
-)
+from .fit_problem import TABLE, Evaluators, FitData, Settings, fit_data, solve_fn, spread_fn
+from .fit_solver import FitLevenbergMarquardt
+from .measurements import MEASUREMENTS, TAPE_MEASURES, ByName, check_one_name_per_quantity, resolve_names
 from .model import SpringModel
+from .store import atomic_write_bytes, content_hash, npz_bytes, read_npz
 from .units import PLAUSIBLE, unit_hint
 
-__all__ = ["FitLevenbergMarquardt", "FitResult", "Fitter", "fit_measurements"]
+__all__ = ["FitLevenbergMarquardt", "FitResult", "Fitter", "fit_measurements", "warm"]
 
 _CHUNK = 16  # people per compiled batch
+
+PROGRAMS = ("shared", "per_target_set")
+"""The ways a :class:`Fitter` compiles its solve (its ``programs`` argument)."""
+
+ENV_PROGRAMS = "SPRINGJAX_FIT_PROGRAMS"
+"""The default of ``programs`` where it is not given (``shared`` when unset)."""
 
 # How far beyond the training population's 1st–99th percentile range (as a share of its
 # width, on each side) a fitted parameter may lie before the fit is called implausible.
@@ -211,6 +212,12 @@ class Fitter:
         max_steps: solver step limit.
         uncertainty_for: unstated measurements to predict with uncertainties (default: the
             tape-measure set, less the targets).
+        programs: ``"shared"``: one solve over the whole measurement table, the targets
+            marked, serves every target set, and is kept between processes (the first fit
+            ever compiles it, minutes; later processes load it); ``"per_target_set"``: a
+            smaller program for these targets alone, compiled in each process that uses them
+            (tens of seconds). Default: ``$SPRINGJAX_FIT_PROGRAMS``, else ``"shared"``. A
+            solver other than the default takes ``"per_target_set"``.
 
     Example::
 
@@ -232,6 +239,7 @@ class Fitter:
         solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
         max_steps: int = 60,
         uncertainty_for: str | tuple[str, ...] | list[str] | None = None,
+        programs: str | None = None,
     ):
         if not isinstance(model, SpringModel):
             raise InputError(
@@ -255,9 +263,11 @@ class Fitter:
         n_residual = int(validate.number(n_residual, "n_residual", low=0, integer=True))
         max_steps = int(validate.number(max_steps, "max_steps", low=1, integer=True))
         validate.choice(mapping, "mapping", ("local", "global"))
+        programs = programs if programs is not None else os.environ.get(ENV_PROGRAMS, "shared")
+        validate.choice(programs, "programs", PROGRAMS)
         uncertainty_for = validate.name_list(uncertainty_for, "uncertainty_for")
         # The default predictions are of the whole tape-measure set, targets included, in one
-        # program that every target set shares (_spread_programs); the targets' are dropped.
+        # program that every target set shares (fit_problem.spread_fn); the targets' are dropped.
         spread = (
             TAPE_MEASURES if uncertainty_for is None else tuple(dict.fromkeys(resolve_names(list(uncertainty_for))))
         )
@@ -266,27 +276,35 @@ class Fitter:
         self.unstated = tuple(n for n in spread if n not in names)
         self._picked = np.asarray([spread.index(n) for n in self.unstated], np.int32)
         self.tolerances = tol
-        settings = _Settings(
+        settings = Settings(
             mapping,
             int(min(n_residual, model.pca_basis.shape[0])),
             float(prior_weight),
             float(residual_scale),
             solver or _DEFAULT_SOLVER,
             int(max_steps),
-            jax.dtypes.canonicalize_dtype(jnp.float64),  # the default float dtype: the solve's (_FitProblem)
+            jax.dtypes.canonicalize_dtype(jnp.float64),  # the default float dtype: the solve's (fit_data)
         )
         self._bounds = _bounds(model, (*model.parameter_names, *self.names, *self.unstated))
-        factor = bool(self.unstated)
+        # The default solver solves every target set with one program over the whole table,
+        # the targets marked (fit_problem); another solver gets a program of its own targets.
+        masked = programs == "shared" and settings.solver is _DEFAULT_SOLVER
+        table = TABLE if masked else names
+        data_names = TABLE if masked else tuple(dict.fromkeys((*names, *spread)))
+        key = _program_key(model, table, spread, settings) if masked and compile_cache.enabled() else None
+        self.settings = settings
         self.programs: _Programs = SETUPS.get(
-            "fit", model, (names, factor, settings), lambda: _programs(model, names, settings, factor)
+            "fit",
+            model,
+            (table, spread, settings.structure(), masked),
+            lambda: _Programs(model, table, spread, settings, masked, key),
         )
-        # The predictions depend on the affine body only (not the prior weight, solver or steps).
-        body = settings._replace(prior_weight=1.0, solver=_DEFAULT_SOLVER, max_steps=1)
-        self.spread: _Spread | None = (
-            SETUPS.get("spread", model, (spread, body), lambda: _spread_programs(model, spread, body))
-            if self.unstated
-            else None
+        self.data: FitData = SETUPS.get(
+            "fit_data", model, (data_names, settings), lambda: _stored_data(model, self.programs, data_names, settings)
         )
+        self._rows = np.asarray([table.index(n) for n in names], np.int32)
+        self._active = np.zeros(len(table), bool)
+        self._active[self._rows] = True
 
     def __call__(self, targets: Mapping[str, object], *, throw: bool = False) -> "FitResult":
         """Fit one body per person to ``targets``.
@@ -312,20 +330,26 @@ class Fitter:
             if sorted(names) != sorted(self.names):
                 raise InputError(f"this Fitter fits {list(self.names)}; the targets given are {list(names)}")
             target_vec = target_vec[..., [names.index(n) for n in self.names]]
-        tol_vec = jnp.asarray([self.tolerances[n] for n in self.names], jnp.float32)
+        tol_vec = np.asarray([self.tolerances[n] for n in self.names], np.float32)
         lead = target_vec.shape[:-1]
-        flat = target_vec.reshape(-1, len(self.names))
-        p = self.programs
+        flat = np.asarray(target_vec, np.float32).reshape(-1, len(self.names))
+        p, dt = self.programs, self.settings.dtype
+        # Over the table's rows: the targets where they are, 0 and τ = 1 elsewhere (unused).
+        table_targets = np.zeros((len(flat), len(p.table)), dt)
+        table_targets[:, self._rows] = flat
+        table_tol = np.ones(len(p.table), dt)
+        table_tol[self._rows] = tol_vec
         # The unstated predictions run after the solve, as programs of their own: inside the
         # solve's program they cost several times their separate cost.
-        *out, x, r = _in_chunks(p.one, p.chunk, (flat,), (tol_vec,))
-        if self.spread is None:
-            pred, sd = (x[:, :0],) * 2
+        p.prepare(self.data, len(flat), bool(self.unstated))
+        *out, x, r = p.solve(self.data, table_tol, self._active, table_targets)
+        out[3] = np.asarray(out[3])[:, self._rows]  # achieved: the targets' rows
+        if not self.unstated:
+            pred = sd = np.zeros((len(flat), 0), np.float32)
         else:
-            pred, sd = _in_chunks(self.spread.one, self.spread.chunk, (x, r))
-            pred, sd = _take_columns(pred, sd, self._picked)
-        fields = jax.device_get(
-            _assemble(tuple(out), pred, sd, target_vec, tol_vec, self._bounds, self.names, self.unstated, lead)
+            pred, sd = (np.asarray(a)[:, self._picked] for a in p.predict(self.data, x, r))
+        fields = _assemble(
+            out, pred, sd, flat.reshape(target_vec.shape), tol_vec, self._bounds, self.names, self.unstated, lead
         )
         # Name-keyed results answer to aliases too: fit.predicted["inseam"].
         fields = {k: ByName(x) if isinstance(x, dict) else x for k, x in fields.items()}
@@ -347,6 +371,7 @@ def fit_measurements(
     solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
     max_steps: int = 60,
     uncertainty_for: str | tuple[str, ...] | list[str] | None = None,
+    programs: str | None = None,
     throw: bool = False,
 ) -> "FitResult":
     """Fit a body to any subset of the measurements: the one-shot form of :class:`Fitter`.
@@ -377,8 +402,22 @@ def fit_measurements(
         solver=solver,
         max_steps=max_steps,
         uncertainty_for=uncertainty_for,
+        programs=programs,
     )
     return fitter._fit(names, target_vec, throw=throw)
+
+
+def warm(model: SpringModel, say: Callable[[str], None] = lambda msg: None) -> None:
+    """Compile the programs every default fit uses (the solve over the whole table and the
+    tape-measure predictions), so that they are in the program store and JAX's compilation
+    cache: the first fit of any target set in a later process loads them. Run when the
+    default model is built (:data:`springjax.model.AFTER_BUILD`).
+    """
+    say("compiling the fit programs (once per springjax version)")
+    Fitter(model, ("stature",))({"stature": 1.75})
+
+
+model_module.AFTER_BUILD.append(warm)
 
 
 def _failures(success: np.ndarray, max_steps: int) -> str:
@@ -392,360 +431,233 @@ def _failures(success: np.ndarray, max_steps: int) -> str:
     return f"{len(bad)} of {success.size} fits did not converge within {max_steps} solver steps (people {which})"
 
 
-def _bounds(model: SpringModel, names: tuple[str, ...]) -> jax.Array:
+def _bounds(model: SpringModel, names: tuple[str, ...]) -> np.ndarray:
     """(2, N) the range beyond which a fit is implausible, for each of ``names``: the training
     population's 1st–99th percentiles widened by :data:`RANGE_MARGIN` of their width."""
     where = {n: i for i, n in enumerate(model.info["range_names"])}
     lo, hi = np.asarray(model.range_measurements, np.float64)[:, [where[n] for n in names]]
     width = hi - lo
-    return jnp.asarray(np.stack([lo - RANGE_MARGIN * width, hi + RANGE_MARGIN * width]), jnp.float32)
-
-
-@jax.jit
-def _take_columns(pred: jax.Array, sd: jax.Array, picked: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """The unstated measurements' columns of the shared predictions (one dispatch)."""
-    return pred[:, picked], sd[:, picked]
-
-
-@functools.partial(jax.jit, static_argnames=("names", "unstated", "lead"))
-def _assemble(out, pred, sd, target_vec, tol_vec, bounds, names, unstated, lead) -> dict:
-    """The :class:`FitResult` fields from the flat solver outputs, in one program (built
-    eagerly, the per-measurement dictionaries were a hundred small dispatches)."""
-    out = jax.tree_util.tree_map(lambda a: a.reshape(*lead, *a.shape[1:]), (*out, pred, sd))
-    verts, params, b, achieved, ok, steps, dist, pred, sd = out
-    ach = {n: achieved[..., i] for i, n in enumerate(names)}
-    every = jnp.concatenate([params, achieved.astype(params.dtype), pred.astype(params.dtype)], axis=-1)
-    res = {n: ach[n] - target_vec[..., i].astype(ach[n].dtype) for i, n in enumerate(names)}
-    return dict(
-        vertices=verts,
-        parameters=params,
-        residual_coefficients=b,
-        achieved=ach,
-        residuals=res,
-        missed={n: jnp.abs(res[n]) > tol_vec[i].astype(res[n].dtype) for i, n in enumerate(names)},
-        success=ok,
-        steps=steps,
-        predicted={n: pred[..., i] for i, n in enumerate(unstated)},
-        uncertainty={n: sd[..., i] for i, n in enumerate(unstated)},
-        prior_distance=dist,
-        implausible=(dist > 5.0)
-        | ((every < bounds[0].astype(every.dtype)) | (every > bounds[1].astype(every.dtype))).any(axis=-1),
-    )
+    return np.stack([lo - RANGE_MARGIN * width, hi + RANGE_MARGIN * width]).astype(np.float32)
 
 
 # One default solver object: a fresh default equals it, so the compiled fits are shared.
 _DEFAULT_SOLVER = FitLevenbergMarquardt()
 
 
-class _Settings(NamedTuple):
-    """What a fit's compiled programs depend on besides the model and the names."""
-
-    mapping: str
-    n_residual: int
-    prior_weight: float
-    residual_scale: float
-    solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser
-    max_steps: int
-    dtype: jnp.dtype
-
-
-def _unexplained_std(model) -> np.ndarray:
-    """(k,) the sd of each PCA coefficient that the semantic parameters leave unexplained.
-
-    The global mapping is the least-squares regression β ≈ M [f; 1] on the training bodies, so
-    its residuals are uncorrelated with f and Var(β_k) = (M_f Σ M_fᵀ)_kk + Var(residual_k),
-    with Σ the parameters' covariance. Added to generate(f) as independent prior terms, the
-    residual directions should carry only the second part: the full sd counts the variance
-    they share with f twice.
-    """
-    m_f = np.asarray(model.global_map, np.float64)[:, :-1]
-    explained = np.einsum("kl,lm,km->k", m_f, np.asarray(model.cov_parameters, np.float64), m_f)
-    total = np.asarray(model.pca_std, np.float64) ** 2
-    return np.sqrt(np.clip(total - explained, 0.0, None))
+def _assemble(out, pred, sd, target_vec, tol_vec, bounds, names, unstated, lead) -> dict:
+    """The :class:`FitResult` fields from the flat solver outputs (NumPy arrays)."""
+    out = [np.asarray(a).reshape((*lead, *np.shape(a)[1:])) for a in (*out, pred, sd)]
+    verts, params, b, achieved, ok, steps, dist, pred, sd = out
+    target_vec, tol_vec = np.asarray(target_vec), np.asarray(tol_vec)
+    ach = {n: achieved[..., i] for i, n in enumerate(names)}
+    every = np.concatenate([params, achieved.astype(params.dtype), pred.astype(params.dtype)], axis=-1)
+    res = {n: np.asarray(ach[n] - target_vec[..., i].astype(ach[n].dtype)) for i, n in enumerate(names)}
+    bounds = bounds.astype(every.dtype)
+    return dict(
+        vertices=verts,
+        parameters=params,
+        residual_coefficients=b,
+        achieved=ach,
+        residuals=res,
+        missed={n: np.asarray(np.abs(res[n]) > tol_vec[i].astype(res[n].dtype)) for i, n in enumerate(names)},
+        success=ok,
+        steps=steps,
+        predicted={n: pred[..., i] for i, n in enumerate(unstated)},
+        uncertainty={n: sd[..., i] for i, n in enumerate(unstated)},
+        prior_distance=dist,
+        implausible=np.asarray((dist > 5.0) | ((every < bounds[0]) | (every > bounds[1])).any(axis=-1)),
+    )
 
 
 def _in_chunks(one, many, batched: tuple, shared: tuple = ()):
-    """A function over the leading axis of the ``batched`` arrays, in compiled chunks of :data:`_CHUNK`.
+    """A function over the leading axis of the ``batched`` arrays: ``many`` does a chunk of
+    :data:`_CHUNK` people at once and ``one`` a chunk of one.
 
-    ``many`` does a chunk of :data:`_CHUNK` at once and ``one`` a chunk of one; the last
-    partial chunk goes one by one, so any number of people compiles two programs. On a CPU
-    the chunks run on as many threads as there are cores (:func:`~springjax._threads.run_calls`):
-    one program runs its many small operations one after another on one core, and XLA runs
-    programs called from different threads side by side.
+    On a CPU every person is a call of ``one`` (``many`` is ``None``), on as many threads as
+    there are cores (:func:`~springjax._threads.run_calls`): one program runs its many small
+    operations one after another on one core, and XLA runs programs called from different
+    threads side by side. On an accelerator the full chunks go to ``many`` and the rest one by
+    one, so any number of people compiles two programs.
     """
     n = batched[0].shape[0]
-    full = n - n % _CHUNK
+    full = 0 if many is None else n - n % _CHUNK
     calls = [(many, i, i + _CHUNK) for i in range(0, full, _CHUNK)] + [(one, i, i + 1) for i in range(full, n)]
 
     def run(call):
         fn, lo, hi = call
-        return fn(*(a if n == 1 else a[lo:hi] for a in batched), *shared)
+        return fn(*shared, *(a if n == 1 else a[lo:hi] for a in batched))
 
     parts = run_calls(run, calls)
-    return parts[0] if len(parts) == 1 else jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *parts)
-
-
-class _Programs(NamedTuple):
-    """The solve programs of one fit set-up: ``core`` (one person, unbatched), and over a
-    leading batch axis ``one`` (a batch of one) and ``chunk`` (:data:`_CHUNK` people)."""
-
-    core: Callable
-    one: Callable
-    chunk: Callable
-    max_steps: int
-
-
-@jax.jit
-def _volume_form(rows: jax.Array, offset: jax.Array, faces: jax.Array) -> jax.Array:
-    """The enclosed volume of v(x) = offset + x @ rows as a cubic form in x̃ = [x, 1].
-
-    V = (1/6) Σ_f a_f · (b_f × c_f) (divergence theorem), each corner affine in x̃, so
-    V(x) = Σ_pqr T_pqr x̃_p x̃_q x̃_r with T_pqr = (1/6) Σ_f ε_ijk A_f[p,i] B_f[q,j] C_f[r,k].
-    Built once per model and set of unknowns, 512 faces at a time; evaluating it is then
-    (P+1)³ multiply-adds instead of generating and differentiating the whole mesh.
-
-    Args:
-        rows: (P, 3V); offset: (3V,); faces: (F, 3) with F a multiple of 512 (pad with
-            [0, 0, 0]: a degenerate face adds a·(a×a) = 0).
-    """
-    n = rows.shape[0] + 1
-    m = jnp.concatenate([rows, offset[None]]).reshape(n, -1, 3)
-
-    def chunk(acc, f):
-        a, b, c = m[:, f[:, 0]], m[:, f[:, 1]], m[:, f[:, 2]]  # (n, 512, 3)
-        cross = jnp.stack(
-            [
-                b[..., j][:, None] * c[..., k][None] - b[..., k][:, None] * c[..., j][None]
-                for j, k in ((1, 2), (2, 0), (0, 1))
-            ],
-            axis=-1,
-        )  # (n, n, 512, 3): b_q × c_r
-        return acc + jnp.einsum("pfa,qrfa->pqr", a, cross), None
-
-    form, _ = jax.lax.scan(chunk, jnp.zeros((n, n, n), rows.dtype), faces.reshape(-1, 512, 3))
-    return form / 6.0
-
-
-def _padded_faces(faces: np.ndarray) -> jax.Array:
-    pad = -len(faces) % 512
-    return jnp.asarray(np.concatenate([faces, np.zeros((pad, 3), faces.dtype)]))
-
-
-class _FitProblem:
-    """The least-squares problem of one model, target set and settings: the affine body v(x),
-    the measurements on it, the residual r(x) of the module docstring, and the spread of the
-    unstated measurements at a solution.
-
-    Built in NumPy float64, then cast to the solve's dtype (JAX's default float dtype:
-    optimistix builds parts of its operators in it, and the residuals must match them).
-    """
-
-    def __init__(self, model: SpringModel, names: tuple, settings: _Settings, *, factor: bool = False):
-        dt = settings.dtype
-        k_res = settings.n_residual
-        self.names, self.factor, self.settings = names, factor, settings
-        self.n_par = n_par = len(model.mean_parameters)
-        self.n_vert = n_vert = model.template.n_vertices
-        cov = np.asarray(model.cov_parameters, np.float64)
-        chol = np.linalg.cholesky(cov + 1e-10 * np.eye(n_par))
-        basis, offset = (np.asarray(a, np.float64) for a in model.linear_map(settings.mapping))
-        fbar = np.asarray(model.mean_parameters, np.float64)
-        # The body is affine in the unknowns: v(x) = offset0 + x @ rows, with the whitened
-        # parameters' rows Lᵀ B and the residual PCA directions' rows (up to the floor shift,
-        # which no measurement sees: heights are differences, horizontal planes follow landmarks).
-        # The residual directions are whitened too (b = σ_b·b̂, rows σ_b·B_pca): every unknown is
-        # O(1), so one damping and one step tolerance suit all of them.
-        sigma_b = np.asarray(model.pca_std[:k_res], np.float64) * settings.residual_scale
-        # The uncertainties take the residual directions' prior from what the semantic parameters
-        # leave of them (see _unexplained_std); the solve keeps the wider one, which reaches more
-        # targets. In the whitened unknowns that rescales the prior rows of b̂ by σ_b / σ_b'.
-        self.b_rows_scale = jnp.asarray(sigma_b / np.maximum(_unexplained_std(model)[:k_res], 1e-6 * sigma_b), dt)
-        rows = np.concatenate([chol.T @ basis, sigma_b[:, None] * np.asarray(model.pca_basis[:k_res], np.float64)])
-        offset0 = fbar @ basis + offset
-        # int32, a copy: JAX keeps the device copy of a NumPy constant it has captured, so the
-        # template's own int64 array, captured by a float64 fit, would come back int64 in a
-        # float32 one and fail strict promotion there.
-        self.soles = soles = np.array(model.template.floor_vertices, np.int32)
-        self.sqrt_w = jnp.sqrt(jnp.asarray(settings.prior_weight, dt))
-        self.rows = jnp.asarray(rows, dt)
-        self.offset = jnp.asarray(offset0, dt)
-        self.fbar = jnp.asarray(fbar, dt)
-        self.chol = jnp.asarray(chol, dt)
-        self.sigma_b = jnp.asarray(sigma_b, dt)
-        self.density = jnp.asarray(DEFAULT_DENSITY, dt)
-        # Each measurement reads a few hundred to a few thousand vertices (its section's edges,
-        # its landmarks): generate and differentiate only those. Weight reads the whole surface,
-        # so it is a cubic form in x instead, shared by every target set of this model and these
-        # unknowns (it does not depend on the targets).
-        self.evaluators = {}
-        for n in names:
-            if n == "weight":
-                key = (settings.mapping, k_res, settings.residual_scale, dt)
-                faces = _padded_faces(np.asarray(model.template.faces))
-                form = SETUPS.get(
-                    "weight_form", model, key, functools.partial(_volume_form, self.rows, self.offset, faces)
-                )
-                self.evaluators[n] = ("form", form)
-                continue
-            index, one = restricted_evaluator([n], model.template, soles)
-            sub = rows.reshape(len(rows), n_vert, 3)[:, index]
-            self.evaluators[n] = (
-                "sub",
-                (jnp.asarray(sub, dt), jnp.asarray(offset0.reshape(n_vert, 3)[index], dt), one),
-            )
-
-    def value(self, x, name):
-        """A measurement of the body v(x)."""
-        kind, data = self.evaluators[name]
-        if kind == "form":
-            yt = jnp.concatenate([x, jnp.ones((1,), x.dtype)])
-            return DEFAULT_DENSITY * jnp.einsum("pqr,p,q,r->", data, yt, yt, yt)
-        sub, base, one = data
-        return one(base + jnp.tensordot(x, sub, axes=1), self.density)[0]
-
-    def value_and_gradient(self, x, name):
-        """A measurement of the body v(x) and its gradient w.r.t. x (one reverse pass)."""
-        kind, data = self.evaluators[name]
-        if kind == "form":
-            return jax.value_and_grad(self.value)(x, name)
-        sub, base, one = data
-        v_sub = base + jnp.tensordot(x, sub, axes=1)
-        val, g = jax.value_and_grad(lambda u: one(u, self.density)[0])(v_sub)
-        return val, jnp.tensordot(sub, g, axes=([1, 2], [0, 1]))
-
-    def values_and_gradients(self, x, which):
-        pairs = [self.value_and_gradient(x, n) for n in which]
-        return jnp.stack([p[0] for p in pairs]), jnp.stack([p[1] for p in pairs])
-
-    def full_body(self, x):
-        """The whole body v(x), standing on y = 0 as :meth:`SpringModel.generate` puts it."""
-        v = (self.offset + x @ self.rows).reshape(self.n_vert, 3)
-        return v.at[:, 1].add(-jnp.min(v[self.soles, 1]))
-
-    def measured_targets(self):
-        """x ↦ the targets' values, with a custom VJP: the forward pass of a linearisation
-        computes their Jacobian once (one backward pass per target, through that measurement
-        alone) and the backward rule is a matrix product. optimistix builds the least-squares
-        Jacobian from one VJP per residual row, and most rows are prior terms."""
-        # Jitted, the several traces optimistix makes of the residual (closure conversion,
-        # shapes, the loop body) share one jaxpr of the measurements.
-        targets_vg = jax.jit(lambda x: self.values_and_gradients(x, self.names))
-        # The primal is traced once more than the forward rule (optimistix's closure conversion
-        # traces the residual outside the solve's context), so it is the cheaper values-only trace.
-        targets_only = jax.jit(lambda x: jnp.stack([self.value(x, n) for n in self.names]))
-
-        @jax.custom_vjp
-        def measured(x):
-            return targets_only(x)
-
-        measured.defvjp(targets_vg, lambda jac, ct: (ct @ jac,))
-        return measured
-
-    def residual_fn(self):
-        """r(x; target, τ) of the module docstring, with the measured values as aux (the solution
-        carries them at its x, so the result needs no second evaluation)."""
-        measured = self.measured_targets()
-
-        def residual(x, args):
-            target, tol = args
-            values = measured(x)
-            return jnp.concatenate([(values - target) / tol, x * self.sqrt_w]), values
-
-        return residual
-
-    def solve(self, residual, target, tol):
-        """One person's fit: (vertices, f, b, achieved, success, steps, ‖z‖, x, J)."""
-        dt = self.settings.dtype
-        x0 = jnp.zeros(self.n_par + self.settings.n_residual, dt)
-        target, tol = target.astype(dt), tol.astype(dt)
-        sol = optx.least_squares(
-            residual,
-            self.settings.solver,
-            x0,
-            args=(target, tol),
-            has_aux=True,
-            max_steps=self.settings.max_steps,
-            throw=False,
-            options={"jac": "bwd"},
-        )
-        x = sol.value
-        f = self.fbar + self.chol @ x[: self.n_par]
-        ok = sol.result == optx.RESULTS.successful
-        b = x[self.n_par :] * self.sigma_b
-        r = jnp.zeros((0, x.size), dt)
-        if self.factor:
-            jac = last_jacobian(sol)
-            if jac is None:  # a solver that keeps no Jacobian of its last step
-                jac = jax.jacrev(lambda y: residual(y, (target, tol))[0])(x)
-            r = self.triangular_factor(jac)
-        # sol.aux: the values the solve measured at x, measure() of the returned body to rounding.
-        return self.full_body(x), f, b, sol.aux, ok, sol.stats["num_steps"], jnp.linalg.norm(x[: self.n_par]), x, r
-
-    def triangular_factor(self, jac):
-        """R of J = QR, with the residual directions' prior rows rescaled to the uncertainties'
-        prior (module docstring): (n_x, n_x) whatever the number of targets, so the predictions
-        that use it (:class:`_Spread`) are one program for every target set.
-
-        JᵀJ ⪰ w·I (the prior rows), so it is invertible, but in float32 its condition (~1e5:
-        targets weigh 1/τ = 1000/m) makes a pseudo-inverse drop the prior's eigenvalues as
-        noise; R has the square root of that condition.
-        """
-        k_res = self.settings.n_residual
-        jac = jac.at[jac.shape[0] - k_res :].multiply(self.b_rows_scale[:, None])
-        return jnp.linalg.qr(jac, mode="r")
-
-
-def _programs(model: SpringModel, names: tuple, settings: _Settings, factor: bool) -> _Programs:
-    """The compiled solve programs of one :class:`_FitProblem`.
-
-    A chunk of people is solved one after another (``lax.map``) on a CPU, and vmapped on an
-    accelerator: a vmapped solve steps until its slowest person has converged, which on a
-    CPU costs more than it saves.
-    """
-    problem = _FitProblem(model, names, settings, factor=factor)
-    residual = problem.residual_fn()
-    core = jax.jit(lambda target, tol: problem.solve(residual, target, tol))
-    size = None if jax.default_backend() == "cpu" else _CHUNK
-    return _Programs(
-        core=core,
-        one=jax.jit(lambda t, tol: _batch_of_one(*core(t[0], tol))),
-        chunk=jax.jit(lambda t, tol: jax.lax.map(lambda ti: core(ti, tol), t, batch_size=size)),
-        max_steps=settings.max_steps,
-    )
+    return parts[0] if len(parts) == 1 else jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
 
 
 def _batch_of_one(*outs):
     return jax.tree_util.tree_map(lambda y: y[None], outs)
 
 
-class _Spread(NamedTuple):
-    """The compiled predictions of a set of measurements with their uncertainties, over a
-    leading batch axis: ``one`` (a batch of one) and ``chunk`` (:data:`_CHUNK` people)."""
+def _batched(fn: Callable, n_shared: int) -> tuple[Callable, Callable | None]:
+    """``(one, many)`` of a one-person ``fn(data, *shared, *per_person)`` (``n_shared`` shared
+    arguments after the data, then the per-person ones): a batch of one, and on an
+    accelerator a vmapped chunk of :data:`_CHUNK` (on a CPU, ``None``: see :func:`_in_chunks`;
+    vmapped, a solve steps until its slowest person has converged, and each ``lax.cond``
+    between slot counts or target rows runs both branches)."""
 
-    one: Callable
-    chunk: Callable
+    def one(data, *args):
+        shared, per_person = args[:n_shared], args[n_shared:]
+        return _batch_of_one(*fn(data, *shared, *(a[0] for a in per_person)))
+
+    def many(data, *args):
+        n_person = len(args) - n_shared
+        return jax.vmap(fn, in_axes=(None, *[None] * n_shared, *[0] * n_person))(data, *args)
+
+    return one, (None if jax.default_backend() == "cpu" else many)
 
 
-def _spread_programs(model: SpringModel, spread: tuple, settings: _Settings) -> _Spread:
-    """The predictions of ``spread`` at a solution x and their Gauss–Newton sd
-    σ_u = ‖R⁻ᵀ g_u‖, with R from :meth:`_FitProblem.triangular_factor` and g_u = ∂u/∂x.
+class _Programs:
+    """The compiled solve and predictions of one fit structure (model, rows, spread set,
+    :meth:`Settings.structure`), each built on first use: ``solve("one")`` and
+    ``spread("one")`` for a batch of one, ``"many"`` for a chunk (``None`` on a CPU).
 
-    They depend on the model, the affine body v(x) and ``spread`` only, not on the targets:
-    every target set shares one program (the targets' own entries are computed and dropped).
-    Tracing and compiling the values and gradients of the tape-measure set is the larger part
-    of a first fit, so this is what makes a new target set cheap. The predictions go one
-    person after another on a CPU: vmapped, each section's ``lax.cond`` between slot counts
-    runs both branches.
-    """
-    problem = _FitProblem(model, spread, settings)
+    With a ``key`` they go through the program store (:func:`compile_cache.exported`): a fresh
+    process loads them instead of tracing them, and builds the :class:`Evaluators` only if
+    one is missing there."""
 
-    def one_person(x, r):
-        pred, g = problem.values_and_gradients(x, spread)
-        sd = jnp.linalg.norm(jax.scipy.linalg.solve_triangular(r, g.T, trans="T", lower=False), axis=0)
-        return pred, sd
+    def __init__(self, model, table: tuple, spread: tuple, settings: Settings, masked: bool, key: str | None):
+        self.model, self.table, self.spread_names, self.settings = model, table, spread, settings
+        self.masked, self.key, self.max_steps = masked, key, settings.max_steps
+        self.built: dict = {}
 
-    size = None if jax.default_backend() == "cpu" else _CHUNK
-    return _Spread(
-        one=jax.jit(lambda x, r: _batch_of_one(*one_person(x[0], r[0]))),
-        chunk=jax.jit(lambda x, r: jax.lax.map(lambda a: one_person(*a), (x, r), batch_size=size)),
+    def evaluators(self) -> Evaluators:
+        names = tuple(dict.fromkeys((*self.table, *self.spread_names)))
+        return SETUPS.get("fit_eval", self.model, names, lambda: Evaluators(self.model, names))
+
+    def _compiled(self, what: str, kind: str, args: tuple):
+        """The compiled ``what`` ("solve" or "spread") for a batch ``kind`` ("one", "many"),
+        for arguments shaped like ``args`` (arrays or :class:`jax.ShapeDtypeStruct`)."""
+        if (what, kind) not in self.built:
+
+            def build():
+                ev = self.evaluators()
+                if what == "solve":
+                    fn = solve_fn(ev, self.table, self.settings, masked=self.masked)
+                else:
+                    fn = spread_fn(ev, self.spread_names)
+                one, many = _batched(fn, 2 if what == "solve" else 0)
+                return one if kind == "one" else many
+
+            key = None if self.key is None else f"{self.key}-{what}-{kind}"
+            self.built[what, kind] = compile_cache.exported(key, build, *args).lower(*args).compile()
+        return self.built[what, kind]
+
+    def prepare(self, data: FitData, n_people: int, spread: bool) -> None:
+        """Compile (or load) the programs a fit of ``n_people`` needs, side by side on the CPU's
+        cores: loading a program from the caches is XLA work that leaves Python free."""
+        dt, n_x = self.settings.dtype, data.rows.shape[0]
+        sizes = ["one"] + (["many"] if jax.default_backend() != "cpu" and n_people >= _CHUNK else [])
+        todo: list[tuple[str, str, tuple]] = []
+        for kind in sizes:
+            b = 1 if kind == "one" else _CHUNK
+            table = jax.ShapeDtypeStruct((len(self.table),), dt)
+            active = jax.ShapeDtypeStruct((len(self.table),), jnp.bool_)
+            todo.append(("solve", kind, (data, table, active, jax.ShapeDtypeStruct((b, len(self.table)), dt))))
+            if spread:
+                x, r = jax.ShapeDtypeStruct((b, n_x), dt), jax.ShapeDtypeStruct((b, n_x, n_x), dt)
+                todo.append(("spread", kind, (data, x, r)))
+        todo = [t for t in todo if t[:2] not in self.built]
+        stored = self.key is not None and compile_cache.enabled()
+        if not stored or any(
+            not (compile_cache.program_dir() / f"{self.key}-{w}-{k}.jaxexport").is_file() for w, k, _ in todo
+        ):
+            # Something is traced: in this thread, under its configuration (jax.enable_x64 and
+            # the like are thread-local), one program after the other.
+            for t in todo:
+                self._compiled(*t)
+            return
+        x64 = jax.dtypes.canonicalize_dtype(jnp.float64) == jnp.float64  # this thread's setting
+
+        def load(t):
+            with jax.enable_x64(x64):
+                return self._compiled(*t)
+
+        run_calls(load, todo)
+
+    def solve(self, data: FitData, tol, active, target):
+        """The outputs of :func:`~springjax.fit_problem.solve_fn` for every person (rows of ``target``)."""
+        return self._run("solve", (data, tol, active), (target,))
+
+    def predict(self, data: FitData, x, r):
+        """(values, sd) of the spread set for every person (rows of ``x`` and ``r``)."""
+        return self._run("spread", (data,), (x, r))
+
+    def _run(self, what: str, shared: tuple, batched: tuple):
+        n = batched[0].shape[0]
+        one = self._compiled(what, "one", (*shared, *(a[:1] for a in batched)))
+        many = None
+        if jax.default_backend() != "cpu" and n >= _CHUNK:
+            many = self._compiled(what, "many", (*shared, *(a[:_CHUNK] for a in batched)))
+        return _in_chunks(one, many, batched, shared)
+
+
+def _template_arrays(model: SpringModel) -> tuple[dict, dict]:
+    t = model.template
+    arrays = {
+        "vertices": t.vertices,
+        "faces": t.faces,
+        "parts": t.vertex_parts,
+        "floor": np.asarray(t.floor_vertices),
+        **{f"region/{k}": np.asarray(v) for k, v in t.regions.items()},
+    }
+    return arrays, {"landmarks": t.landmarks, "n_par": len(model.mean_parameters), "code": compile_cache.code_key()}
+
+
+def _program_key(model: SpringModel, table: tuple, spread: tuple, settings: Settings) -> str:
+    """The store key of a fit structure's programs: a hash of what they are traced from (the
+    template, the unknowns' count, the rows, the spread set, :meth:`Settings.structure` and
+    :func:`compile_cache.code_key`); the model's other arrays are data."""
+    arrays, meta = _template_arrays(model)
+    return "fit-" + content_hash(arrays, {**meta, "what": repr((table, spread, settings.structure()))})[:24]
+
+
+def _data_key(model: SpringModel, names: tuple, settings: Settings) -> str:
+    """The store key of a :class:`FitData`: a hash of the model arrays it is built from, the
+    names and the settings."""
+    basis, offset = model.linear_map(settings.mapping)
+    arrays, meta = _template_arrays(model)
+    arrays.update(
+        basis=np.asarray(basis),
+        offset=np.asarray(offset),
+        pca_basis=np.asarray(model.pca_basis[: settings.n_residual]),
+        pca_std=np.asarray(model.pca_std),
+        cov=np.asarray(model.cov_parameters),
+        mean=np.asarray(model.mean_parameters),
+        global_map=np.asarray(model.global_map),
     )
+    return "fitdata-" + content_hash(arrays, {**meta, "what": repr((names, settings))})[:24]
+
+
+def _stored_data(model: SpringModel, programs: _Programs, names: tuple, settings: Settings) -> FitData:
+    """The :class:`FitData` of ``names``, from the program store when it has them (and the
+    programs go through it)."""
+    path = None
+    if programs.key is not None:
+        path = compile_cache.program_dir() / f"{_data_key(model, names, settings)}.npz"
+    if path is not None:
+        try:
+            z = read_npz(path)
+            return FitData(
+                **{f: jnp.asarray(z[f]) for f in FitData._fields if f != "subs"},
+                subs={n: (jnp.asarray(z[f"sub/{n}"]), jnp.asarray(z[f"base/{n}"])) for n in names if n != "weight"},
+            )
+        except (OSError, KeyError, ValueError):  # absent or damaged: build it again
+            pass
+    data = fit_data(model, programs.evaluators(), settings)
+    data = data._replace(subs={n: data.subs[n] for n in names if n != "weight"})
+    if path is not None:
+        arrays = {f: np.asarray(getattr(data, f)) for f in FitData._fields if f != "subs"}
+        for n, (sub, base) in data.subs.items():
+            arrays[f"sub/{n}"], arrays[f"base/{n}"] = np.asarray(sub), np.asarray(base)
+        try:
+            atomic_write_bytes(path, npz_bytes(arrays))
+        except OSError:  # a read-only cache: this process still has the data
+            pass
+    return data

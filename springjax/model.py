@@ -474,13 +474,20 @@ def _check_change(name: str, value) -> None:
         raise InputError(f"the change of {name!r} is {biggest:g} m.{hint}")
 
 
+AFTER_BUILD: list[Callable[["SpringModel", Callable[[str], None]], None]] = []
+"""Called as ``hook(model, say)`` right after :func:`load_default_model` has built and saved
+the default model: :mod:`springjax.fitting` adds compiling its fit programs there, so that a
+user's first fit loads them instead of compiling them."""
+
+
 def load_default_model(
     *, n: int = 3000, seed: int = 0, on_progress: Callable[[str], None] | None = None
 ) -> SpringModel:
     """The default model: trained once on ``sample_population(n, seed)`` and cached.
 
     The file lives in the springjax cache (``model-default-n{n}-s{seed}-v{version}.npz``);
-    later calls load it in well under a second. Loading it also turns on JAX's persistent
+    later calls load it in well under a second. Building it also compiles the programs of a
+    first fit (:data:`AFTER_BUILD`). Loading it also turns on JAX's persistent
     compilation cache (:func:`springjax.compile_cache.use_compile_cache`), so the programs a
     first fit or measure compiles are loaded, not compiled, by the next process.
     """
@@ -497,4 +504,6 @@ def load_default_model(
     model = SpringModel.train(pop, on_progress=on_progress)
     del pop
     model.save(path)
+    for hook in AFTER_BUILD:
+        hook(model, say)
     return model

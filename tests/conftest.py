@@ -1,5 +1,6 @@
 """Shared test set-up: float64 JAX, strict dtype promotion, the data wheel, helpers."""
 
+import os
 from pathlib import Path
 
 import jax
@@ -9,6 +10,11 @@ import pytest
 import springjax as sj
 
 jax.config.update("jax_enable_x64", True)
+# Fits compile a program per target set here, as a one-off process would: the shared program
+# over the whole table compiles for minutes in each of the suite's dozen fit settings, and
+# test_fitting tests it on its own (test_shared_programs_…). The notebooks and the commands
+# the suite starts inherit this.
+os.environ.setdefault("SPRINGJAX_FIT_PROGRAMS", "per_target_set")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 # Named tolerances used across the suite.

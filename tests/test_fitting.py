@@ -8,16 +8,10 @@ import numpy as np
 import optimistix as optx
 import pytest
 
-from springjax._limits import SETUPS
+from springjax import compile_cache
 from springjax.errors import SolveError
-from springjax.fitting import (
-    FitLevenbergMarquardt,
-    Fitter,
-    _padded_faces,
-    _unexplained_std,
-    _volume_form,
-    fit_measurements,
-)
+from springjax.fit_problem import Evaluators, fit_data, padded_faces, solve_fn, unexplained_std, volume_form
+from springjax.fitting import FitLevenbergMarquardt, Fitter, _batched, fit_measurements
 from springjax.mapping import design_matrix, fit_global
 from springjax.measurements import measure, restricted_evaluator
 from springjax.population import sample_population
@@ -123,7 +117,7 @@ def test_restricted_evaluation_equals_measure(model):
         assert got == pytest.approx(float(full[name]), abs=1e-9), name
     rows = np.asarray(model.local_basis, np.float64)
     offset = np.asarray(model.local_offset, np.float64)
-    form = np.asarray(_volume_form(jnp.asarray(rows), jnp.asarray(offset), _padded_faces(model.template.faces)))
+    form = np.asarray(volume_form(jnp.asarray(rows), jnp.asarray(offset), padded_faces(model.template.faces)))
     for f in (np.asarray(model.mean_parameters), np.asarray(model.mean_parameters) * 1.1):
         xt = np.append(f, 1.0)
         v = (offset + f @ rows).reshape(-1, 3)
@@ -162,36 +156,47 @@ def test_uncertainty_from_the_solvers_last_jacobian_equals_a_fresh_one(model):
         assert float(fresh.uncertainty[name]) == pytest.approx(float(kept.uncertainty[name]), rel=1e-3), name
 
 
-def test_vmapped_fit_equals_one_by_one(model):
-    # fit_measurements solves a batch person by person on a CPU and vmapped on an accelerator;
-    # both must give the same fits.
+def test_vmapped_masked_fit_equals_one_by_one_and_the_unmasked_fit(model):
+    # On an accelerator a chunk of people is solved vmapped (each row's lax.cond then runs
+    # both branches), on a CPU one by one; a row that is not a target must change nothing.
+    # A small table keeps the compile short; fit_measurements uses every measurement.
+    table = ("stature", "weight", "inseam", "chest_circumference")
     names = ("stature", "weight")
-    core = Fitter(model, names, n_residual=10, residual_scale=0.3, uncertainty_for=("inseam",)).programs.core
+    fitter = Fitter(model, names, n_residual=10, residual_scale=0.3, uncertainty_for=("inseam",))
+    ev = Evaluators(model, table)
+    data = fit_data(model, ev, fitter.settings)
+    one, _ = _batched(solve_fn(ev, table, fitter.settings, masked=True), 2)
     truth = measure(sample_population(3, seed=80).vertices, names)
-    targets = jnp.stack([truth[n] for n in names], axis=1)
-    tol = jnp.asarray([1e-3, 0.1])
-    vmapped = jax.vmap(core, in_axes=(0, None))(targets, tol)
+    targets = np.zeros((3, len(table)))
+    targets[:, :2] = np.stack([truth[n] for n in names], axis=1)
+    tol, active = np.array([1e-3, 0.1, 1.0, 1.0]), np.array([True, True, False, False])
+    vmapped = jax.jit(jax.vmap(one, in_axes=(None, None, None, 0)))(data, tol, active, targets[:, None])
     for i in range(3):
-        single = core(targets[i], tol)
+        single = jax.jit(one)(data, tol, active, targets[i : i + 1])
         for a, b in zip(vmapped, single, strict=True):
             np.testing.assert_allclose(np.asarray(a[i]), np.asarray(b), rtol=1e-6, atol=1e-9)
-    fit = fit_measurements(
-        model, {n: truth[n] for n in names}, n_residual=10, residual_scale=0.3, uncertainty_for=("inseam",)
-    )
-    np.testing.assert_allclose(np.asarray(fit.vertices), np.asarray(vmapped[0]), atol=1e-9)
+    fit = fitter({n: truth[n] for n in names})
+    np.testing.assert_allclose(fit.vertices, np.asarray(vmapped[0][:, 0]), atol=1e-9)
+    assert fit.predicted["inseam"].shape == (3,)
 
 
-def test_weight_form_is_shared_across_target_sets(model):
-    # The cubic weight form depends on the model and the unknowns, not on the targets: a new
-    # target set involving weight reuses it (building it takes most of a second).
-    def forms():
-        return [e[3] for e in SETUPS.entries if e[0] == "weight_form" and e[1] is model and e[2][1] == 5]
-
-    fit_measurements(model, {"weight": 70.0}, n_residual=5, uncertainty_for=())
-    (form,) = forms()
-    fit = fit_measurements(model, {"stature": 1.7, "weight": 70.0}, n_residual=5, uncertainty_for=())
-    assert forms() == [form]
+def test_shared_programs_serve_every_target_set(model):
+    # The shipped default: one solve over the whole table (the targets marked) and one
+    # prediction program, kept in the program store. (The rest of this suite fits with
+    # per_target_set programs, see conftest.) Two target sets share the programs and the
+    # data (weight's cubic form included), and give the fits their own programs give.
+    kw = dict(n_residual=5, uncertainty_for=("inseam",))
+    first = Fitter(model, ["weight"], programs="shared", **kw)
+    second = Fitter(model, ["stature", "weight"], programs="shared", **kw)
+    assert second.data is first.data and second.programs is first.programs
+    targets = {"stature": 1.7, "weight": 70.0}
+    fit = second(targets)
+    alone = Fitter(model, ["stature", "weight"], programs="per_target_set", **kw)(targets)
     assert float(fit.achieved["weight"]) == pytest.approx(70.0, abs=0.1)
+    np.testing.assert_allclose(fit.vertices, alone.vertices, atol=1e-7)
+    assert float(fit.uncertainty["inseam"]) == pytest.approx(float(alone.uncertainty["inseam"]), rel=1e-5)
+    for what in ("solve", "spread"):  # kept for the next process
+        assert (compile_cache.program_dir() / f"{second.programs.key}-{what}-one.jaxexport").is_file()
 
 
 def test_step_ahead_stop_saves_the_confirming_step(model):
@@ -223,7 +228,7 @@ def test_unexplained_sd_is_the_sd_of_the_global_mappings_residuals():
     gmap = fit_global(params, coeffs)
     fake_model = types.SimpleNamespace(global_map=gmap, cov_parameters=np.cov(params.T), pca_std=coeffs.std(axis=0))
     residual_sd = (coeffs - design_matrix(params) @ gmap.T).std(axis=0)
-    np.testing.assert_allclose(_unexplained_std(fake_model), residual_sd, rtol=1e-2)
+    np.testing.assert_allclose(unexplained_std(fake_model), residual_sd, rtol=1e-2)
     assert np.all(residual_sd < coeffs.std(axis=0))
 
 
