@@ -529,7 +529,11 @@ class _Programs:
 
     def evaluators(self) -> Evaluators:
         names = tuple(dict.fromkeys((*self.table, *self.spread_names)))
-        return SETUPS.get("fit_eval", self.model, names, lambda: Evaluators(self.model, names))
+        # Per dtype: JAX keeps the device copy of a NumPy constant a trace has captured, so the
+        # evaluators' int64 indices, captured by a float64 fit, would come back int64 in a
+        # float32 one and fail strict promotion there.
+        key = (names, self.settings.dtype)
+        return SETUPS.get("fit_eval", self.model, key, lambda: Evaluators(self.model, names))
 
     def _compiled(self, what: str, kind: str, args: tuple):
         """The compiled ``what`` ("solve" or "spread") for a batch ``kind`` ("one", "many"),
