@@ -16,6 +16,7 @@ everything it was built from; a later process deserializes it and compiles it, w
 in the compilation cache. ``SPRINGJAX_COMPILE_CACHE=0`` turns this store off too.
 """
 
+import functools
 import hashlib
 import os
 from collections.abc import Callable
@@ -29,7 +30,17 @@ from jax import export
 from . import _version, assets
 from .store import atomic_write_bytes
 
-__all__ = ["ENV_SWITCH", "MAX_BYTES", "code_key", "enabled", "exported", "program_dir", "prune", "use_compile_cache"]
+__all__ = [
+    "ENV_SWITCH",
+    "MAX_BYTES",
+    "code_key",
+    "enabled",
+    "exported",
+    "is_stored",
+    "program_dir",
+    "prune",
+    "use_compile_cache",
+]
 
 ENV_SWITCH = "SPRINGJAX_COMPILE_CACHE"
 """Set to ``0`` to keep springjax from turning JAX's persistent compilation cache on."""
@@ -94,6 +105,7 @@ def program_dir() -> Path:
     return Path(current) / "springjax-programs" if current else assets.cache_dir() / "programs"
 
 
+@functools.cache
 def code_key() -> str:
     """A hash of what an exported program's meaning depends on besides its inputs: springjax's
     own source (a changed measurement must not load the old program), the jax and jaxlib
@@ -112,6 +124,16 @@ def code_key() -> str:
 _UNLISTED = [export.DisabledSafetyCheck.custom_call(f"lapack_{t}ormqr_ffi") for t in "sd"]
 
 
+def _program_path(key: str) -> Path:
+    return program_dir() / f"{key}.jaxexport"
+
+
+def is_stored(key: str) -> bool:
+    """Whether :func:`exported` would load the program ``key`` rather than export it (the
+    store is on and holds a file for it; a damaged one is still exported again)."""
+    return enabled() and _program_path(key).is_file()
+
+
 def exported(key: str | None, build: Callable[[], Callable], *args) -> Any:
     """``jax.jit(build())`` for arguments shaped like ``args``, through the program store.
 
@@ -123,7 +145,7 @@ def exported(key: str | None, build: Callable[[], Callable], *args) -> Any:
     """
     if key is None or not enabled():
         return jax.jit(build())
-    path = program_dir() / f"{key}.jaxexport"
+    path = _program_path(key)
     try:
         program = export.deserialize(bytearray(path.read_bytes()))
     except Exception:  # absent, truncated or from another format: export it anew

@@ -291,13 +291,16 @@ class Fitter:
         masked = programs == "shared" and settings.solver is _DEFAULT_SOLVER
         table = TABLE if masked else names
         data_names = TABLE if masked else tuple(dict.fromkeys((*names, *spread)))
-        key = _program_key(model, table, spread, settings) if masked and compile_cache.enabled() else None
+        stored = masked and compile_cache.enabled()
         self.settings = settings
         self.programs: _Programs = SETUPS.get(
             "fit",
             model,
             (table, spread, settings.structure(), masked),
-            lambda: _Programs(model, table, spread, settings, masked, key),
+            # The store key hashes the template and springjax's source: only when building.
+            lambda: _Programs(
+                model, table, spread, settings, masked, _program_key(model, table, spread, settings) if stored else None
+            ),
         )
         self.data: FitData = SETUPS.get(
             "fit_data", model, (data_names, settings), lambda: _stored_data(model, self.programs, data_names, settings)
@@ -568,10 +571,7 @@ class _Programs:
                 x, r = jax.ShapeDtypeStruct((b, n_x), dt), jax.ShapeDtypeStruct((b, n_x, n_x), dt)
                 todo.append(("spread", kind, (data, x, r)))
         todo = [t for t in todo if t[:2] not in self.built]
-        stored = self.key is not None and compile_cache.enabled()
-        if not stored or any(
-            not (compile_cache.program_dir() / f"{self.key}-{w}-{k}.jaxexport").is_file() for w, k, _ in todo
-        ):
+        if self.key is None or not all(compile_cache.is_stored(f"{self.key}-{w}-{k}") for w, k, _ in todo):
             # Something is traced: in this thread, under its configuration (jax.enable_x64 and
             # the like are thread-local), one program after the other.
             for t in todo:
