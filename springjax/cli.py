@@ -629,3 +629,29 @@ def demo(
         typer.echo(f"  {name:<22} local {rows['local'][name]:+6.2f}   global {rows['global'][name]:+6.2f}")
     typer.echo("\nFitted to four tape measurements:\n" + table)
     typer.echo(f"\nwrote meshes, tables and demo.png to {out.resolve()} ({time.perf_counter() - t0:.1f} s)")
+
+
+@app.command("app")
+def app_cmd(
+    port: Annotated[int, typer.Option(help="The port (the next free one if it is taken).")] = 8080,
+    host: Annotated[
+        str, typer.Option(help="Listen on this address; 0.0.0.0 serves the network, not just this machine.")
+    ] = "127.0.0.1",
+    model_path: Annotated[
+        Path | None, typer.Option("--model", help="Model file; the default model if omitted.")
+    ] = None,
+) -> None:
+    """Serve a local web page to fit a body to measurements, reshape it, pose it and download it."""
+    from springjax.model import SpringModel, load_default_model
+
+    _option(port, "--port", low=1, high=65535, integer=True)
+    model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
+    from springjax import app as page  # viser, only for this command
+
+    served = page.serve(model, host=host, port=port)
+    typer.echo(f"springjax app: open {served.url} in a browser (Ctrl-C stops)")
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        served.stop()
