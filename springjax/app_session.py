@@ -28,10 +28,12 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import equinox as eqx
+import jax
 import numpy as np
 
 from . import meshfiles
 from . import pose as posing
+from ._typing import AnyArray
 from .errors import InputError
 from .export import write_glb
 from .fitting import FitResult, fit_measurements
@@ -69,7 +71,7 @@ COLOUR_SCALE = 0.02
 
 
 @eqx.filter_jit
-def generate(model: SpringModel, parameters: np.ndarray, mapping: str):
+def generate(model: SpringModel, parameters: AnyArray, mapping: str) -> jax.Array:
     """``model.generate(parameters, mapping=mapping)`` compiled as one program (the model's arrays
     are its arguments, ``mapping`` static): op by op, its dispatch costs 20 times its work."""
     return model.generate(parameters, mapping=mapping)
