@@ -18,6 +18,7 @@ in the compilation cache. ``SPRINGJAX_COMPILE_CACHE=0`` turns this store off too
 
 import functools
 import hashlib
+import importlib.util
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -34,6 +35,7 @@ __all__ = [
     "ENV_SWITCH",
     "MAX_BYTES",
     "code_key",
+    "codec",
     "enabled",
     "exported",
     "is_stored",
@@ -50,7 +52,8 @@ MAX_BYTES = 1 << 30
 
 
 def use_compile_cache() -> Path | None:
-    """Turn JAX's persistent compilation cache on in ``cache_dir()/jax``, trimmed to
+    """Turn JAX's persistent compilation cache on in ``cache_dir()/jax`` (``jax-zstd`` where
+    JAX compresses with zstd, :func:`codec`), trimmed to
     :data:`MAX_BYTES`, unless a folder is set already or :data:`ENV_SWITCH` is ``0``.
 
     Returns:
@@ -61,10 +64,28 @@ def use_compile_cache() -> Path | None:
     current = getattr(jax.config, "jax_compilation_cache_dir", None)
     if current:
         return Path(current)
-    folder = assets.cache_dir() / "jax"
+    folder = assets.cache_dir() / ("jax" if codec() == "zlib" else f"jax-{codec()}")
     prune(folder, MAX_BYTES)
     jax.config.update("jax_compilation_cache_dir", str(folder))
     return folder
+
+
+def codec() -> str:
+    """The compression JAX's compilation cache writes with: ``"zstd"`` where a zstd module is
+    importable (``compression.zstd``, Python ≥ 3.14, or ``zstandard``), else ``"zlib"``.
+
+    JAX picks it at import and reads every entry with it, so an entry written by an
+    environment without zstandard is unreadable (a warning, then a recompile) in one that has
+    it, which installing an extra such as ``springjax[app]`` brings. The cache folder is named
+    by the codec, so the two never read each other's entries.
+    """
+    for name in ("compression.zstd", "zstandard"):
+        try:
+            if importlib.util.find_spec(name) is not None:
+                return "zstd"
+        except ModuleNotFoundError:  # no "compression" package before Python 3.14
+            continue
+    return "zlib"
 
 
 def prune(folder: Path, max_bytes: int) -> list[Path]:

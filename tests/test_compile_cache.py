@@ -1,8 +1,10 @@
 """The program store: a stored program is loaded, not traced again, and a damaged one is rebuilt."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax._src import compilation_cache as jax_cache
 
 from springjax import compile_cache
 
@@ -41,3 +43,19 @@ def test_a_damaged_program_is_exported_again_and_the_switch_turns_the_store_off(
     monkeypatch.setenv(compile_cache.ENV_SWITCH, "0")
     compile_cache.exported(f"k3-{id(store)}", lambda: lambda x: x + 1, np.ones(3))
     assert not (store / f"k3-{id(store)}.jaxexport").exists()
+
+
+def test_the_cache_folder_is_named_by_the_codec_jax_writes_with(tmp_path, monkeypatch):
+    # JAX compresses with zstd where a zstd module imports, else zlib, and reads every entry
+    # with that one: an environment that gains zstandard (viser brings it) must not read the
+    # zlib entries of the folder it used before.
+    assert compile_cache.codec() == ("zstd" if (jax_cache.zstd or jax_cache.zstandard) else "zlib")
+    monkeypatch.setenv("SPRINGJAX_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv(compile_cache.ENV_SWITCH, "1")
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None)
+    try:
+        folder = compile_cache.use_compile_cache()
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+    assert folder == tmp_path / ("jax" if compile_cache.codec() == "zlib" else "jax-zstd")
