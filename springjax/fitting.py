@@ -648,9 +648,13 @@ def _stored_data(model: SpringModel, programs: _Programs, names: tuple, settings
     if path is not None:
         try:
             z = read_npz(path)
+            # device_put, not jnp.asarray: the latter compiles a small conversion program for
+            # each new shape, 2.2 s for a fit's ~130 arrays in a fresh process.
             return FitData(
-                **{f: jnp.asarray(z[f]) for f in FitData._fields if f != "subs"},
-                subs={n: (jnp.asarray(z[f"sub/{n}"]), jnp.asarray(z[f"base/{n}"])) for n in names if n != "weight"},
+                **{f: jax.device_put(z[f]) for f in FitData._fields if f != "subs"},
+                subs={
+                    n: (jax.device_put(z[f"sub/{n}"]), jax.device_put(z[f"base/{n}"])) for n in names if n != "weight"
+                },
             )
         except (OSError, KeyError, ValueError):  # absent or damaged: build it again
             pass
