@@ -217,14 +217,10 @@ class _Page:
         texts = self._texts()
         try:
             targets = self.session.read_fields(texts, self.length_unit.value, self.mass_unit.value)
-        except FieldError as err:
+        except FieldError as err:  # a name typed into the free field is shown under it
             if err.field not in self.field_errors:
-                err = FieldError(_OTHER, f"{err.field}: {err}")
-            raise err from None
-        except InputError as err:  # two names of one quantity: the free field holds one of them
-            if "no measurement" in str(err) or "at least one" in str(err):
-                raise
-            raise FieldError(_OTHER, str(err)) from None
+                raise FieldError(_OTHER, f"{err.field}: {err}") from None
+            raise
         self.fit_status.content = (
             f"Fitting to {len(targets)} measurements… (a process's first fit loads its programs, or compiles "
             "them after an upgrade: seconds to a couple of minutes)"

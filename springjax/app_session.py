@@ -197,7 +197,7 @@ class Session:
         self.pose_name = "A-pose"
         self.skeleton = skeleton_for(model.template)
         self.lock = threading.RLock()
-        self.last_fit: tuple[FitView, dict] | None = None
+        self.last_fit: FitView | None = None
         self.reset()
 
     # The body -------------------------------------------------------------------------------
@@ -274,8 +274,9 @@ class Session:
         """``{name: value}`` in metres / kg of the non-empty fields.
 
         Raises:
-            FieldError: the first field that cannot be read (:func:`parse_field`).
-            InputError: no field given, or two names for one quantity.
+            FieldError: the first field that cannot be read (:func:`parse_field`), or the
+                second of two names for one quantity.
+            InputError: no field given.
         """
         out = {}
         for name, text in texts.items():
@@ -286,7 +287,10 @@ class Session:
                 out[name] = value
         if not out:
             raise InputError("enter at least one measurement, e.g. a stature of 178 cm")
-        check_one_name_per_quantity(list(out))
+        try:
+            check_one_name_per_quantity(list(out))
+        except InputError as err:  # the later of the two names is the one to correct
+            raise FieldError(list(out)[-1], str(err)) from None
         return out
 
     def _check_typical(self, name: str, value: float, unit: str) -> None:
@@ -319,7 +323,7 @@ class Session:
             self.parameters = np.asarray(self.model.measure(fitted.astype(np.float32)), np.float64)
             self.extra = fitted - self._rest(self.parameters)
             view = _view(result, canon)
-            self.last_fit = (view, canon)
+            self.last_fit = view
             self._edit()
             return view
 
@@ -341,9 +345,8 @@ class Session:
             else:
                 raise InputError(f"colour by 'none', 'mean' or 'last edit', got {reference!r}")
             moved = self.vertices - ref
-            moved = moved - moved.mean(
-                axis=0
-            )  # a shift of the whole body (back onto the floor) is not a change of shape
+            # A shift of the whole body (back onto the floor) is not a change of its shape.
+            moved = moved - moved.mean(axis=0)
             d = np.clip(np.linalg.norm(moved, axis=1) / COLOUR_SCALE, 0.0, 1.0)
             return _ramp(d)
 
@@ -376,8 +379,7 @@ class Session:
             "semantic_parameters": {n: float(x) for n, x in zip(self.names, self.parameters, strict=True)},
             "measurements": {n: (None if not np.isfinite(x) else float(x)) for n, x in tape.items()},
         }
-        if self.last_fit is not None:
-            view, _ = self.last_fit
+        if (view := self.last_fit) is not None:
             doc["fit"] = {
                 "targets": [
                     {"name": r[0], "target": r[1], "achieved": r[2], "error": r[3], "missed": r[4]} for r in view.rows

@@ -64,7 +64,8 @@ def use_compile_cache() -> Path | None:
     current = getattr(jax.config, "jax_compilation_cache_dir", None)
     if current:
         return Path(current)
-    folder = assets.cache_dir() / ("jax" if codec() == "zlib" else f"jax-{codec()}")
+    name = codec()
+    folder = assets.cache_dir() / ("jax" if name == "zlib" else f"jax-{name}")
     prune(folder, MAX_BYTES)
     jax.config.update("jax_compilation_cache_dir", str(folder))
     return folder
