@@ -34,13 +34,13 @@ import springjax as sj
 from springjax import measure_plan as plan
 from springjax._reference import reference_section, reference_tape
 from springjax.measurements import MEASUREMENTS, Measurer, _plan, hull_arc
-from springjax.population import SamplerSettings, sample_population
+from springjax.population import WEIGHT_MAX, SamplerSettings, sample_population
 
 SECTIONS = [n for n, m in MEASUREMENTS.items() if m.section_like]
 TAPES = [n for n, m in MEASUREMENTS.items() if m.kind == "surface"]
 GEODESIC_BODIES = 30  # exact geodesics are slow: the first 30 bodies of each set
 EXTREMES = {
-    "heaviest": SamplerSettings(weight=(1.0, 0.01)),
+    "heaviest": SamplerSettings(weight=(WEIGHT_MAX, 0.01)),
     "thinnest": SamplerSettings(weight=(0.0, 0.01)),
     "tallest": SamplerSettings(height=(1.0, 0.01)),
     "shortest": SamplerSettings(height=(0.0, 0.01)),

@@ -1,15 +1,23 @@
-"""Population build speed, the population's shape statistics, and scan simulation figures.
+"""Population build speed, the population against a survey of adults, and scan simulation figures.
 
 Run: python benchmarks/population.py [--n 3000] [--scans 10] [--out benchmarks/results/population.json]
 
 Figures (the issue's targets in brackets):
   * build time of an n-body dataset with `build_dataset` (n=3000: < 60 s), bodies per second;
     baseline in the same run: a per-target NumPy loop (body += w * target, sparse rows);
-  * per sex: mean and sd of stature, chest, waist and hip circumference, min/max of the
-    BMI-like ratio (volume x 1000 kg/m^3) / stature^2. The girths use a simple measure, the
-    perimeter of the convex hull of a horizontal trimesh slice at a landmark's height through
-    the listed parts (chest: upper torso at the bust point; waist: torso at the navel; hip:
-    torso and thighs at the buttock point);
+  * per sex: mean and sd of stature, weight, chest, waist (at the navel), hip and thigh, taken
+    with `springjax.measure` as the survey defines them, beside the survey's (ANSUR II,
+    `springjax.population.ANSUR_II`): each mean within 0.25 survey sd [target], each sd ratio
+    in 0.85-1.15 [target];
+  * per sex: the 1st-99th percentile of BMI (weight / stature^2) beside the survey's, which is a
+    normal approximation from the survey's means, sds and stature-weight correlation (the
+    survey's own BMI percentiles are not typed in);
+  * the share of sampled bodies that failed `body_problems` and were drawn again;
+  * how far the phenotype space extrapolates: per sex, the weight variable swept past
+    MakeHuman's max corner (x = 1) to 3, with the four girth edits at 0 and at +1; per body the
+    BMI reached, `body_problems`, and the vertices inside another part of the body (generalized
+    winding number > 1.2, libigl: self-intersection, e.g. thighs or arm and torso merging).
+    The template's topology is kept, so every body is as watertight as the template;
   * scan simulation time per scan (< 2 s), point counts and hole sizes.
 """
 
@@ -19,30 +27,57 @@ import tempfile
 import time
 from pathlib import Path
 
+import igl
 import numpy as np
-import trimesh
-from scipy.spatial import ConvexHull
 
 import springjax as sj
 from springjax import mesh
 from springjax.dataset import build_dataset, load_dataset
-from springjax.population import SamplerSettings, load_generator, sample_parameters
+from springjax.population import (
+    ANSUR_II,
+    ANSUR_II_STATURE_WEIGHT_CORRELATION,
+    SamplerSettings,
+    body_problems,
+    load_generator,
+    sample_parameters,
+)
 from springjax.scans import ScanSettings, simulate_scan
 
-GIRTHS = {
-    "chest": ("nipple_l", ("upper_torso",)),
-    "waist": ("omphalion", ("upper_torso", "lower_torso")),
-    "hip": ("gluteal_l", ("lower_torso", "thigh_l", "thigh_r")),
-}
 
-
-def girth(v, faces, height):
-    lines = trimesh.intersections.mesh_plane(trimesh.Trimesh(v, faces, process=False), [0, 1, 0], [0, height, 0])
-    pts = lines.reshape(-1, 3)[:, [0, 2]]
-    if len(pts) < 3:
-        return np.nan
-    hull = ConvexHull(pts)
-    return float(hull.area)  # in 2-D, .area is the perimeter
+def extrapolation(t, gen):
+    """BMI, validity and self-intersection of bodies past the max-weight corner (see the docstring)."""
+    faces = t.faces.astype(np.int64)
+    girths = (
+        "torso/measure-waist-circ",
+        "torso/measure-hips-circ",
+        "legs/measure-thigh-circ",
+        "torso/measure-bust-circ",
+    )
+    rows = []
+    print("\nextrapolation of the weight variable (age 25, average muscle and height):")
+    for sex, gender in (("female", 0.0), ("male", 1.0)):
+        for edits in (0.0, 1.0):
+            e = gen.edits_from_dict(dict.fromkeys(girths, edits))
+            for x in (1.0, 1.5, 2.0, 2.5, 3.0):
+                ph = np.array([[gender, 0.5, 0.5, 1.0, 0.5, 0.5, 1 / 3, 1 / 3, 1 / 3, 0.5, 0.5]])
+                w1 = gen.weights(ph, e)
+                ph[0, 3] = 0.5
+                w = w1 + (x - 1.0) * 2.0 * (w1 - gen.weights(ph, e))  # the weight variable's own extrapolation
+                v = (gen.base + w[0] @ gen.targets).reshape(-1, 3)
+                v[:, 1] -= v[:, 1].min()
+                m = sj.measure(v.astype(np.float32), ["stature", "weight"])
+                bmi = float(m["weight"]) / float(m["stature"]) ** 2
+                inward = v - 1e-4 * mesh.vertex_normals(v, t.faces)
+                inside = int((igl.fast_winding_number(v, faces, inward) > 1.2).sum())
+                problem = body_problems(v, t)[0]
+                rows.append(
+                    {"sex": sex, "girth_edits": edits, "weight_x": x, "bmi": bmi, "inside": inside, "problems": problem}
+                )
+                print(
+                    f"  {sex:<6} girth edits {edits:+.0f}  weight x={x:.1f}: BMI {bmi:5.1f}, {inside:4d} vertices "
+                    f"inside another part, {problem or 'passes body_problems'}"
+                )
+    return rows
 
 
 def main():
@@ -85,36 +120,55 @@ def main():
     )
 
     v = pop.vertices
-    stature = v[:, :, 1].max(axis=1)
-    a, b, c = (v[:, t.faces[:, k]].astype(np.float64) for k in range(3))
-    volume = np.einsum("nij,nij->ni", a, np.cross(b, c)).sum(axis=1) / 6
-    bmi = volume * 1000 / stature**2
-    sub = {
-        name: t.faces[np.isin(t.face_parts, [t.part_index(p) for p in parts])] for name, (_, parts) in GIRTHS.items()
-    }
-    girths = {
-        name: np.array([girth(x, sub[name], x[t.landmarks[lm], 1]) for x in v]) for name, (lm, _) in GIRTHS.items()
-    }
+    names = tuple(ANSUR_II["female"])
+    m = {k: np.asarray(x, dtype=np.float64) for k, x in sj.measure(v, names).items()}
+    bmi = m["weight"] / m["stature"] ** 2
     report["summary"] = {}
-    print(f"\npopulation n={args.n}, seed 0 (girths: convex hull of a horizontal slice)")
-    print(
-        f"{'sex':<7}{'n':>5}  {'stature (m)':>14}  {'chest (m)':>14}  {'waist (m)':>14}  {'hip (m)':>14}"
-        f"  {'BMI-like min/max':>17}"
-    )
+    report["resampled"] = {"bodies": int((pop.resampled > 0).sum()), "draws": int(pop.resampled.sum())}
+    print(f"\npopulation n={args.n}, seed 0, against ANSUR II (survey mean ± sd; gap in survey sds, sd ratio)")
+    missed = []
     for s in ("female", "male"):
         k = pop.sex == s
-        row = {"n": int(k.sum()), "stature": [float(stature[k].mean()), float(stature[k].std())]}
-        for name in GIRTHS:
-            row[name] = [float(np.nanmean(girths[name][k])), float(np.nanstd(girths[name][k]))]
-        row["bmi_like"] = [float(bmi[k].min()), float(bmi[k].max()), float(bmi[k].mean())]
+        row = {"n": int(k.sum())}
+        print(f"  {s} ({k.sum()} bodies)")
+        for name, (mu, sd) in ANSUR_II[s].items():
+            x = m[name][k]
+            gap = None if sd is None else (x.mean() - mu) / sd
+            ratio = None if sd is None else x.std(ddof=1) / sd
+            row[name] = {"mean": x.mean(), "sd": x.std(ddof=1), "survey": [mu, sd], "gap_sd": gap, "sd_ratio": ratio}
+            if sd is None:
+                print(f"    {name:<34} {x.mean():7.3f} ± {x.std(ddof=1):.3f}   survey {mu:7.3f} (sd not typed in)")
+                continue
+            ok = abs(gap) <= 0.25 and 0.85 <= ratio <= 1.15
+            missed += [] if ok else [f"{s} {name}"]
+            print(
+                f"    {name:<34} {x.mean():7.3f} ± {x.std(ddof=1):.3f}   survey {mu:7.3f} ± {sd:.3f}   "
+                f"gap {gap:+.2f} sd, sd ratio {ratio:.2f} {'' if ok else ' MISSED'}"
+            )
+        rng = np.random.default_rng(0)
+        (ms, ss), (mw, sw) = ANSUR_II[s]["stature"], ANSUR_II[s]["weight"]
+        r = ANSUR_II_STATURE_WEIGHT_CORRELATION[s]
+        z = rng.standard_normal((2, 200_000))
+        st, wt = ms + ss * z[0], mw + sw * (r * z[0] + np.sqrt(1 - r**2) * z[1])
+        survey_bmi = np.percentile(wt / st**2, [1, 99])
+        ours = np.percentile(bmi[k], [1, 99])
+        row["bmi_p1_p99"] = ours.tolist()
+        row["survey_bmi_p1_p99_normal_approx"] = survey_bmi.tolist()
+        row["stature_p1_p99"] = np.percentile(m["stature"][k], [1, 99]).tolist()
+        print(
+            f"    BMI 1st-99th percentile {ours[0]:.1f}-{ours[1]:.1f}; survey (normal approx.) "
+            f"{survey_bmi[0]:.1f}-{survey_bmi[1]:.1f}; range {bmi[k].min():.1f}-{bmi[k].max():.1f}"
+        )
         report["summary"][s] = row
-        cols = "  ".join(f"{row[x][0]:.3f} ± {row[x][1]:.3f}" for x in ("stature", *GIRTHS))
-        print(f"{s:<7}{row['n']:>5}  {cols}  {row['bmi_like'][0]:7.1f} / {row['bmi_like'][1]:5.1f}")
+    verdict = "all met" if not missed else "MISSED: " + ", ".join(missed)
+    print(f"  targets (means within 0.25 sd, sd ratios 0.85-1.15): {verdict}")
     print(
-        f"stature range {stature.min():.3f} – {stature.max():.3f} m; BMI-like range {bmi.min():.1f} – {bmi.max():.1f}"
+        f"  resampled: {report['resampled']['bodies']} of {args.n} bodies failed body_problems at first "
+        f"({100 * report['resampled']['bodies'] / args.n:.2f}%), {report['resampled']['draws']} redraws in all"
     )
-    report["stature_range"] = [float(stature.min()), float(stature.max())]
-    report["bmi_like_range"] = [float(bmi.min()), float(bmi.max())]
+    report["bmi_range"] = [float(bmi.min()), float(bmi.max())]
+
+    report["extrapolation"] = extrapolation(t, gen)
 
     scans = []
     for kind in ("points", "mesh"):

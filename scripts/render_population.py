@@ -1,6 +1,8 @@
-"""Render 12 sampled bodies side by side and one simulated scan with its holes.
+"""Render 12 sampled bodies, the population's extremes, and one simulated scan with its holes.
 
-Writes docs/images/population_12.png and docs/images/scan_holes.png.
+Writes docs/images/population_12.png, docs/images/population_extremes.png (per sex, the bodies
+nearest the 1st and 99th percentile of BMI and of stature among 1,000, front and side) and
+docs/images/scan_holes.png.
 Run: python scripts/render_population.py
 """
 
@@ -32,6 +34,8 @@ def main(folder: Path = Path("docs/images")) -> None:
     fig.savefig(folder / "population_12.png", bbox_inches="tight")
     plt.close(fig)
 
+    extremes(t, folder)
+
     scan = simulate_scan(pop.vertices[0], seed=1)
     p = (scan.points - scan.truth.translation) @ scan.truth.rotation  # back to the body's frame
     fig, axes = plt.subplots(1, 3, figsize=(13, 7), dpi=100)
@@ -54,6 +58,30 @@ def main(folder: Path = Path("docs/images")) -> None:
     fig.savefig(folder / "scan_holes.png", bbox_inches="tight")
     plt.close(fig)
     print(f"wrote {folder / 'population_12.png'} and {folder / 'scan_holes.png'}")
+
+
+def extremes(t, folder: Path, n: int = 1000) -> None:
+    """Per sex, the bodies at the 1st/99th percentile of BMI and of stature, front and side."""
+    pop = sample_population(n, seed=0)
+    m = sj.measure(pop.vertices, ["stature", "weight"])
+    stature, bmi = np.asarray(m["stature"]), np.asarray(m["weight"]) / np.asarray(m["stature"]) ** 2
+    picks = []
+    for s in ("female", "male"):
+        k = np.flatnonzero(pop.sex == s)
+        for label, x in (("BMI", bmi), ("stature", stature)):
+            for q in (1, 99):
+                target = np.percentile(x[k], q)
+                i = k[np.argmin(np.abs(x[k] - target))]
+                picks.append((i, f"{s}, {label} p{q}\n{stature[i]:.2f} m, BMI {bmi[i]:.1f}"))
+    fig, ax = plt.subplots(figsize=(20, 5.2), dpi=100)
+    for j, (i, label) in enumerate(picks):
+        render_views([ax], pop.vertices[i], t.faces, views=("front",), offset_x=1.9 * j)
+        render_views([ax], pop.vertices[i], t.faces, views=("side",), offset_x=1.9 * j + 0.95)
+        ax.text(1.9 * j + 0.45, -0.16, label, ha="center", fontsize=8)
+    ax.set_ylim(-0.25, 2.1)
+    ax.set_title(f"the default population's extremes (of sample_population({n}, seed=0)): front and side")
+    fig.savefig(folder / "population_extremes.png", bbox_inches="tight")
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ from .store import atomic_write_bytes, read_versioned, write_versioned
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "Dataset", "DatasetError", "build_dataset", "load_dataset", "save_dataset"]
 
 FORMAT_NAME = "springjax-dataset"
-FORMAT_VERSION = 2  # 2: the hash covers the whole file
+FORMAT_VERSION = 3  # 2: the hash covers the whole file; 3: the calibrated sampler, `resampled`
 
 
 def _settings_dict(settings: SamplerSettings) -> dict:
@@ -61,6 +61,7 @@ def save_dataset(path: str | Path, population: Population, *, settings: SamplerS
         "sex": np.asarray(population.sex),
         "age_years": np.asarray(population.age_years, dtype=np.float32),
         "indices": np.asarray(population.indices, dtype=np.int64),
+        "resampled": np.asarray(population.resampled, dtype=np.int64),
         "phenotype_names": np.array(PHENOTYPE_NAMES),
         "edit_names": np.array(population.edit_names),
     }
@@ -106,7 +107,7 @@ def load_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
     n = meta.get("n")
     if v is None or v.ndim != 3 or v.shape[0] != n or v.shape[2] != 3:
         raise DatasetError(f"{path}: vertices have shape {None if v is None else v.shape}, expected ({n}, V, 3)")
-    for name in ("phenotypes", "edits", "sex", "age_years", "indices"):
+    for name in ("phenotypes", "edits", "sex", "age_years", "indices", "resampled"):
         if name not in arrays or len(arrays[name]) != n:
             raise DatasetError(f"{path}: member {name!r} is missing or has the wrong length")
     return Dataset(
@@ -118,6 +119,7 @@ def load_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
         edit_names=tuple(str(x) for x in arrays["edit_names"]),
         seed=int(meta["seed"]),
         indices=arrays["indices"],
+        resampled=arrays["resampled"],
         meta=meta,
     )
 
@@ -199,6 +201,7 @@ def build_dataset(
         edit_names=parts[0].edit_names,
         seed=seed,
         indices=np.concatenate([p.indices for p in parts]),
+        resampled=np.concatenate([p.resampled for p in parts]),
     )
     save_dataset(path, full, settings=settings)
     shutil.rmtree(partial, ignore_errors=True)

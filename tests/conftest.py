@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import springjax as sj
+from springjax.population import SexBuild
 
 jax.config.update("jax_enable_x64", True)
 # Fits compile a program per target set here, as a one-off process would: the shared program
@@ -29,8 +30,17 @@ def template():
 
 @pytest.fixture(scope="session")
 def small_population():
-    """The bodies of the run's one small model: 50 population bodies (seed 0)."""
-    return sj.sample_population(50, seed=0)
+    """The bodies of the run's one small model: 50 population bodies (seed 0).
+
+    Drawn as the sampler drew them before its calibration to a survey (every local edit
+    independent, N(0, 0.25); weight variable 0.62 ± 0.22; no build factor): in 50 bodies of
+    the calibrated population the girths, breadths and depths move together with the build
+    factor, too much alike for a 50-body local mapping to tell them apart (a 1-sd chest-breadth
+    edit re-measures as 4.7 sd). These tests check the model's mechanics; ``benchmarks/``
+    measure the default model, trained on 3,000 calibrated bodies.
+    """
+    independent = SexBuild(height=(0.52, 0.045), weight=(0.62, 0.22))
+    return sj.sample_population(50, seed=0, settings=sj.SamplerSettings(female=independent, male=independent))
 
 
 @pytest.fixture(scope="session")

@@ -140,10 +140,10 @@ def test_default_solver_settles_in_few_steps_and_float32_uncertainty_matches(mod
         assert float(fit64.uncertainty[name]) > 1e-3, name  # the population spread, not the 1 mm tolerance
 
 
-def test_uncertainty_from_the_solvers_last_jacobian_equals_a_fresh_one(model):
+def test_uncertainty_from_the_solvers_last_jacobian_equals_a_fresh_one(model, small_population):
     # The default solver's last Jacobian is reused for the uncertainties; a solver that keeps
     # none (a minimiser) makes the fit linearise again. Both must give the same answer.
-    body = sample_population(1, seed=81).vertices[0]
+    body = small_population.vertices[7]  # of the model's own population: BFGS settles within 400 steps
     targets = {n: float(v) for n, v in measure(body, ["stature", "chest_circumference"]).items()}
     kept = fit_measurements(model, targets, uncertainty_for=("inseam", "weight"))
     fresh = fit_measurements(

@@ -226,7 +226,7 @@ def _rows() -> list[tuple[str, Callable[[World], Any], Raises | Gives | Exits]]:
         ("SamplerSettings: sex misspelt", lambda w: sj.SamplerSettings(sex="other"), Raises(ValueError, "sex must be")),
         # ---- model and dataset files ----
         ("model: parameter names reordered", lambda w: sj.SpringModel.load(w.edited(w.model_file, meta=lambda m: m["parameter_names"].reverse())), Raises(ModelError, "does not match its recorded hash")),
-        ("model: version stored as a string", lambda w: sj.SpringModel.load(w.edited(w.model_file, meta=lambda m: m.update(version=str(m["version"])))), Raises(ModelError, r"version '6'; this springjax reads .* version 6")),
+        ("model: version stored as a string", lambda w: sj.SpringModel.load(w.edited(w.model_file, meta=lambda m: m.update(version=str(m["version"])))), Raises(ModelError, r"version '7'; this springjax reads .* version 7")),
         ("model: meta without n_vertices", lambda w: sj.SpringModel.load(w.edited(w.model_file, meta=lambda m: m.pop("n_vertices"))), Raises(ModelError, r"lacks \['n_vertices'\]")),
         ("model: meta a list", lambda w: sj.SpringModel.load(w.edited(w.model_file, meta=lambda m: m.clear())), Raises(ModelError, "springjax-model")),
         ("model: an array edited", lambda w: sj.SpringModel.load(w.edited(w.model_file, arrays=lambda a: a.update(pca_std=a["pca_std"] * 2))), Raises(ModelError, "hash")),

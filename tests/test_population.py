@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+import springjax as sj
 from springjax import mpfb
 from springjax import population as P
 
@@ -121,7 +122,11 @@ def test_population_is_plausible():
     assert set(pop.sex) == {"female", "male"}
     assert stature[pop.sex == "male"].mean() > stature[pop.sex == "female"].mean()
     assert (pop.age_years >= 18).all() and (pop.age_years <= 80).all()
-    assert ((pop.phenotypes >= 0) & (pop.phenotypes <= 1)).all()
+    upper = np.ones(len(P.PHENOTYPE_NAMES))
+    upper[P.PHENOTYPE_NAMES.index("weight")] = P.WEIGHT_MAX
+    assert ((pop.phenotypes >= 0) & (pop.phenotypes <= upper)).all()
+    assert pop.resampled.shape == (40,) and (pop.resampled >= 0).all()
+    assert not any(P.body_problems(pop.vertices))  # every body kept passes the check
 
 
 def test_symmetric_by_default_and_optional_asymmetry():
@@ -142,8 +147,12 @@ def test_bad_inputs(gen):
     with pytest.raises(ValueError, match="n must be a positive integer"):
         P.sample_population(0)
     bad = NEUTRAL.copy()
-    bad[0, 3] = 1.2
-    with pytest.raises(ValueError, match=r"phenotype 'weight' of body 0 is 1.2; values must lie in \[0, 1\]"):
+    bad[0, 3] = P.WEIGHT_MAX + 0.1
+    with pytest.raises(ValueError, match=r"phenotype 'weight' of body 0 is 2.1; values must lie in \[0, 2\]"):
+        gen.weights(bad)
+    bad = NEUTRAL.copy()
+    bad[0, 2] = 1.2
+    with pytest.raises(ValueError, match=r"phenotype 'muscle' of body 0 is 1.2; values must lie in \[0, 1\]"):
         gen.weights(bad)
     with pytest.raises(ValueError, match="must have shape"):
         gen.weights(NEUTRAL[:, :5])
@@ -153,3 +162,72 @@ def test_bad_inputs(gen):
         P.SamplerSettings(sex="robot")
     with pytest.raises(ValueError, match=r"lie in \[-1, 1\]"):
         gen.weights(NEUTRAL, gen.edits_from_dict({"legs/measure-calf-circ": 2.0}))
+
+
+def test_weight_past_the_max_corner_continues_the_average_to_max_segment(gen):
+    # The weight variable is piecewise linear in x; past x = 1 it extends the segment from
+    # 0.5 to 1, so the body at 1.5 is the straight-line extrapolation of the bodies at 0.5 and 1.
+    def at(x):
+        ph = NEUTRAL.copy()
+        ph[0, 3] = x
+        return gen.bodies(ph)[0].astype(np.float64)
+
+    w = P.variable_weights("weight", np.array([1.5]))
+    assert w["averageweight"][0] == pytest.approx(-1.0) and w["maxweight"][0] == pytest.approx(2.0)
+    half, one, far = at(0.5), at(1.0), at(1.5)
+    np.testing.assert_allclose(far, one + (one - half), atol=2e-5)
+    assert P.variable_weights("weight", np.array([0.75]))["maxweight"][0] == pytest.approx(0.5)  # unchanged below 1
+
+
+def test_body_problems_flags_broken_bodies_only(template):
+    v = np.asarray(template.vertices, dtype=np.float64)
+    assert P.body_problems(v) == [""]
+    inside_out = v.copy()
+    inside_out[:, 0] *= -1  # a mirror image turns the surface inside out
+    assert "volume" in P.body_problems(inside_out)[0]
+    torn = v.copy()
+    torn[100] += [0.5, 0.0, 0.0]  # one vertex pulled half a metre out
+    assert "edge lengths" in P.body_problems(torn)[0]
+    many = P.body_problems(np.stack([v, torn]))
+    assert many[0] == "" and many[1]
+
+
+def test_sampler_resamples_a_failed_body_from_its_own_next_stream(monkeypatch):
+    # Make the check fail every body's first draw: each is drawn again from (seed, i, 1).
+    real = P.body_problems
+    calls = {"n": 0}
+
+    def first_draw_fails(vertices, template=None):
+        calls["n"] += 1
+        return ["forced"] * len(vertices) if calls["n"] == 1 else real(vertices, template)
+
+    monkeypatch.setattr(P, "body_problems", first_draw_fails)
+    pop = P.sample_population(3, seed=5)
+    np.testing.assert_array_equal(pop.resampled, [1, 1, 1])
+    first = P.sample_parameters(np.arange(3), 5, P.SamplerSettings(), P.load_generator().modifiers)[0]
+    assert not np.allclose(pop.phenotypes, first.astype(np.float32))  # not the first draw
+    redraw = P.sample_parameters(np.arange(3), 5, P.SamplerSettings(), P.load_generator().modifiers, np.ones(3))[0]
+    np.testing.assert_allclose(pop.phenotypes, redraw.astype(np.float32))
+
+
+def test_sampler_gives_up_with_a_clear_error(monkeypatch):
+    monkeypatch.setattr(P, "body_problems", lambda vertices, template=None: ["broken"] * len(vertices))
+    with pytest.raises(RuntimeError, match="failed the validity check 2 times"):
+        P.sample_population(2, seed=0, settings=P.SamplerSettings(max_attempts=2))
+
+
+def test_default_population_is_calibrated_to_the_survey():
+    # 80 bodies (about 40 per sex): each calibrated mean lies within 0.6 survey sd of the
+    # survey's. A 40-body mean has a sampling error of 0.16 sd, and the build factor moves the
+    # girths together; the old sampler missed them by 0.9-1.7 sd. benchmarks/population.py
+    # checks 3,000 bodies against the 0.25 sd target.
+    pop = P.sample_population(80, seed=2)
+    names = tuple(P.ANSUR_II["female"])
+    m = sj.measure(pop.vertices, names)
+    for sex, survey in P.ANSUR_II.items():
+        k = pop.sex == sex
+        assert k.sum() >= 30
+        for name, (mu, sd) in survey.items():
+            if sd is not None:
+                gap = (np.asarray(m[name])[k].mean() - mu) / sd
+                assert abs(gap) < 0.6, f"{sex} {name}: {gap:+.2f} survey sds from the survey's mean"
