@@ -36,6 +36,7 @@ from springjax.dataset import build_dataset, load_dataset
 from springjax.population import (
     ANSUR_II,
     ANSUR_II_STATURE_WEIGHT_CORRELATION,
+    CALIBRATED,
     SamplerSettings,
     body_problems,
     load_generator,
@@ -47,12 +48,7 @@ from springjax.scans import ScanSettings, simulate_scan
 def extrapolation(t, gen):
     """BMI, validity and self-intersection of bodies past the max-weight corner (see the docstring)."""
     faces = t.faces.astype(np.int64)
-    girths = (
-        "torso/measure-waist-circ",
-        "torso/measure-hips-circ",
-        "legs/measure-thigh-circ",
-        "torso/measure-bust-circ",
-    )
+    girths = [name for name, _, _ in CALIBRATED["female"].girth_edits]
     rows = []
     print("\nextrapolation of the weight variable (age 25, average muscle and height):")
     for sex, gender in (("female", 0.0), ("male", 1.0)):
@@ -63,9 +59,8 @@ def extrapolation(t, gen):
                 w1 = gen.weights(ph, e)
                 ph[0, 3] = 0.5
                 w = w1 + (x - 1.0) * 2.0 * (w1 - gen.weights(ph, e))  # the weight variable's own extrapolation
-                v = (gen.base + w[0] @ gen.targets).reshape(-1, 3)
-                v[:, 1] -= v[:, 1].min()
-                m = sj.measure(v.astype(np.float32), ["stature", "weight"])
+                v = gen.bodies_from_weights(w)[0].astype(np.float64)
+                m = sj.measure(v, ["stature", "weight"])
                 bmi = float(m["weight"]) / float(m["stature"]) ** 2
                 inward = v - 1e-4 * mesh.vertex_normals(v, t.faces)
                 inside = int((igl.fast_winding_number(v, faces, inward) > 1.2).sum())

@@ -6,13 +6,13 @@ Per sex, 13 numbers of :class:`springjax.population.SexBuild` (height mean and s
 mean and sd, the offset and loading of the waist, hip, thigh and bust girth edits, the thigh
 edit with no loading, the sd of the other edits, and the weight variable's coupling to
 height) are solved for so that the sampled bodies' stature, weight, chest, waist and hip
-have the survey's mean and sd, the thigh its mean, and stature and weight the survey's correlation ρ (12 equations):
+have the survey's mean and sd, the thigh its mean, and stature and weight the survey's
+correlation ρ (12 residuals):
 
     r = [(mean_k − μ_k) / σ_k,  sd_k / σ_k − 1,  (corr − ρ) / 0.5]
 
 Each residual counts only beyond a band (``BAND``), and a last term prefers the most
-local-edit noise (``DIVERSITY · (0.25 − edit_sd)``): ``‖soft(r, BAND)‖² + that² → min``.
-
+local-edit noise (``DIVERSITY · (0.25 − edit_sd)``): ``‖soft(r, BAND)‖² + that² → min``,
 with scipy's bounded least squares (finite-difference Jacobian). Every evaluation draws the
 same n bodies (same seed, same random streams), so the residuals are smooth in the numbers.
 It prints the SexBuild values to paste into ``population.CALIBRATED``; the check against
@@ -71,7 +71,7 @@ START = np.array([0.52, 0.04, 1.0, 0.35, 0.3, 0.0, 0.3, 0.1, 0.15, 0.1, 0.15, 0.
 
 
 def theta_from(build: SexBuild) -> np.ndarray:
-    """The 12 calibrated numbers of a SexBuild (the inverse of build_from)."""
+    """The 13 calibrated numbers of a SexBuild (the inverse of build_from)."""
     offsets = {name: (c, lam) for name, c, lam in build.girth_edits}
     c = [offsets[name][0] for name in GIRTH_EDITS]
     loads = [offsets[GIRTH_EDITS[k]][1] for k in LOADED]
@@ -123,7 +123,7 @@ def main():
             bounds=(lo, hi),
             diff_step=0.005,  # scipy steps by diff_step · max(1, |x|): 0.005 absolute for these numbers
             x_scale=np.r_[0.05, 0.01, 0.2, 0.1, np.full(7, 0.2), 0.05, 0.1],
-            max_nfev=args.iterations,  # Gauss-Newton steps; each Jacobian costs 11 more evaluations
+            max_nfev=args.iterations,  # Gauss-Newton steps; each Jacobian costs 13 more evaluations
         )
         print(sex, "residuals", np.round(fit.fun, 3))
         print(f'    "{sex}": {build_from(fit.x)!r},')

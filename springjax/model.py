@@ -46,9 +46,8 @@ __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_mo
 # 5: the measurement table follows ISO 8559-1 / ISO 7250-1: the thigh circumference is the largest
 # girth below the crotch and the ankle circumference the smallest above the malleolus (sweeps), so
 # the semantic parameters changed again.
-MODEL_FORMAT_VERSION = (
-    7  # 6: the population's measurement ranges, the hash covers the whole file; 7: the calibrated population
-)
+# 6: the population's measurement ranges, the hash covers the whole file. 7: the calibrated population.
+MODEL_FORMAT_VERSION = 7
 
 # Bodies (an even subsample of the training set) whose measurements give the model's ranges.
 RANGE_BODIES = 600

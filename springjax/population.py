@@ -279,7 +279,16 @@ class BodyGenerator:
 
     def bodies(self, phenotypes: np.ndarray, edits: np.ndarray | None = None, *, chunk: int = 100) -> np.ndarray:
         """Vertices (n, V, 3) float32 in metres, each body standing on y = 0."""
-        w = self.weights(phenotypes, edits).astype(np.float32)
+        return self.bodies_from_weights(self.weights(phenotypes, edits), chunk=chunk)
+
+    def bodies_from_weights(self, weights: np.ndarray, *, chunk: int = 100) -> np.ndarray:
+        """``base + W @ T`` for a (n, n_targets) weight matrix W (:meth:`weights`), on y = 0.
+
+        Takes any weights, also those no phenotype in range gives (an extrapolation study).
+        """
+        w = np.asarray(weights, dtype=np.float32)
+        if w.ndim != 2 or w.shape[1] != len(self.target_names):
+            raise ValueError(f"weights must have shape (n, {len(self.target_names)}), got {w.shape}")
         if self._dense is None:
             self._dense = self.targets.toarray()
         out = np.empty((len(w), self.template.n_vertices, 3), dtype=np.float32)
@@ -570,14 +579,17 @@ def sample_parameters(
     for k, m in enumerate(modifiers):
         if m.name.endswith(("-l", "-r")):
             sided.setdefault(m.name[:-2], []).append(k)
+    builds = {s: settings.build(s) for s in ("female", "male")}
+    sd_per_edit = {}
+    for s, build in builds.items():
+        sd_per_edit[s] = np.where(vertical, settings.vertical_edit_sd, build.edit_sd)
+        for name, _, _ in build.girth_edits:
+            sd_per_edit[s][column[name]] = build.girth_edit_sd
     for row, i in enumerate(indices):
         a = int(attempts[row])
         rng = np.random.default_rng([seed, int(i)] if a == 0 else [seed, int(i), a])
         s = settings.sex if settings.sex != "both" else ("female" if rng.random() < 0.5 else "male")
-        build = settings.build(s)
-        sd_per_edit = np.where(vertical, settings.vertical_edit_sd, build.edit_sd)
-        for name, _, _ in build.girth_edits:
-            sd_per_edit[column[name]] = build.girth_edit_sd
+        build = builds[s]
         g = abs(rng.normal(0, settings.gender_spread))
         gender = min(g, 1.0) if s == "female" else max(1.0 - g, 0.0)
         years = rng.uniform(*settings.age_range)
@@ -597,7 +609,7 @@ def sample_parameters(
             _truncnorm(rng, *settings.cupsize),
             _truncnorm(rng, *settings.firmness),
         ]
-        e = rng.normal(0, 1, len(modifiers)) * sd_per_edit
+        e = rng.normal(0, 1, len(modifiers)) * sd_per_edit[s]
         for name, offset, loading in build.girth_edits:
             e[column[name]] += offset + loading * b
         for ks in sided.values():  # symmetric by default: right = left (+ asymmetry)

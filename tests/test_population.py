@@ -231,3 +231,11 @@ def test_default_population_is_calibrated_to_the_survey():
             if sd is not None:
                 gap = (np.asarray(m[name])[k].mean() - mu) / sd
                 assert abs(gap) < 0.6, f"{sex} {name}: {gap:+.2f} survey sds from the survey's mean"
+
+
+def test_bodies_from_weights_is_the_generators_product_and_checks_its_shape(gen):
+    ph = np.repeat(NEUTRAL, 2, axis=0)
+    ph[1, 3] = 0.9
+    np.testing.assert_array_equal(gen.bodies_from_weights(gen.weights(ph)), gen.bodies(ph))
+    with pytest.raises(ValueError, match=r"weights must have shape \(n, \d+\), got \(2, 5\)"):
+        gen.bodies_from_weights(np.zeros((2, 5)))
