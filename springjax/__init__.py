@@ -43,6 +43,8 @@ _EXPORTS = {
     "RegistrationSettings": "registration",
     "register": "registration",
     "register_many": "batch",
+    "RayExecutor": "distributed",
+    "fit_table": "tables",
     "sample_standing_poses": "pose_sampling",
     "ScanSettings": "scans",
     "Scan": "scans",

@@ -11,11 +11,17 @@ import os
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from .meshfiles import write_mesh
-from .registration import RegistrationSettings, register
+from .registration import RegistrationResult, RegistrationSettings, register
 from .store import atomic_write_bytes
 from .template import Template
+
+if TYPE_CHECKING:
+    from .distributed import RayExecutor
 
 __all__ = ["output_names", "register_many"]
 
@@ -50,6 +56,7 @@ def register_many(
     forward=None,
     retry_failed: bool = False,
     on_progress: Callable[[int, int, str], None] | None = None,
+    executor: "RayExecutor | None" = None,
 ) -> list[Path]:
     """Register every scan (a folder's ``*.ply``/``*.obj``, or a list of files) into ``out_dir``.
 
@@ -64,6 +71,13 @@ def register_many(
     or register, for whatever reason (a damaged file or sidecar, bad values), is recorded in
     its JSON (``success: false`` and the error) and the run goes on; an interruption (Ctrl-C)
     stops it. A rerun tries a recorded failure again only with ``retry_failed=True``.
+
+    With ``executor`` (a started :class:`springjax.distributed.RayExecutor`) the scans are
+    registered on its workers, each of which compiles once and then takes scans; this process
+    still decides what is left to do and writes every result as it arrives, so the guarantees
+    above hold unchanged, and a scan whose worker died under it (more often than the executor
+    retries) is recorded as a failure. ``on_progress(done, total, message)`` is called once
+    per scan, in the order they finish.
 
     Returns:
         The mesh paths of this run and of earlier ones, one per scan that has a mesh (a scan
@@ -84,49 +98,92 @@ def register_many(
         raise ValueError(f"write must be 'posed', 'rest' or 'both', got {write!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for i, (path, name) in enumerate(zip(paths, output_names(paths), strict=True)):
+    written: list[Path] = []
+    todo: list[tuple[Path, str]] = []  # (scan, output name) still to register
+    done = 0
+    for path, name in zip(paths, output_names(paths), strict=True):
         mesh_path = out / (name + suffix)
-        log_path = out / (name + ".registration.json")
-        before = _earlier_record(log_path)
+        before = _earlier_record(out / (name + ".registration.json"))
         lost = before is not None and "mesh" in before and not mesh_path.is_file()  # its mesh is gone
         retry = before is not None and retry_failed and not before["success"]
-        if before is not None and not lost and not retry:
-            if mesh_path.is_file():
-                written.append(mesh_path)
-            if on_progress:
-                status = "done before" if before["success"] else f"failed before: {before['message']}"
-                on_progress(i + 1, len(paths), f"{path.name}: {status}")
+        if before is None or lost or retry:
+            todo.append((path, name))
             continue
-        try:
-            res = register(template, path, model=model, settings=settings, units=units, up=up, forward=forward)
-        except Exception as err:  # a broken scan is recorded, whatever broke, and the run goes on
-            mesh_path.unlink(missing_ok=True)  # no mesh of an earlier try stands for this failure
-            record = {"scan": str(path), "success": False, "message": f"{type(err).__name__}: {err}"}
-        else:
-            rest_path = out / (name + ".rest" + suffix)
-            if write == "both":
-                write_mesh(rest_path, res.rest_vertices, template.faces)
-            # the main mesh last: its presence (with the JSON) marks the scan done
-            write_mesh(mesh_path, res.rest_vertices if write == "rest" else res.vertices, template.faces)
+        if mesh_path.is_file():
             written.append(mesh_path)
-            record = {
-                "scan": str(path),
-                "mesh": str(mesh_path),
-                "written": write,
-                "success": res.success,
-                "message": res.message,
-                "seconds": res.seconds,
-                "mean_residual_m": float(res.residuals.mean()),
-                "pose": res.pose.tolist(),
-                "stats": res.stats,
-            }
-            if write == "both":
-                record["rest_mesh"] = str(rest_path)
-        atomic_write_bytes(log_path, json.dumps(record, indent=1).encode())
+        done += 1
         if on_progress:
-            on_progress(i + 1, len(paths), f"{path.name}: {'ok' if record['success'] else record['message']}")
+            status = "done before" if before["success"] else f"failed before: {before['message']}"
+            on_progress(done, len(paths), f"{path.name}: {status}")
+    shared = (template, model, settings, units, up, forward)
+    if executor is None:
+        outcomes: Iterable[tuple[int, bool, Any]] = (
+            (k, *_run_here(shared, str(path))) for k, (path, _) in enumerate(todo)
+        )
+    else:
+        outcomes = executor.map(_register_task, [str(path) for path, _ in todo], shared)
+    for k, ok, value in outcomes:
+        path, name = todo[k]
+        mesh, record = _write_outcome(out, path, name, suffix, write, template.faces, ok, value)
+        if mesh is not None:
+            written.append(mesh)
+        done += 1
+        if on_progress:
+            on_progress(done, len(paths), f"{path.name}: {'ok' if record['success'] else record['message']}")
     return written
+
+
+def _register_task(shared: tuple, path: str) -> RegistrationResult:
+    """One scan's registration, where it runs (here, or on an executor's worker)."""
+    template, model, settings, units, up, forward = shared
+    return register(template, path, model=model, settings=settings, units=units, up=up, forward=forward)
+
+
+def _run_here(shared: tuple, path: str) -> tuple[bool, Any]:
+    """:func:`_register_task` in this process, a failure of any kind as its message (as an
+    executor's worker reports it)."""
+    try:
+        return True, _register_task(shared, path)
+    except Exception as err:  # a broken scan is recorded, whatever broke, and the run goes on
+        return False, f"{type(err).__name__}: {err}"
+
+
+def _write_outcome(
+    out: Path, path: Path, name: str, suffix: str, write: str, faces: np.ndarray, ok: bool, value: Any
+) -> tuple[Path | None, dict]:
+    """Write one scan's outcome: its mesh(es), then its record (JSON), each atomically.
+
+    Returns:
+        The main mesh's path (``None`` for a failure) and the record.
+    """
+    mesh_path = out / (name + suffix)
+    if not ok:
+        mesh_path.unlink(missing_ok=True)  # no mesh of an earlier try stands for this failure
+        record = {"scan": str(path), "success": False, "message": value}
+        mesh = None
+    else:
+        res: RegistrationResult = value
+        rest_path = out / (name + ".rest" + suffix)
+        if write == "both":
+            write_mesh(rest_path, res.rest_vertices, faces)
+        # the main mesh last: its presence (with the JSON) marks the scan done
+        write_mesh(mesh_path, res.rest_vertices if write == "rest" else res.vertices, faces)
+        mesh = mesh_path
+        record = {
+            "scan": str(path),
+            "mesh": str(mesh_path),
+            "written": write,
+            "success": res.success,
+            "message": res.message,
+            "seconds": res.seconds,
+            "mean_residual_m": float(res.residuals.mean()),
+            "pose": res.pose.tolist(),
+            "stats": res.stats,
+        }
+        if write == "both":
+            record["rest_mesh"] = str(rest_path)
+    atomic_write_bytes(out / (name + ".registration.json"), json.dumps(record, indent=1).encode())
+    return mesh, record
 
 
 def _earlier_record(log_path: Path) -> dict | None:

@@ -135,7 +135,9 @@ app.add_typer(scan_app, name="scan")
 
 @dataset_app.command("build")
 def dataset_build(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Output dataset file (.npz).")],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Output dataset file (.npz), or a folder for a chunked dataset.")
+    ],
     n: Annotated[int, typer.Option("--n", help="Number of bodies.")] = 3000,
     seed: Annotated[int, typer.Option(help="Population seed.")] = 0,
     sex: Annotated[str, typer.Option(help="both, female or male.")] = "both",
@@ -148,7 +150,10 @@ def dataset_build(
     from springjax.dataset import build_dataset
     from springjax.population import SamplerSettings
 
-    _writable(out, "--out", (".npz",))
+    if out.suffix.lower() == ".npz":
+        _writable(out, "--out", (".npz",))
+    elif out.exists() and not out.is_dir():
+        _fail(f"--out {out} is a file: give a .npz file, or a folder for a chunked dataset")
     _option(n, "--n", low=1, integer=True)
     _option(seed, "--seed", low=0, integer=True)
     _option(chunk, "--chunk", low=1, integer=True)
@@ -171,18 +176,25 @@ def dataset_build(
 
 
 @dataset_app.command("info")
-def dataset_info(path: Annotated[Path, typer.Argument(help="A dataset file.")]) -> None:
+def dataset_info(path: Annotated[Path, typer.Argument(help="A dataset file or chunked dataset folder.")]) -> None:
     """Print a dataset's provenance and a short summary."""
     import json
 
-    from springjax.dataset import load_dataset
+    import numpy as np
 
-    pop = load_dataset(path)
-    meta = pop.meta
-    typer.echo(json.dumps({k: v for k, v in meta.items() if k != "settings"}, indent=1))
-    stature = pop.vertices[:, :, 1].max(axis=1)
+    from springjax.dataset import ChunkedDataset, load_dataset
+
+    data = load_dataset(path)
+    meta = data.meta
+    typer.echo(json.dumps({k: v for k, v in meta.items() if k not in ("settings", "chunks")}, indent=1))
+    parts = data.chunks() if isinstance(data, ChunkedDataset) else [data]
+    heights, sexes = [], []
+    for part in parts:  # a chunk at a time
+        heights.append(part.vertices[:, :, 1].max(axis=1))
+        sexes.append(part.sex)
+    stature, every_sex = np.concatenate(heights), np.concatenate(sexes)
     for s in ("female", "male"):
-        m = pop.sex == s
+        m = every_sex == s
         if m.any():
             typer.echo(f"{s:>6}: {int(m.sum())} bodies, stature {stature[m].mean():.3f} ± {stature[m].std():.3f} m")
 
@@ -199,7 +211,7 @@ def scan_simulate(
     outliers: Annotated[float, typer.Option(help="Fraction of outlier points.")] = 0.0,
 ) -> None:
     """Simulate a raw scan of one dataset body, with ground truth in the sidecars."""
-    from springjax.dataset import load_dataset
+    from springjax.dataset import ChunkedDataset, load_dataset
     from springjax.scans import ScanSettings, simulate_scan, write_scan
 
     _writable(out, "--out", (".ply",))
@@ -207,12 +219,22 @@ def scan_simulate(
     _option(n_points, "--n-points", low=2000, integer=True)
     _option(noise_mm, "--noise-mm", low=0, high=50)
     _option(outliers, "--outliers", low=0, high=0.5)
-    pop = load_dataset(dataset)
-    if not 0 <= index < len(pop):
-        _fail(f"--index {index} is out of range: the dataset has {len(pop)} bodies (0..{len(pop) - 1})")
+    data = load_dataset(dataset)
+    n = data.n if isinstance(data, ChunkedDataset) else len(data)
+    if not 0 <= index < n:
+        _fail(f"--index {index} is out of range: the dataset has {n} bodies (0..{n - 1})")
+    if isinstance(data, ChunkedDataset):  # the chunk that holds the body
+        start = 0
+        for file, size in zip(data.files, data.sizes, strict=True):
+            if index < start + size:
+                body = load_dataset(file).vertices[index - start]  # type: ignore[union-attr]
+                break
+            start += size
+    else:
+        body = data.vertices[index]
     t0 = time.perf_counter()
     settings = ScanSettings(kind=kind, n_points=n_points, noise=noise_mm / 1000, outlier_fraction=outliers)
-    scan = simulate_scan(pop.vertices[index], seed=seed, settings=settings)
+    scan = simulate_scan(body, seed=seed, settings=settings)
     write_scan(out, scan)
     typer.echo(
         f"wrote {out}: {len(scan.points)} points{'' if scan.faces is None else f', {len(scan.faces)} faces'}, "
@@ -264,7 +286,10 @@ def _say(msg: str) -> None:
 
 @app.command()
 def train(
-    dataset: Annotated[Path, typer.Option("--dataset", help="Dataset file (from `springjax dataset build`).")],
+    dataset: Annotated[
+        Path,
+        typer.Option("--dataset", help="Dataset file or chunked folder (`springjax dataset build`); a folder streams."),
+    ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output model file (.npz).")],
     components: Annotated[int, typer.Option(help="PCA components.")] = 60,
     epsilon: Annotated[float, typer.Option(help="Geodesic threshold of the local mapping, metres.")] = 0.25,
@@ -397,9 +422,17 @@ def register(
     retry_failed: Annotated[
         bool, typer.Option("--retry-failed", help="For a folder: register again the scans an earlier run failed on.")
     ] = False,
+    workers: Annotated[
+        int | None,
+        typer.Option(help="For a folder: register on this many Ray worker processes (needs springjax[distributed])."),
+    ] = None,
+    address: Annotated[
+        str | None,
+        typer.Option(help="For a folder: a Ray cluster to run on (e.g. ray://head:10001); default: a local one."),
+    ] = None,
 ) -> None:
     """Register the template to a raw scan (or every scan in a folder, resumably), with or without markers,
-    in any pose and orientation."""
+    in any pose and orientation; a folder on a distributed engine with --workers / --address."""
     import json
 
     import numpy as np
@@ -418,7 +451,11 @@ def register(
     if scan.is_dir():
         if out.exists() and not out.is_dir():
             _fail(f"--out {out} is a file; SCAN is a folder, so give a folder for the meshes")
+        if workers is not None:
+            _option(workers, "--workers", low=1, integer=True)
     else:
+        if workers is not None or address is not None:
+            _fail("--workers and --address are for a folder of scans; SCAN is one file")
         _writable(out, "--out")
     t = load_template()
     model = None if no_model else (SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say))
@@ -436,10 +473,11 @@ def register(
             def show(i: int, n: int, msg: str) -> None:
                 bar.update(task, completed=i, total=n, description=msg)
 
-            paths = register_many(
-                t, scan, out, model=model, units=units, up=up, forward=forward, write=write,
-                retry_failed=retry_failed, on_progress=show,
-            )  # fmt: skip
+            with _executor(workers, address, bar.console.print) as executor:
+                paths = register_many(
+                    t, scan, out, model=model, units=units, up=up, forward=forward, write=write,
+                    retry_failed=retry_failed, on_progress=show, executor=executor,
+                )  # fmt: skip
         failed = [p.name for p in sorted(out.glob("*.registration.json")) if not json.loads(p.read_text())["success"]]
         typer.echo(f"{len(paths)} meshes in {out}" + (f"; failed: {', '.join(failed)}" if failed else ""))
         return
@@ -457,6 +495,24 @@ def register(
     )
     if not res.success:
         _fail(res.message)
+
+
+def _executor(workers: int | None, address: str | None, say):
+    """A started :class:`~springjax.distributed.RayExecutor` when ``--workers`` or ``--address``
+    is given, else ``None`` (work in this process); a context manager either way."""
+    import contextlib
+
+    if workers is None and address is None:
+        return contextlib.nullcontext()
+    from springjax.distributed import RayExecutor
+
+    @contextlib.contextmanager
+    def started():
+        with RayExecutor(workers, address=address) as ex:
+            say(f"{ex.workers} workers on Ray, started in {ex.startup_seconds:.1f} s")
+            yield ex
+
+    return started()
 
 
 def _parse_value(name: str, text: str) -> float:
@@ -571,6 +627,69 @@ def fit(
     if not bool(result.success):
         typer.secho(f"warning: {result.message}", err=True)
     typer.echo(f"wrote {out}" + (f" and {out.with_suffix('.png')}" if png else ""))
+
+
+@app.command("fit-table")
+def fit_table_cmd(
+    people: Annotated[
+        Path, typer.Argument(help="A .csv or .parquet table: a row per person, a column per measurement.")
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="The fits: .parquet or .csv.")],
+    units: Annotated[
+        str | None, typer.Option(help="Length unit of columns whose header names none (m, cm, mm, in); default m.")
+    ] = None,
+    weight_units: Annotated[str, typer.Option(help="Weight unit where the header names none (kg, lb).")] = "kg",
+    keep: Annotated[
+        list[str] | None, typer.Option(help="A column to copy to the output (repeatable); default: an 'id' column.")
+    ] = None,
+    meshes: Annotated[Path | None, typer.Option(help="A folder for one .obj per fitted person.")] = None,
+    chunk: Annotated[int, typer.Option(help="People per chunk (the unit of resuming and of a worker's task).")] = 512,
+    workers: Annotated[
+        int | None, typer.Option(help="Fit on this many Ray worker processes (needs springjax[distributed]).")
+    ] = None,
+    address: Annotated[
+        str | None, typer.Option(help="A Ray cluster to run on (e.g. ray://head:10001); default: a local one.")
+    ] = None,
+    model_path: Annotated[
+        Path | None, typer.Option("--model", help="Model file; the default model if omitted.")
+    ] = None,
+) -> None:
+    """Fit a body to every person of a table of tape measurements (resumably; a bad row is reported in its output
+    row); write fitted parameters, achieved values, residuals, flags and predicted measurements with uncertainties."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from springjax.model import SpringModel, load_default_model
+    from springjax.tables import fit_table
+
+    if not people.is_file():
+        _fail(f"no table at {people}")
+    _writable(out, "--out", (".parquet", ".pq", ".csv"))
+    _option(chunk, "--chunk", low=1, integer=True)
+    if workers is not None:
+        _option(workers, "--workers", low=1, integer=True)
+    model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
+    columns = (TextColumn("people"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns) as bar:
+        task = bar.add_task("", total=None)
+        with _executor(workers, address, bar.console.print) as executor:
+            fit_table(
+                model, people, out, units=units, weight_units=weight_units, keep=keep or None, meshes=meshes,
+                chunk=chunk, executor=executor, on_progress=lambda d, n: bar.update(task, completed=d, total=n),
+            )  # fmt: skip
+    import pyarrow.parquet as pq
+
+    if out.suffix.lower() == ".csv":
+        import pyarrow.csv as pcsv
+
+        result = pcsv.read_csv(out).select(["error", "success", "implausible"])
+    else:
+        result = pq.read_table(out, columns=["error", "success", "implausible"])
+    errors = sum(bool(e) for e in result.column("error").to_pylist())
+    fitted = result.num_rows - errors
+    implausible = sum(result.column("implausible").to_pylist())
+    typer.echo(
+        f"wrote {out}: {fitted} of {result.num_rows} people fitted ({implausible} implausible), {errors} bad rows"
+    )
 
 
 @app.command()

@@ -17,12 +17,20 @@ Builds go chunk by chunk into ``PATH.partial/`` (each chunk written atomically);
 interrupted build started again with the same arguments keeps its finished chunks and
 continues. Because body i depends only on (seed, i), the result is identical to an
 uninterrupted build. The final file is written to a temporary name and renamed into place.
+
+**Chunked datasets**, for more bodies than memory holds (30,000 bodies are 4.8 GB of
+vertices): a folder (any path not ending in ``.npz``) of the same chunk files, each a dataset
+file of its own (versioned, hashed, checked when read), and ``dataset.json``, written last,
+listing them. :func:`load_dataset` gives a :class:`ChunkedDataset`, which reads one chunk
+at a time; :meth:`springjax.SpringModel.train` streams it. Chosen over zarr: each chunk keeps
+the single-file format's checks (a damaged chunk is found, not read as bodies), the build's
+resumability is the single file's, and nothing is added to the dependencies.
 """
 
 import dataclasses
 import json
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +41,16 @@ from .errors import DatasetError
 from .population import PHENOTYPE_NAMES, Population, SamplerSettings, sample_population
 from .store import atomic_write_bytes, read_versioned, write_versioned
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "Dataset", "DatasetError", "build_dataset", "load_dataset", "save_dataset"]
+__all__ = [
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "ChunkedDataset",
+    "Dataset",
+    "DatasetError",
+    "build_dataset",
+    "load_dataset",
+    "save_dataset",
+]
 
 FORMAT_NAME = "springjax-dataset"
 FORMAT_VERSION = 3  # 2: the hash covers the whole file; 3: the calibrated sampler, `resampled`
@@ -82,16 +99,67 @@ class Dataset(Population):
     meta: dict
 
 
-def load_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
-    """Read a dataset file as a :class:`Dataset` (the population and its metadata).
+CHUNKED_NAME = "springjax-chunked-dataset"
+CHUNKED_INDEX = "dataset.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class ChunkedDataset:
+    """A chunked dataset folder (see the module docstring): its bodies are read one chunk at a
+    time, so a dataset larger than memory can be trained on.
+
+    Attributes:
+        path: the folder.
+        meta: ``dataset.json``: format and version, n, seed, chunk size, sampler settings, the
+            springjax version and the chunk files with their sizes.
+        files: the chunk files, in body order.
+        sizes: the bodies in each.
+    """
+
+    path: Path
+    meta: dict
+    files: tuple[Path, ...]
+    sizes: tuple[int, ...]
+
+    @property
+    def n(self) -> int:
+        """The number of bodies."""
+        return int(sum(self.sizes))
+
+    def chunks(self, *, verify: bool = True) -> Iterator[Dataset]:
+        """Each chunk as a :class:`Dataset`, in body order, read (and checked) when reached."""
+        for f, m in zip(self.files, self.sizes, strict=True):
+            chunk = _load_file(f, verify=verify)
+            if len(chunk.vertices) != m:
+                raise DatasetError(f"{f}: holds {len(chunk.vertices)} bodies, {self.path} lists {m}")
+            yield chunk
+
+    def load(self) -> Dataset:
+        """The whole dataset in memory, as one :class:`Dataset`."""
+        parts = list(self.chunks())
+        return Dataset(**_concatenated(parts, int(self.meta["seed"])), meta=self.meta)
+
+
+def load_dataset(path: str | Path, *, verify: bool = True) -> "Dataset | ChunkedDataset":
+    """Read a dataset file as a :class:`Dataset` (the population and its metadata), or a
+    chunked dataset folder as a :class:`ChunkedDataset` (its chunks read when used).
 
     Checks the format name and version, the array shapes, and (``verify=True``) the
-    whole file's content hash (every member with its name, and the metadata).
+    whole file's content hash (every member with its name, and the metadata); a chunked
+    dataset's chunks are checked so as each is read.
 
     Raises:
         DatasetError: the file is missing, not a dataset, truncated, from another format
-            version, or its content does not match its hash.
+            version, or its content does not match its hash; a folder without a finished
+            build's ``dataset.json`` or missing a chunk.
     """
+    if Path(path).is_dir():
+        return _load_chunked(Path(path))
+    return _load_file(path, verify=verify)
+
+
+def _load_file(path: str | Path, *, verify: bool = True) -> Dataset:
+    """A single-file dataset (:func:`load_dataset`)."""
     meta, arrays = read_versioned(
         path,
         format=FORMAT_NAME,
@@ -124,6 +192,44 @@ def load_dataset(path: str | Path, *, verify: bool = True) -> Dataset:
     )
 
 
+def _load_chunked(folder: Path) -> ChunkedDataset:
+    index = folder / CHUNKED_INDEX
+    try:
+        meta = json.loads(index.read_text())
+    except (OSError, ValueError) as err:
+        raise DatasetError(
+            f"{folder} is not a finished chunked dataset (no readable {CHUNKED_INDEX}); an interrupted "
+            f"`springjax dataset build --out {folder}` continues where it stopped when run again"
+        ) from err
+    if not isinstance(meta, dict) or meta.get("format") != CHUNKED_NAME:
+        raise DatasetError(f"{index} is not a {CHUNKED_NAME} index")
+    if meta.get("version") != FORMAT_VERSION:
+        raise DatasetError(
+            f"{folder} has version {meta.get('version')!r}, this springjax reads version {FORMAT_VERSION}. "
+            "Rebuild it with `springjax dataset build`."
+        )
+    files = tuple(folder / c["file"] for c in meta["chunks"])
+    missing = [f.name for f in files if not f.is_file()]
+    if missing:
+        raise DatasetError(f"{folder} lacks chunks {missing[:5]}")
+    return ChunkedDataset(folder, meta, files, tuple(int(c["n"]) for c in meta["chunks"]))
+
+
+def _concatenated(parts: list, seed: int) -> dict:
+    """The fields of one :class:`Population` from chunks of it, in order."""
+    return dict(
+        vertices=np.concatenate([p.vertices for p in parts]),
+        phenotypes=np.concatenate([p.phenotypes for p in parts]),
+        edits=np.concatenate([p.edits for p in parts]),
+        sex=np.concatenate([p.sex for p in parts]),
+        age_years=np.concatenate([p.age_years for p in parts]),
+        edit_names=parts[0].edit_names,
+        seed=seed,
+        indices=np.concatenate([p.indices for p in parts]),
+        resampled=np.concatenate([p.resampled for p in parts]),
+    )
+
+
 def build_dataset(
     path: str | Path,
     n: int,
@@ -136,7 +242,8 @@ def build_dataset(
     """Sample ``n`` bodies and write them to ``path``, resumably.
 
     Args:
-        path: the output ``.npz``.
+        path: the output ``.npz``, or a folder (any other path) for a chunked dataset, whose
+            bodies are never all in memory at once (see the module docstring).
         n: number of bodies; seed: the population seed; settings: sampler settings.
         chunk: bodies per resumable chunk.
         on_progress: called as ``on_progress(done, n)`` after each chunk (and once at start).
@@ -154,19 +261,27 @@ def build_dataset(
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     path = Path(path)
     settings = settings or SamplerSettings()
-    partial = path.with_name(path.name + ".partial")
+    chunked = path.suffix.lower() != ".npz"
+    partial = path if chunked else path.with_name(path.name + ".partial")
     manifest = {"n": n, "seed": seed, "chunk": chunk, "settings": _settings_dict(settings), "version": FORMAT_VERSION}
-    partial.mkdir(parents=True, exist_ok=True)
     mpath = partial / "manifest.json"
+    if chunked and partial.is_dir() and not mpath.exists() and any(partial.iterdir()):
+        raise DatasetError(f"{partial} is a folder with other files in it: give a new or empty folder")
+    partial.mkdir(parents=True, exist_ok=True)
     if mpath.exists():
         try:
             old = json.loads(mpath.read_text())
         except ValueError:
             old = None
         finished = any(partial.glob("chunk-*.npz"))
+        if chunked and old == manifest and (partial / CHUNKED_INDEX).is_file():
+            if on_progress:
+                on_progress(n, n)
+            return path  # built before
         if old is not None and old != manifest and finished:  # a build with nothing finished is simply replaced
             raise DatasetError(
-                f"{partial} holds an unfinished build with other arguments ({old}); delete it to start over"
+                f"{partial} holds {'a' if chunked else 'an unfinished'} build with other arguments ({old}); "
+                "delete it to start over"
             )
     atomic_write_bytes(mpath, json.dumps(manifest).encode())
     starts = list(range(0, n, chunk))
@@ -180,7 +295,7 @@ def build_dataset(
         pop: Population | None = None
         if cfile.exists():
             try:
-                pop = load_dataset(cfile)
+                pop = _load_file(cfile)
                 if pop.meta["n"] != m or int(pop.indices[0]) != s:
                     pop = None
             except DatasetError:
@@ -188,21 +303,22 @@ def build_dataset(
         if pop is None:
             pop = sample_population(m, seed=seed, start=s, settings=settings)
             save_dataset(cfile, pop, settings=settings)
-        parts.append(pop)
+        if not chunked:  # a chunked build keeps no bodies in memory
+            parts.append(pop)
         done += m
         if on_progress:
             on_progress(done, n)
-    full = Population(
-        vertices=np.concatenate([p.vertices for p in parts]),
-        phenotypes=np.concatenate([p.phenotypes for p in parts]),
-        edits=np.concatenate([p.edits for p in parts]),
-        sex=np.concatenate([p.sex for p in parts]),
-        age_years=np.concatenate([p.age_years for p in parts]),
-        edit_names=parts[0].edit_names,
-        seed=seed,
-        indices=np.concatenate([p.indices for p in parts]),
-        resampled=np.concatenate([p.resampled for p in parts]),
-    )
+    if chunked:
+        index = {
+            "format": CHUNKED_NAME,
+            **manifest,
+            "springjax_version": __version__,
+            "data_wheel_sha256": assets.WHEEL_SHA256,
+            "chunks": [{"file": f"chunk-{s:07d}.npz", "n": min(chunk, n - s)} for s in starts],
+        }
+        atomic_write_bytes(partial / CHUNKED_INDEX, json.dumps(index, indent=1).encode())  # last: the build is done
+        return path
+    full = Population(**_concatenated(parts, seed))
     save_dataset(path, full, settings=settings)
     shutil.rmtree(partial, ignore_errors=True)
     return path

@@ -23,6 +23,7 @@ major 3×3 per face), fᵢ ∈ R^L its semantic parameters, x = [f; 1] ∈ R^{L+
 """
 
 import hashlib
+from collections.abc import Callable, Iterable
 from functools import cache
 
 import igl
@@ -39,9 +40,11 @@ __all__ = [
     "PARAMETER_PARTS",
     "fit_global",
     "fit_local",
+    "fit_local_normal",
     "geodesic_mask",
     "part_centre_distances",
     "randomized_pca",
+    "randomized_pca_blocks",
 ]
 
 
@@ -72,6 +75,59 @@ def randomized_pca(
     return mean, comps, coeffs, sing[:k]
 
 
+def randomized_pca_blocks(
+    blocks: Callable[[], Iterable[np.ndarray]],
+    n: int,
+    mean: np.ndarray,
+    k: int,
+    *,
+    oversample: int = 20,
+    power_iterations: int = 2,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`randomized_pca` of data read as blocks of rows, for data larger than memory.
+
+    ``blocks()`` yields the n rows (float32, d columns) in the same order each time it is
+    called; ``mean`` is their (d,) mean, subtracted block by block. The products of the
+    randomized SVD are taken block by block: Y = (S − μ)Ω stacks each block's rows, and
+    (S − μ)ᵀQ = Σ_b (S_b − μ)ᵀ Q_b sums over blocks, so only one block, Ω and a d × (k + p)
+    product are in memory at a time. The algorithm, Ω (the same seed) and the float32
+    arithmetic are those of :func:`randomized_pca`: the results agree with it to float32
+    round-off (the sums run in another order). The data is read 2 · power_iterations + 2 times.
+
+    Returns:
+        ``(components U (d, k), coefficients β (n, k), singular values (k,))``.
+    """
+    mean = np.asarray(mean, np.float32)
+    d = mean.shape[0]
+    k = min(k, n - 1)
+    rng = np.random.default_rng(seed)
+    omega = rng.standard_normal((d, k + oversample)).astype(np.float32)
+
+    def times(right: np.ndarray) -> np.ndarray:  # (S − μ) @ right, (n, ·)
+        return np.concatenate([(b - mean) @ right for b in blocks()])
+
+    def transpose_times(left: np.ndarray) -> np.ndarray:  # (S − μ)ᵀ @ left, (d, ·)
+        total, lo = np.zeros((d, left.shape[1]), np.float32), 0
+        for b in blocks():
+            total += (b - mean).T @ left[lo : lo + len(b)]
+            lo += len(b)
+        if lo != n:
+            raise ValueError(f"the blocks hold {lo} rows, expected {n}")
+        return total
+
+    y = times(omega)  # (n, k + p)
+    for _ in range(power_iterations):
+        q, _ = np.linalg.qr(y)
+        y = times(transpose_times(q))
+    q, _ = np.linalg.qr(y)
+    small = transpose_times(q).T  # Qᵀ(S − μ), (k + p, d)
+    u_small, sing, vt = np.linalg.svd(small.astype(np.float64), full_matrices=False)
+    comps = vt[:k].T.astype(np.float32)
+    coeffs = (q @ u_small[:, :k] * sing[:k]).astype(np.float32)
+    return comps, coeffs, sing[:k]
+
+
 def design_matrix(params: np.ndarray) -> np.ndarray:
     """x = [f; 1] for each body: (n, L + 1)."""
     p = np.asarray(params, dtype=np.float64)
@@ -94,12 +150,20 @@ def fit_local(params: np.ndarray, matrices: np.ndarray, mask: np.ndarray, *, rid
         ridge: λ relative to the mean diagonal of XᵀX (see the module docstring).
     """
     x = design_matrix(params)
-    n, f, _ = matrices.shape
-    xtx = x.T @ x
-    lam = ridge * np.trace(xtx) / len(xtx)
+    n = matrices.shape[0]
     # Xᵀ S for all faces at once: one (L+1, n) @ (n, 9F) GEMM in float32.
-    xts = (x.T.astype(np.float32) @ matrices.reshape(n, -1)).reshape(len(x.T), f, 9).astype(np.float64)
-    xts = np.moveaxis(xts, 1, 0)  # (F, L+1, 9)
+    xts = (x.T.astype(np.float32) @ matrices.reshape(n, -1)).astype(np.float64)
+    return fit_local_normal(x.T @ x, xts, mask, ridge=ridge)
+
+
+def fit_local_normal(xtx: np.ndarray, xts: np.ndarray, mask: np.ndarray, *, ridge: float = 1e-8) -> np.ndarray:
+    """:func:`fit_local` from its normal equations: XᵀX ((L+1)²) and XᵀS ((L+1) × 9F), which
+    sum over bodies, so that a training that streams its bodies accumulates them block by
+    block (Σ_b X_bᵀX_b, Σ_b X_bᵀS_b) and solves once."""
+    xtx = np.asarray(xtx, np.float64)
+    lam = ridge * np.trace(xtx) / len(xtx)
+    f = mask.shape[0]
+    xts = np.moveaxis(np.asarray(xts, np.float64).reshape(len(xtx), f, 9), 1, 0)  # (F, L+1, 9)
     phi = np.asarray(mask, dtype=np.float64)
     return np.asarray(_solve_faces(jnp.asarray(phi), jnp.asarray(xtx), jnp.asarray(xts), lam))
 

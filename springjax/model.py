@@ -14,6 +14,7 @@ Generated bodies are placed on the floor (lowest vertex at y = 0), like the trai
 """
 
 import dataclasses
+import tempfile
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -28,7 +29,7 @@ from . import assets, mapping, validate
 from . import pose as posing
 from ._typing import AnyArray
 from .compile_cache import use_compile_cache
-from .dataset import load_dataset
+from .dataset import ChunkedDataset, load_dataset
 from .deformation import PoissonSolver, collapse_linear, deformation_matrices, evaluate_collapsed, solver_for
 from .errors import InputError, ModelError
 from .measurements import MEASUREMENTS, SEMANTIC_PARAMETERS, measure, resolve_names
@@ -51,6 +52,41 @@ MODEL_FORMAT_VERSION = 7
 
 # Bodies (an even subsample of the training set) whose measurements give the model's ranges.
 RANGE_BODIES = 600
+# Bodies per block of a training from bodies in memory (a chunked dataset's blocks are its chunks).
+_TRAIN_BLOCK = 250
+
+
+class _Blocks:
+    """The deformations S of a training, block by block: in memory (``folder=None``), or in a
+    scratch file in ``folder`` (the system's temporary folder for ``""``), read back one block
+    at a time so that they never take memory together."""
+
+    def __init__(self, folder):
+        self._memory: list[np.ndarray] | None = [] if folder is None else None
+        self._shapes: list[tuple[int, ...]] = []
+        self._file = None
+        if folder is not None:
+            self._file = tempfile.TemporaryFile(dir=str(folder) if folder else None)
+
+    def append(self, block: np.ndarray) -> None:
+        if self._memory is not None:
+            self._memory.append(block)
+        else:
+            self._file.write(np.ascontiguousarray(block, np.float32).tobytes())
+        self._shapes.append(block.shape)
+
+    def blocks(self):
+        if self._memory is not None:
+            yield from self._memory
+            return
+        self._file.seek(0)
+        for shape in self._shapes:
+            yield np.fromfile(self._file, np.float32, count=shape[0] * shape[1]).reshape(shape)
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+        self._memory = None
 
 
 class SpringModel(eqx.Module):
@@ -304,10 +340,21 @@ class SpringModel(eqx.Module):
         ridge: float = 1e-8,
         calibrate: bool = True,
         template: Template | None = None,
+        scratch: str | Path | None = None,
         on_progress: Callable[[str], None] | None = None,
     ) -> "SpringModel":
         """Train from bodies in correspondence: a :class:`~springjax.Population`, a dataset
-        path, or an (n, V, 3) array.
+        path, a :class:`~springjax.dataset.ChunkedDataset` (or its folder), or an (n, V, 3)
+        array.
+
+        The bodies are read once, a block at a time: their semantic parameters, the local
+        mapping's normal equations (Σ XᵀX, Σ XᵀS) and the deformations' mean accumulate over
+        the blocks, and the PCA is a randomized SVD taken block by block
+        (:func:`springjax.mapping.randomized_pca_blocks`). A chunked dataset is streamed: its
+        bodies are never all in memory, and its deformations S (0.96 MB per body) are kept in
+        a scratch file for the PCA's passes, so memory stays flat in the number of bodies.
+        Bodies given in memory keep S in memory. Both give the same model for the same bodies
+        (to float32 round-off).
 
         Args:
             n_components: PCA components k (capped at n − 1).
@@ -315,43 +362,80 @@ class SpringModel(eqx.Module):
             ridge: relative ridge of the local least squares (see :mod:`springjax.mapping`).
             calibrate: apply :meth:`calibrated` (default): edits then re-measure 1:1 at the mean
                 body. ``False`` keeps the paper's plain least-squares mappings.
+            scratch: a folder for a chunked dataset's scratch file (default: the system's
+                temporary folder); it needs 0.96 MB per body and is removed afterwards.
             on_progress: called with a short message at each stage.
         """
         t = template or load_template()
         say = on_progress or (lambda msg: None)
         if isinstance(bodies, str | Path):
             bodies = load_dataset(bodies)
-        verts = np.asarray(getattr(bodies, "vertices", bodies), dtype=np.float32)
-        if verts.ndim != 3 or verts.shape[1:] != (t.n_vertices, 3):
-            raise ValueError(f"bodies must be (n, {t.n_vertices}, 3), got {verts.shape}")
-        n = len(verts)
+        if isinstance(bodies, ChunkedDataset):
+            n = bodies.n
+            source = bodies
+            blocks = (np.asarray(c.vertices, dtype=np.float32) for c in bodies.chunks())
+        else:
+            verts = np.asarray(getattr(bodies, "vertices", bodies), dtype=np.float32)
+            if verts.ndim != 3 or verts.shape[1:] != (t.n_vertices, 3):
+                raise ValueError(f"bodies must be (n, {t.n_vertices}, 3), got {verts.shape}")
+            n = len(verts)
+            source = None
+            blocks = (verts[a : a + _TRAIN_BLOCK] for a in range(0, n, _TRAIN_BLOCK))
         if n < 10:
             raise ValueError(f"training needs at least 10 bodies, got {n}")
-        times = {}
-        t0 = time.perf_counter()
-        say(f"measuring {n} bodies")
-        params = np.asarray(jnp.stack([v for v in measure(verts, SEMANTIC_PARAMETERS, template=t).values()], axis=1))
+        times = {"measure_s": 0.0, "deformation_s": 0.0}
         step = -(-n // RANGE_BODIES)
-        every = np.stack(
-            [np.asarray(x) for x in measure(verts[::step], template=t, on_undefined="ignore").values()], axis=1
-        )
-        times["measure_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        say("deformation matrices")
         enc = jax.jit(lambda x: deformation_matrices(t, x, check=False))
-        s = np.empty((n, t.n_faces * 9), dtype=np.float32)
-        for a in range(0, n, 100):
-            s[a : a + 100] = np.asarray(enc(jnp.asarray(verts[a : a + 100]))).reshape(-1, t.n_faces * 9)
-        times["deformation_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        say("local mapping")
-        phi = mapping.geodesic_mask(t, epsilon)
-        local_n = mapping.fit_local(params, s.reshape(n, t.n_faces, 9), phi, ridge=ridge)
-        times["local_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        say("PCA")
-        mean_s, comps, coeffs, sing = mapping.randomized_pca(s, n_components)  # centres s in place
-        del s
+        # One pass over the bodies, a block at a time: their parameters, the normal equations
+        # of the local mapping and the sum of S, and S itself kept (in memory, or for a chunked
+        # dataset in a scratch file) for the PCA's passes.
+        store = _Blocks(None if source is None else (scratch or ""))
+        params_parts, every_parts = [], []
+        xtx = np.zeros((len(SEMANTIC_PARAMETERS) + 1,) * 2)
+        xts = np.zeros((len(SEMANTIC_PARAMETERS) + 1, t.n_faces * 9))
+        s_sum = np.zeros(t.n_faces * 9)
+        lo = 0
+        try:
+            for block in blocks:
+                if block.ndim != 3 or block.shape[1:] != (t.n_vertices, 3):
+                    raise ValueError(f"bodies must be (n, {t.n_vertices}, 3), got a block of {block.shape}")
+                say(f"measuring and deforming bodies {lo}-{lo + len(block)} of {n}")
+                t0 = time.perf_counter()
+                p = np.asarray(jnp.stack(list(measure(block, SEMANTIC_PARAMETERS, template=t).values()), axis=1))
+                picked = block[(-lo) % step :: step]  # every step-th body of the whole set
+                if len(picked):
+                    every_parts.append(
+                        np.stack(
+                            [np.asarray(x) for x in measure(picked, template=t, on_undefined="ignore").values()], axis=1
+                        )
+                    )
+                times["measure_s"] += time.perf_counter() - t0
+                t0 = time.perf_counter()
+                s_block = np.empty((len(block), t.n_faces * 9), dtype=np.float32)
+                x = mapping.design_matrix(p)
+                xtx += x.T @ x
+                for a in range(0, len(block), 100):
+                    s_block[a : a + 100] = np.asarray(enc(jnp.asarray(block[a : a + 100]))).reshape(-1, t.n_faces * 9)
+                    # in float64, so that the sums do not depend on how the bodies are split
+                    xts += x[a : a + 100].T @ s_block[a : a + 100].astype(np.float64)
+                s_sum += s_block.sum(axis=0, dtype=np.float64)
+                store.append(s_block)
+                params_parts.append(p)
+                times["deformation_s"] += time.perf_counter() - t0
+                lo += len(block)
+            params = np.concatenate(params_parts)
+            every = np.concatenate(every_parts)
+            t0 = time.perf_counter()
+            say("local mapping")
+            phi = mapping.geodesic_mask(t, epsilon)
+            local_n = mapping.fit_local_normal(xtx, xts, phi, ridge=ridge)
+            times["local_s"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            say("PCA")
+            mean_s = (s_sum / n).astype(np.float32)
+            comps, coeffs, sing = mapping.randomized_pca_blocks(store.blocks, n, mean_s, n_components)
+        finally:
+            store.close()
         k = comps.shape[1]
         gmap = mapping.fit_global(params, coeffs)
         times["pca_global_s"] = time.perf_counter() - t0

@@ -171,3 +171,33 @@ def test_user_errors_are_one_line_not_a_traceback(tmp_path, template):
     trimesh.Scene([trimesh.creation.box(), trimesh.creation.icosphere()]).export(scene)
     res = runner.invoke(app, ["measure", str(scene)])
     assert res.exit_code == 1 and "holds a Scene, not one body mesh" in res.output
+
+
+def test_fit_table_register_workers_and_chunked_datasets_check_their_options(tmp_path):
+    people = tmp_path / "people.csv"
+    people.write_text("stature [cm]\n178\n")
+    cases = [
+        (["fit-table", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "o.parquet")], "no table at"),
+        (
+            ["fit-table", str(people), "--out", str(tmp_path / "o.xlsx")],
+            "give a file ending in .parquet or .pq or .csv",
+        ),
+        (["fit-table", str(people), "--out", str(tmp_path / "o.csv"), "--chunk", "0"], "--chunk"),
+        (["register", str(people), "--out", str(tmp_path / "o.obj"), "--workers", "2"], "for a folder of scans"),
+        (["dataset", "build", "--out", str(people), "--n", "10"], "is a file: give a .npz file, or a folder"),
+    ]
+    for args, message in cases:
+        res = runner.invoke(app, args)
+        assert res.exit_code == 1 and message in res.output, (args, res.output)
+
+
+def test_dataset_build_and_info_of_a_chunked_folder(tmp_path):
+    folder = tmp_path / "bodies"
+    res = runner.invoke(app, ["dataset", "build", "--out", str(folder), "--n", "12", "--chunk", "5"])
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "chunk-0000000.npz", "chunk-0000005.npz", "chunk-0000010.npz", "dataset.json", "manifest.json",
+    ]  # fmt: skip
+    res = runner.invoke(app, ["dataset", "info", str(folder)])
+    assert res.exit_code == 0 and '"format": "springjax-chunked-dataset"' in res.output, res.output
+    assert "bodies, stature" in res.output
