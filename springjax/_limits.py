@@ -14,12 +14,30 @@ only place that drops them: least recently used first, when a kind has too many,
 process runs short of maps.
 """
 
+import ctypes
+import ctypes.util
 import gc
 from collections.abc import Callable, Hashable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["SETUPS", "SetupCache", "map_pressure", "memory_maps"]
+__all__ = ["SETUPS", "SetupCache", "map_pressure", "memory_maps", "release_free_memory"]
+
+
+def release_free_memory() -> None:
+    """Hand the heap memory this process has freed back to the system (glibc's
+    ``malloc_trim``; nothing elsewhere).
+
+    Compiling an XLA program takes several hundred MB of temporaries that the C allocator
+    keeps after they are freed; a long job whose memory must stay flat (a streamed training)
+    calls this once its programs are compiled, so that the memory they took is not held for
+    the rest of the run.
+    """
+    name = ctypes.util.find_library("c")
+    try:
+        ctypes.CDLL(name).malloc_trim(0)
+    except (OSError, AttributeError, TypeError):  # not glibc
+        pass
 
 
 def memory_maps() -> tuple[int, int] | None:

@@ -27,6 +27,7 @@ from jaxtyping import Array, Float
 
 from . import assets, mapping, validate
 from . import pose as posing
+from ._limits import release_free_memory
 from ._typing import AnyArray
 from .compile_cache import use_compile_cache
 from .dataset import ChunkedDataset, load_dataset
@@ -52,8 +53,21 @@ MODEL_FORMAT_VERSION = 7
 
 # Bodies (an even subsample of the training set) whose measurements give the model's ranges.
 RANGE_BODIES = 600
-# Bodies per block of a training from bodies in memory (a chunked dataset's blocks are its chunks).
+# Bodies per block of a training from bodies in memory (a chunked dataset's blocks are its chunks),
+# and per call of the measurements and the deformations within a block: a batched call's buffers
+# grow with its bodies, so small calls keep a streamed training's memory flat.
 _TRAIN_BLOCK = 250
+_SUB_BLOCK = 25
+
+
+def _measured(bodies: np.ndarray, names, template: Template, on_undefined: str = "warn") -> np.ndarray:
+    """(n, M) measurements ``names`` (all where ``None``) of ``bodies``, :data:`_SUB_BLOCK`
+    bodies per call (``on_undefined`` as :func:`springjax.measure` takes it)."""
+    parts = []
+    for a in range(0, len(bodies), _SUB_BLOCK):
+        m = measure(bodies[a : a + _SUB_BLOCK], names, template=template, on_undefined=on_undefined)
+        parts.append(np.stack([np.asarray(x) for x in m.values()], axis=1))
+    return np.concatenate(parts)
 
 
 class _Blocks:
@@ -76,12 +90,17 @@ class _Blocks:
         self._shapes.append(block.shape)
 
     def blocks(self):
+        """The rows in order, :data:`_SUB_BLOCK` at a time (so that a block's temporaries stay small)."""
         if self._memory is not None:
-            yield from self._memory
+            for block in self._memory:
+                for a in range(0, len(block), _SUB_BLOCK):
+                    yield block[a : a + _SUB_BLOCK]
             return
         self._file.seek(0)
-        for shape in self._shapes:
-            yield np.fromfile(self._file, np.float32, count=shape[0] * shape[1]).reshape(shape)
+        for rows, width in self._shapes:
+            for a in range(0, rows, _SUB_BLOCK):
+                m = min(_SUB_BLOCK, rows - a)
+                yield np.fromfile(self._file, np.float32, count=m * width).reshape(m, width)
 
     def close(self) -> None:
         if self._file is not None:
@@ -316,6 +335,7 @@ class SpringModel(eqx.Module):
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         report = {}
         for name in ("global", "local"):
+            release_free_memory()  # the first mapping's compiler temporaries, before the second's
             basis, offset = self.linear_map(name)
             jac = jax.jacfwd(lambda f, b=basis, c=offset: self.measure(((f @ b) + c).reshape(-1, 3)))(fbar)
             cond = float(np.linalg.cond(np.asarray(jac, dtype=np.float64)))
@@ -401,27 +421,30 @@ class SpringModel(eqx.Module):
                     raise ValueError(f"bodies must be (n, {t.n_vertices}, 3), got a block of {block.shape}")
                 say(f"measuring and deforming bodies {lo}-{lo + len(block)} of {n}")
                 t0 = time.perf_counter()
-                p = np.asarray(jnp.stack(list(measure(block, SEMANTIC_PARAMETERS, template=t).values()), axis=1))
+                p = _measured(block, SEMANTIC_PARAMETERS, t)
+                if lo == 0:  # each program's compiler temporaries go back before the next compiles
+                    release_free_memory()
                 picked = block[(-lo) % step :: step]  # every step-th body of the whole set
                 if len(picked):
-                    every_parts.append(
-                        np.stack(
-                            [np.asarray(x) for x in measure(picked, template=t, on_undefined="ignore").values()], axis=1
-                        )
-                    )
+                    every_parts.append(_measured(picked, None, t, "ignore"))
+                    if lo == 0:
+                        release_free_memory()
                 times["measure_s"] += time.perf_counter() - t0
                 t0 = time.perf_counter()
                 s_block = np.empty((len(block), t.n_faces * 9), dtype=np.float32)
                 x = mapping.design_matrix(p)
                 xtx += x.T @ x
-                for a in range(0, len(block), 100):
-                    s_block[a : a + 100] = np.asarray(enc(jnp.asarray(block[a : a + 100]))).reshape(-1, t.n_faces * 9)
+                for a in range(0, len(block), _SUB_BLOCK):
+                    rows = slice(a, a + _SUB_BLOCK)
+                    s_block[rows] = np.asarray(enc(jnp.asarray(block[rows]))).reshape(-1, t.n_faces * 9)
                     # in float64, so that the sums do not depend on how the bodies are split
-                    xts += x[a : a + 100].T @ s_block[a : a + 100].astype(np.float64)
+                    xts += x[rows].T @ s_block[rows].astype(np.float64)
                 s_sum += s_block.sum(axis=0, dtype=np.float64)
                 store.append(s_block)
                 params_parts.append(p)
                 times["deformation_s"] += time.perf_counter() - t0
+                if lo == 0:
+                    release_free_memory()
                 lo += len(block)
             params = np.concatenate(params_parts)
             every = np.concatenate(every_parts)
@@ -440,6 +463,7 @@ class SpringModel(eqx.Module):
         gmap = mapping.fit_global(params, coeffs)
         times["pca_global_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
+        release_free_memory()
         say("collapsing the mappings")
         solver = PoissonSolver(t)
         f3 = (t.n_faces, 3, 3)
@@ -481,6 +505,7 @@ class SpringModel(eqx.Module):
             info=info,
         )
         if calibrate:
+            release_free_memory()
             say("calibrating")
             model = model.calibrated()
         return model
