@@ -121,17 +121,11 @@ def randomized_pca_blocks(
         q, _ = np.linalg.qr(y)
         y = times(transpose_times(q))
     q, _ = np.linalg.qr(y)
-    small = transpose_times(q).T  # B = Qᵀ(S − μ), (k + p, d)
-    # B's SVD from the (k + p)² Gram matrix B Bᵀ = U Σ² Uᵀ (float64), Vᵀ = Σ⁻¹ Uᵀ B: no d-sized
-    # float64 copy of B nor LAPACK workspace; the k kept singular values are far from zero.
-    gram = small.astype(np.float64) @ small.T.astype(np.float64)
-    evals, u_small = np.linalg.eigh(gram)
-    order = np.argsort(evals)[::-1][:k]
-    sing = np.sqrt(np.maximum(evals[order], 0.0))
-    u_small = u_small[:, order]
-    comps = ((u_small / sing).T.astype(np.float32) @ small).T  # (d, k)
-    coeffs = (q @ u_small * sing).astype(np.float32)
-    return comps, coeffs, sing
+    small = transpose_times(q).T  # Qᵀ(S − μ), (k + p, d)
+    u_small, sing, vt = np.linalg.svd(small.astype(np.float64), full_matrices=False)
+    comps = vt[:k].T.astype(np.float32)
+    coeffs = (q @ u_small[:, :k] * sing[:k]).astype(np.float32)
+    return comps, coeffs, sing[:k]
 
 
 def design_matrix(params: np.ndarray) -> np.ndarray:
