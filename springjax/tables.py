@@ -331,10 +331,9 @@ def fit_table(
         if not ok:  # the chunk's worker died (or the fit broke): its rows say so, the run goes on
             value = fit_people(model, people.names, np.full((m, len(people.names)), np.nan), [value] * m, options)
         cols = value
-        vertices = cols.pop("vertices")
-        mesh_col = np.zeros(m, object)
-        mesh_col[:] = ""
-        if mesh_dir is not None and mesh_names is not None:
+        vertices = cols.pop("vertices", None)  # sent back only where meshes are written
+        mesh_col = _empty(m, object)
+        if mesh_dir is not None and mesh_names is not None and vertices is not None:
             mesh_dir.mkdir(parents=True, exist_ok=True)
             for r in range(m):
                 if np.isfinite(vertices[r]).all():
@@ -396,8 +395,8 @@ def _fit_chunk(shared: tuple, item: tuple) -> dict:
     model, names, options, want_meshes = shared
     _, values, errors = item
     cols = fit_people(model, names, values, errors, options)
-    if not want_meshes:
-        cols["vertices"] = np.where(np.isfinite(cols["vertices"][:, :1, :1]), 0.0, np.nan).astype(np.float32)
+    if not want_meshes:  # only the meshes read the vertices: they are not sent back
+        del cols["vertices"]
     return cols
 
 

@@ -69,10 +69,8 @@ def test_a_table_is_fitted_row_by_row_and_a_bad_row_is_reported(small_model, peo
 
 def test_an_interrupted_run_resumes_with_the_chunks_left(small_model, people_csv, tmp_path):
     out = tmp_path / "fits.csv"
-    calls = []
 
     def stop_after_one_chunk(done, n):
-        calls.append(done)
         if done >= 8:
             raise KeyboardInterrupt
 
