@@ -89,6 +89,28 @@ def speed(model, n):
         out[f"{poser}_batched_ms"] = 1000 * warm_time(lambda posed=posed: posed(fs, ps), 2) / n
         out[f"{poser}_ratio_single"] = out[f"{poser}_ms"] / out["generate_ms"]
         out[f"{poser}_ratio_batched"] = out[f"{poser}_batched_ms"] / out["generate_batched_ms"]
+    # The code path before the sparse weights, as the baseline: the rest joints by the dense
+    # regressor, a product with the dense (V, 16) weights, each vertex's blended motion applied,
+    # and a batch posed 4 bodies at a time.
+    skeleton = load_skeleton()
+    dense_w = jnp.asarray(skeleton.skin_weights, jnp.float32)
+
+    def dense_one(v, p, j):
+        a, b = posing.forward_kinematics(skeleton, p, j)
+        motion = jnp.concatenate([a, b[..., None]], axis=-1).reshape(16, 12)
+        m = jnp.einsum("vk,kc->vc", dense_w, motion).reshape(-1, 3, 4)
+        return m[..., 0] * v[..., 0:1] + m[..., 1] * v[..., 1:2] + m[..., 2] * v[..., 2:3] + m[..., 3]
+
+    def dense_lbs(f, p):
+        v = model.generate(f)
+        j = skeleton.joints(v)
+        if v.ndim == 2:
+            return dense_one(v, p, j)
+        return jax.lax.map(lambda a: dense_one(*a), (v, p, j), batch_size=4)
+
+    dense = jax.jit(dense_lbs)
+    out["lbs_dense_ms"] = 1000 * warm_time(lambda: dense(f1, p1), 20)
+    out["lbs_dense_batched_ms"] = 1000 * warm_time(lambda: dense(fs, ps), 2) / n
     unpose = jax.jit(lambda v, p: model.unpose(v, p))
     v1 = model.generate(f1, pose=p1)
     out["unpose_ms"] = 1000 * warm_time(lambda: unpose(v1, p1), 10)
@@ -161,6 +183,10 @@ def main():
             r = s[f"{poser}_{ratio}"]
             print(f"  {poser:5s} {kind:12s} {s[f'{poser}_{ms}']:8.3f} ms per body: {r:6.2f}x generate "
                   f"[target <= 3x: {'met' if r <= 3 else 'MISSED'}]")  # fmt: skip
+    single, batched = s["lbs_dense_ms"] / s["lbs_ms"], s["lbs_dense_batched_ms"] / s["lbs_batched_ms"]
+    print(f"  baseline: dense-weight skinning (the code path before the sparse weights): one body "
+          f"{s['lbs_dense_ms']:.3f} ms ({single:.2f}x the sparse lbs), {args.n} bodies "
+          f"{s['lbs_dense_batched_ms']:.3f} ms per body ({batched:.2f}x)")  # fmt: skip
     print(f"  unpose (lbs) one body {s['unpose_ms']:.2f} ms")
     for poser in ("lbs", "scape"):
         print(f"{poser}: pose   volume %  rigid max strain %  shoulder mean/max %  hip mean/max %")

@@ -191,7 +191,7 @@ class SpringModel(eqx.Module):
         theta = jnp.asarray(pose, dtype=rest.dtype)
         skeleton = skeleton_for(self.template)
         if poser == "lbs":
-            return posing.lbs(skeleton, rest, theta)
+            return posing.lbs(skeleton, rest, theta, self._rest_joints(f, basis, offset, rest))
         lead = jnp.broadcast_shapes(rest.shape[:-2], theta.shape[:-2])
         rests = jnp.broadcast_to(rest, (*lead, *rest.shape[-2:])).reshape(-1, *rest.shape[-2:])
         thetas = jnp.broadcast_to(theta, (*lead, 17, 3)).reshape(-1, 17, 3)
@@ -247,6 +247,27 @@ class SpringModel(eqx.Module):
         return evaluate_collapsed(
             jnp.concatenate([basis, ey[None]]), offset, jnp.concatenate([f, -floor[..., None]], -1)
         )
+
+    def _rest_joints(self, f, basis, offset, rest):
+        """The joints W·rest (…, 16, 3) of bodies ``rest`` decoded from ``f`` (:meth:`joints`),
+        from the parameters.
+
+        The decoder is affine in f and W's rows sum to 1, so J = f @ (B W) + W c − floor·e_y,
+        with B W the joints' own (L, 16·3) basis, built from the regressor's support columns of
+        B only. A (…, L) @ (L, 48) product per body instead of a pass over its vertices, and no
+        per-body gather under ``vmap``.
+        """
+        skeleton = skeleton_for(self.template)
+        support, local, weights = skeleton.support
+        cols = (3 * support[:, None] + np.arange(3)).ravel()
+        w = jnp.asarray(weights, basis.dtype)[..., None]  # (16, width, 1)
+        sub = jnp.concatenate([basis[:, cols], offset[None, cols]]).reshape(-1, len(support), 3)
+        own = jnp.sum(w * sub[:, local, :], axis=-2).reshape(sub.shape[0], 48)  # [B W; W c]
+        f = f.astype(basis.dtype)
+        joints = (f @ own[:-1] + own[-1]).reshape(*f.shape[:-1], 16, 3)
+        # The floor shift, read back from the decoded body (one vertex column, not a product).
+        lowest = (rest[..., 0, 1] - (f @ basis[:, 1] + offset[1]))[..., None]
+        return joints.at[..., 1].add(lowest)
 
     @property
     def floor_columns(self) -> np.ndarray:

@@ -19,7 +19,8 @@ shaped rest body, each part's rigid motion G_k(x) = A_k x + b_k is
 
 **Linear blend skinning** (the ``"lbs"`` poser): v'_i = Σ_k w_ik G_k(v_i), with the rig's
 skinning weights w (V, 16); written as one product, the blended motion M_i = Σ_k w_ik [A_k | b_k]
-= (W [A | b])_i, applied to each vertex. :func:`unpose` inverts it per vertex,
+= (W [A | b])_i, applied to each vertex; W is read sparsely (a vertex has at most 4 nonzero
+weights), so posing is one pass over the vertices. :func:`unpose` inverts it per vertex,
 v_i = M_i⁻¹-applied(v'_i), which is exact where the rest joints are known.
 """
 
@@ -49,7 +50,6 @@ __all__ = [
 ]
 
 N_POSE_ROWS = 17  # 16 part rotations and a translation
-LBS_CHUNK = 4  # bodies posed side by side in a batch
 
 # A few poses to try (part -> axis-angle, radians). Left is +X, forward +Z: about +Z a left arm
 # rises (a right arm with −Z); about −X a thigh swings forward and about +X a calf bends back.
@@ -143,13 +143,20 @@ def _part_motion(skeleton: Skeleton, k: int, rot, joint, translation, a: list, b
 
 
 def _blended(skeleton: Skeleton, pose, joints, dtype, rows=None):
-    """Per-vertex blended motion M (…, V, 3, 4) = W [A | b] (of the vertices ``rows`` only, if given)."""
+    """Per-vertex blended motion M (…, V, 3, 4) = W [A | b] (of the vertices ``rows`` only, if given).
+
+    Read from the sparse :attr:`~springjax.skeleton.Skeleton.skin_slots`: M_i = Σ_s w_is
+    [A | b]_{p_is} over vertex i's few nonzero weights, gathered, which equals the product with
+    the dense (V, 16) weights and fuses with what follows into one pass over the vertices.
+    """
     a, b = forward_kinematics(skeleton, pose, joints)
-    motion = jnp.concatenate([a, b[..., None]], axis=-1).reshape(*a.shape[:-2], 12)  # (…, 16, 12)
-    w = jnp.asarray(skeleton.skin_weights, dtype=motion.dtype)
-    w = w if rows is None else w[jnp.asarray(rows)]  # rows may be traced
-    # One product with the (V, 16) weights, not a broadcast copy of them per body.
-    return jnp.einsum("vk,...kc->...vc", w, motion).reshape(*motion.shape[:-2], w.shape[0], 3, 4)
+    motion = jnp.concatenate([a, b[..., None]], axis=-1)  # (…, 16, 3, 4)
+    parts: AnyArray = skeleton.skin_slots[0]
+    weights = jnp.asarray(skeleton.skin_slots[1], dtype=motion.dtype)
+    if rows is not None:
+        rows = jnp.asarray(rows)  # may be traced
+        parts, weights = jnp.asarray(parts)[rows], weights[rows]
+    return sum(weights[:, s, None, None] * motion[..., parts[:, s], :, :] for s in range(parts.shape[1]))
 
 
 def lbs(
@@ -184,14 +191,8 @@ def lbs(
     if rows is not None and joints is None:
         raise ValueError("lbs(..., rows=...) needs the rest joints: pass joints=skeleton.joints(whole_body)")
     joints = skeleton.joints(v) if joints is None else joints
-    if v.ndim > 2 or pose.ndim > 2:
-        # A few bodies at a time, so each one's (V, 12) blended motions stay in cache.
-        lead = jnp.broadcast_shapes(v.shape[:-2], pose.shape[:-2], joints.shape[:-2])
-        flat = [jnp.broadcast_to(x, (*lead, *x.shape[-2:])).reshape(-1, *x.shape[-2:]) for x in (v, pose, joints)]
-        out = jax.lax.map(lambda a: lbs(skeleton, a[0], a[1], a[2], rows), tuple(flat), batch_size=LBS_CHUNK)
-        return out.reshape(*lead, *v.shape[-2:])
     m = _blended(skeleton, pose, joints, v.dtype, rows)
-    # Elementwise (one fused loop), not a batch of 3 × 3 products.
+    # Elementwise, fused with the gathers into one loop, not a batch of 3 × 3 products.
     return m[..., 0] * v[..., 0:1] + m[..., 1] * v[..., 1:2] + m[..., 2] * v[..., 2:3] + m[..., 3]
 
 

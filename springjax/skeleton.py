@@ -97,6 +97,10 @@ class Skeleton:
         order: the parts in an order where every parent comes before its children.
         regressor: (16, V) scipy CSR matrix W, J = W V.
         skin_weights: (V, 16) float64, rows summing to 1 (cast to the bodies' dtype when used).
+        skin_slots: ``(parts (V, S) int32, weights (V, S) float64)``, the same weights stored
+            sparsely: each vertex's S nonzero weights (S: the most any vertex has, 4 for the
+            MakeHuman rig), padded with weight 0 on part 0. Skinning gathers them instead of
+            multiplying by the mostly-zero (V, 16) matrix.
         template_joints: (16, 3) the template's joints (= W V_template; the rig's, to 1e-6 m).
 
     Example:
@@ -120,6 +124,7 @@ class Skeleton:
         self.order = tuple(order)
         self.regressor = _regressor(template, self.parents, np.stack([rig_joints[n] for n in self.part_names]))
         self.skin_weights = _skin_weights(template, bone_weights)
+        self.skin_slots = _slots(self.skin_weights)
         self.template_joints = self.regressor @ np.asarray(template.vertices, np.float64)
         w = self.regressor.tocoo()
         width = int(np.bincount(w.row, minlength=len(self.part_names)).max())
@@ -210,6 +215,16 @@ def _skin_weights(template: Template, bone_weights: dict) -> np.ndarray:
     empty = out.sum(axis=1) == 0
     out[np.flatnonzero(empty), np.asarray(template.vertex_parts)[empty]] = 1.0
     return out / out.sum(axis=1, keepdims=True)
+
+
+def _slots(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's nonzero entries, largest first: (V, S) column indices and values, S the most
+    nonzeros of any row, short rows padded with (0, 0.0). Exact: Σ_s values[v, s]·X[parts[v, s]]
+    equals weights[v] @ X for any X."""
+    width = max(1, int((weights > 0).sum(axis=1).max()))
+    parts = np.argsort(-weights, axis=1, kind="stable")[:, :width]
+    values = np.take_along_axis(weights, parts, axis=1)
+    return np.where(values > 0, parts, 0).astype(np.int32), values
 
 
 def rig_joints(template: Template) -> dict[str, np.ndarray]:

@@ -114,6 +114,22 @@ def test_a_bent_elbow_moves_only_what_the_forearm_and_hand_weigh(skeleton, bodie
     np.testing.assert_allclose(d1, d0, atol=1e-12)
 
 
+def test_sparse_skinning_equals_the_dense_weights(skeleton, bodies):
+    parts, weights = skeleton.skin_slots
+    assert parts.shape == weights.shape == (13380, 4)
+    np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-12)
+    v = jnp.asarray(bodies[:2])
+    poses = jnp.stack([_random_pose(11), _random_pose(12)])
+    a, b = P.forward_kinematics(skeleton, poses, skeleton.joints(v))
+    per_part = jnp.einsum("nkij,nvj->nkvi", a, v) + b[:, :, None, :]  # every part's motion of every vertex
+    dense = jnp.einsum("vk,nkvi->nvi", jnp.asarray(skeleton.skin_weights), per_part)
+    np.testing.assert_allclose(P.lbs(skeleton, v, poses), dense, atol=1e-12)
+    rows = jnp.asarray([0, 5000, 13379])
+    np.testing.assert_allclose(
+        P.lbs(skeleton, v[:, rows], poses, skeleton.joints(v), rows=rows), dense[:, rows], atol=1e-12
+    )
+
+
 def test_pose_then_unpose_returns_the_rest_body(skeleton, bodies):
     v = jnp.asarray(bodies[2])
     pose = _random_pose(3)
@@ -153,7 +169,13 @@ def test_model_generate_with_a_pose(small_model):
     # Batched and differentiable in f and pose together.
     fs = jnp.stack([f, f + 0.01])
     poses = jnp.stack([pose, -pose])
-    assert jax.vmap(lambda a, p: small_model.generate(a, pose=p))(fs, poses).shape == (2, 13380, 3)
+    mapped = jax.vmap(lambda a, p: small_model.generate(a, pose=p))(fs, poses)
+    assert mapped.shape == (2, 13380, 3)
+    # The batch takes its joints from the parameters (the decoder is affine): the same bodies.
+    batched = small_model.generate(fs, pose=poses)
+    np.testing.assert_allclose(batched, mapped, atol=1e-5)
+    rests = small_model.generate(fs)
+    np.testing.assert_allclose(batched, P.lbs(load_skeleton(), rests, poses), atol=1e-5)
 
     def g(a, p):
         return jnp.sum(small_model.generate(a, pose=p)[::211])
