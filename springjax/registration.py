@@ -81,7 +81,7 @@ from . import mesh, validate
 from ._typing import AnyArray
 from .errors import InputError, SolveError
 from .pose import N_POSE_ROWS, rodrigues, unpose
-from .registration_pose import _subset, fit_pose_shape, orient
+from .registration_pose import _subset, fit_pose_shape, orient, row_dot
 from .scans import Scan, read_scan
 from .skeleton import skeleton_for
 from .template import Template
@@ -351,7 +351,7 @@ def _coarse_residuals(unknowns, a: _CoarseTerms):
     d = x - a.closest
     sw = jnp.sqrt(a.weights)
     return (
-        sw * jnp.sum(a.normals * d, axis=1),
+        sw * row_dot(a.normals, d),  # not jnp.sum(…, axis=1): see row_dot
         jnp.sqrt(a.point_weight) * sw[:, None] * d,
         jnp.sqrt(a.marker_weight) * (x[a.marker_idx] - a.marker_pos),
         jnp.sqrt(a.prior_weight) * unknowns[0],
@@ -400,7 +400,7 @@ def _free_residuals(d, a: _FreeTerms):
     return (
         jnp.sqrt(a.stiffness) * (d[a.e0] - d[a.e1]) * a.g,
         jnp.sqrt(a.identity) * d,
-        sw * jnp.sum(a.normals * r, axis=1),
+        sw * row_dot(a.normals, r),
         jnp.sqrt(a.point_weight) * sw[:, None] * r,
         jnp.sqrt(a.marker_weight) * (x[a.marker_idx] - a.marker_pos),
     )

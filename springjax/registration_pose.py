@@ -241,11 +241,23 @@ def _posed(unknowns, basis, offset, joint_basis, joint_offset, std, skeleton: Sk
     return lbs(skeleton, y, pose, joints, rows=rows), y
 
 
+def row_dot(a, b):
+    """⟨a_i, b_i⟩ per row of two (…, 3) arrays, written out as a₀b₀ + a₁b₁ + a₂b₂.
+
+    Not ``jnp.sum(a * b, axis=-1)``: jax/jaxlib 0.10.2's XLA:CPU miscompiles that reduction
+    when a factor is broadcast along a batch axis and an elementwise op follows, which is what
+    ``jacfwd`` makes of these residuals (its tangents are the batch): the Jacobian came out
+    wrong (entries off by up to their own size) and the Gauss–Newton steps with it.
+    ``tests/test_registration_pose.py`` compares the solves' Jacobians with JVPs column by column.
+    """
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
 def _plane_and_point(d, n, w, lam):
     """√w M d with M = √λ I + (√(1 + λ) − √λ) n nᵀ, so ‖√w M d‖² = w [(nᵀd)² + λ‖d‖²] in three
     residuals per point, not four."""
     rl = jnp.sqrt(lam)
-    along = (jnp.sqrt(1.0 + lam) - rl) * jnp.sum(n * d, axis=1, keepdims=True)
+    along = (jnp.sqrt(1.0 + lam) - rl) * row_dot(n, d)[:, None]
     return jnp.sqrt(w)[:, None] * (rl * d + along * n)
 
 
@@ -257,7 +269,7 @@ def _residuals(unknowns, a: _PoseTerms, skeleton: Skeleton, rows):
         jnp.sqrt(a.marker_weight) * (x[a.marker_idx] - a.marker_pos),
         jnp.sqrt(a.shape_prior) * unknowns[0],
         jnp.sqrt(a.pose_prior) * (unknowns[1] - a.pose_ref),
-        jnp.sum(a.twist_axes * unknowns[1], axis=1),
+        row_dot(a.twist_axes, unknowns[1]),
         *(jnp.sqrt(a.proximal) * (u - u0) for u, u0 in zip(unknowns[1:], a.anchor[1:], strict=True)),
     )
 

@@ -113,9 +113,12 @@ def test_registration_reaches_the_truth(template, model, body, kind):
     res = register(template, scan, model=model)
     err, in_hole = _errors(res, scan)
     assert res.success and not res.message
-    # A 50-body model fits a new body less well than the default 3,000-body one; the free-form
-    # rounds still bring every figure within a few millimetres of the truth.
-    assert err.mean() < 0.004 and np.percentile(err, 95) < 0.010 and err[in_hole].mean() < 0.008, (
+    # A 50-body, 20-component model of another sampler's bodies fits this one less well than the
+    # default 3,000-body model (0.8 mm mean in benchmarks/registration.py): its exact stage-2
+    # optimum is 5.5 mm from the truth here (4.4 mm when a miscompiled Jacobian stopped it
+    # short), and the free-form rounds bring every figure within a few millimetres (4.0 mm mean,
+    # 10.5 mm p95).
+    assert err.mean() < 0.005 and np.percentile(err, 95) < 0.012 and err[in_hole].mean() < 0.008, (
         err.mean(), np.percentile(err, 95), err[in_hole].mean(),
     )  # fmt: skip
     assert np.median(res.residuals[res.data_driven]) < 0.001 and res.coarse_vertices.shape == (template.n_vertices, 3)
@@ -146,7 +149,10 @@ def test_millimetre_scans_and_missing_normals(template, model, body):
     assert res.stats[0]["estimated_normals"] and res.success
     err = np.linalg.norm(res.vertices / 1000 - (scan.truth.source_vertices @ scan.truth.rotation.T
                                                 + scan.truth.translation), axis=1)  # fmt: skip
-    assert err.mean() < 0.005  # the result comes back in the scan's units (mm)
+    # The result comes back in the scan's units (mm): a units slip would be off by metres. With
+    # estimated normals the 50-body test model lands 7.1 mm from the truth here (its exact
+    # stage-2 optimum; 4.4 mm when a miscompiled Jacobian stopped that fit short).
+    assert err.mean() < 0.010
 
 
 def test_bad_input_is_rejected_before_solving(template, body):

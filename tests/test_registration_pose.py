@@ -1,10 +1,12 @@
 """The markerless start of registration: orientation from the points, standing poses, posed and
 oriented simulated scans, and whole markerless registrations of posed scans against the truth."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
+from jax.flatten_util import ravel_pytree
 from scipy.spatial import cKDTree
 
 from springjax import registration, registration_pose
@@ -15,6 +17,7 @@ from springjax.registration import register
 from springjax.registration_pose import _direction, orient
 from springjax.scans import ScanSettings, simulate_scan
 from springjax.skeleton import load_skeleton
+from springjax.template import load_template
 
 
 @pytest.fixture(scope="module")
@@ -211,3 +214,57 @@ def test_a_scan_left_unexplained_is_not_a_success(template):
         local = registration._PreparedScan(p, np.concatenate([n, n[:extra]]), np.zeros(len(p), bool), cKDTree(p))
         _, _, message = registration._diagnose(template, x, local, settings, eligible, 1.0)
         assert expect in message and bool(message) == bool(expect), message
+
+
+def _jacobians(fn, x):
+    """fn's Jacobian at the flat x as the solves materialise it (jit of jacfwd: one vmap over
+    the tangents), and column by column from single JVPs, which no batching can miscompile."""
+    jac = jax.jit(jax.jacfwd(fn))(x)
+    jvp = jax.jit(lambda t: jax.jvp(fn, (x,), (t,))[1])
+    return np.asarray(jac), np.stack([np.asarray(jvp(e)) for e in jnp.eye(len(x), dtype=x.dtype)], axis=1)
+
+
+def test_the_solves_jacobians_equal_their_jvps(skeleton):
+    # Sizes past those at which jaxlib 0.10.2 miscompiled Σ_c n_ic d_ic under jacfwd
+    # (registration_pose.row_dot): the Gauss-Newton steps of stages 2 and 3 use these.
+    rng = np.random.default_rng(0)
+    n, k = 2500, 60
+    f32 = jnp.float32
+
+    def arr(*shape, scale=1.0):
+        return jnp.asarray(rng.normal(scale=scale, size=shape), f32)
+
+    normals = arr(n, 3)
+    normals = normals / jnp.linalg.norm(normals, axis=1, keepdims=True)
+    w = jnp.asarray(rng.uniform(size=n), f32)
+    coarse = registration._CoarseTerms(
+        arr(k, 3 * n, scale=0.01), arr(3 * n), jnp.ones(k, f32), jnp.zeros(3, f32), arr(n, 3), normals, w,
+        jnp.arange(5), arr(5, 3), jnp.asarray(0.05, f32), jnp.asarray(1.0, f32), jnp.asarray(1e-6, f32),
+    )  # fmt: skip
+    u0 = (arr(k, scale=0.1), arr(3, scale=0.1), arr(3, scale=0.01))
+    flat, unravel = ravel_pytree(u0)
+
+    def coarse_fn(x):
+        return jnp.concatenate([r.ravel() for r in registration._coarse_residuals(unravel(x), coarse)])
+
+    jac, cols = _jacobians(coarse_fn, flat)
+    np.testing.assert_allclose(jac, cols, atol=1e-5 * np.abs(cols).max())
+
+    rows = np.sort(rng.choice(13380, size=n, replace=False))
+    pose_terms = registration_pose._PoseTerms(
+        arr(k, 3 * n, scale=0.01), jnp.asarray(load_template().vertices[rows].ravel(), f32),
+        arr(k, 48, scale=0.01), jnp.asarray(np.asarray(skeleton.template_joints).ravel(), f32), jnp.ones(k, f32),
+        arr(n, 3), normals, w / n, arr(n, 3), normals, jnp.asarray(rng.integers(0, n, n)), w / n,
+        jnp.arange(4), arr(4, 3), jnp.asarray(0.05, f32), jnp.asarray(0.25, f32), jnp.asarray(1e-7, f32),
+        jnp.full((16, 1), 1e-6, f32), jnp.zeros((16, 3), f32), arr(16, 3, scale=0.1),
+        (jnp.zeros(k, f32), jnp.zeros((16, 3), f32), jnp.zeros(3, f32)), jnp.asarray(1e-3, f32),
+    )  # fmt: skip
+    p0 = (arr(k, scale=0.1), arr(16, 3, scale=0.2), arr(3, scale=0.01))
+    flat, unravel = ravel_pytree(p0)
+
+    def pose_fn(x):
+        res = registration_pose._residuals(unravel(x), pose_terms, skeleton, jnp.asarray(rows))
+        return jnp.concatenate([r.ravel() for r in res])
+
+    jac, cols = _jacobians(pose_fn, flat)
+    np.testing.assert_allclose(jac, cols, atol=1e-5 * np.abs(cols).max())
