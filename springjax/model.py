@@ -253,16 +253,12 @@ class SpringModel(eqx.Module):
         from the parameters.
 
         The decoder is affine in f and W's rows sum to 1, so J = f @ (B W) + W c − floor·e_y,
-        with B W the joints' own (L, 16·3) basis, built from the regressor's support columns of
-        B only. A (…, L) @ (L, 48) product per body instead of a pass over its vertices, and no
-        per-body gather under ``vmap``.
+        with B W the joints' own (L, 16·3) basis (the regressor applied to each row of B): a
+        (…, L) @ (L, 48) product per body instead of a pass over its vertices, and no per-body
+        gather under ``vmap``.
         """
-        skeleton = skeleton_for(self.template)
-        support, local, weights = skeleton.support
-        cols = (3 * support[:, None] + np.arange(3)).ravel()
-        w = jnp.asarray(weights, basis.dtype)[..., None]  # (16, width, 1)
-        sub = jnp.concatenate([basis[:, cols], offset[None, cols]]).reshape(-1, len(support), 3)
-        own = jnp.sum(w * sub[:, local, :], axis=-2).reshape(sub.shape[0], 48)  # [B W; W c]
+        rows = jnp.concatenate([basis, offset[None]]).reshape(basis.shape[0] + 1, -1, 3)
+        own = skeleton_for(self.template).joints(rows).reshape(-1, 48)  # [B W; W c]
         f = f.astype(basis.dtype)
         joints = (f @ own[:-1] + own[-1]).reshape(*f.shape[:-1], 16, 3)
         # The floor shift, read back from the decoded body (one vertex column, not a product).

@@ -142,7 +142,7 @@ def _part_motion(skeleton: Skeleton, k: int, rot, joint, translation, a: list, b
     return a[p] @ r, jnp.einsum("...ij,...j->...i", a[p], local_b) + b[p]
 
 
-def _blended(skeleton: Skeleton, pose, joints, dtype, rows=None):
+def _blended(skeleton: Skeleton, pose, joints, rows=None):
     """Per-vertex blended motion M (…, V, 3, 4) = W [A | b] (of the vertices ``rows`` only, if given).
 
     Read from the sparse :attr:`~springjax.skeleton.Skeleton.skin_slots`: M_i = Σ_s w_is
@@ -191,7 +191,7 @@ def lbs(
     if rows is not None and joints is None:
         raise ValueError("lbs(..., rows=...) needs the rest joints: pass joints=skeleton.joints(whole_body)")
     joints = skeleton.joints(v) if joints is None else joints
-    m = _blended(skeleton, pose, joints, v.dtype, rows)
+    m = _blended(skeleton, pose, joints, rows)
     # Elementwise, fused with the gathers into one loop, not a batch of 3 × 3 products.
     return m[..., 0] * v[..., 0:1] + m[..., 1] * v[..., 1:2] + m[..., 2] * v[..., 2:3] + m[..., 3]
 
@@ -227,7 +227,7 @@ def unpose(
         return out.reshape(*lead, *v.shape[-2:])
 
     def back(j, rows=None):
-        m = _blended(skeleton, pose, j, v.dtype, rows)
+        m = _blended(skeleton, pose, j, rows)
         x = v if rows is None else v[..., rows, :]
         return jnp.einsum("...vij,...vj->...vi", jnp.linalg.inv(m[..., :3]), x - m[..., 3])
 
