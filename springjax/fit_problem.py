@@ -28,8 +28,9 @@ import numpy as np
 import optimistix as optx
 from jax import export
 
+from .fit_rows import Loops, looped
 from .fit_solver import last_jacobian
-from .measurements import DEFAULT_DENSITY, MEASUREMENTS, restricted_evaluator
+from .measurements import DEFAULT_DENSITY, MEASUREMENTS, fit_plan, restricted_evaluator
 
 __all__ = ["TABLE", "Evaluators", "FitData", "Settings", "fit_data", "solve_fn", "spread_fn", "unexplained_std"]
 
@@ -70,6 +71,10 @@ class FitData(NamedTuple):
     sqrt_w: jax.Array  # ()
     density: jax.Array  # ()
     form: jax.Array  # (n_x + 1,) * 3
+    bank_rows: jax.Array  # (n_x, NB, 3): the body's rows at Loops.bank
+    bank_offset: jax.Array  # (NB, 3)
+    place_rows: jax.Array  # (n_x, NP, 3): at Loops.place
+    place_offset: jax.Array  # (NP, 3)
     subs: dict
 
 
@@ -78,11 +83,17 @@ export.register_namedtuple_serialization(FitData, serialized_name="springjax.fit
 
 
 class Evaluators:
-    """For each of ``names``: the template vertices it reads and its evaluator on just those
-    (:func:`springjax.measurements.restricted_evaluator`). Weight reads the whole surface and
-    is a cubic form of the unknowns instead (:func:`volume_form`)."""
+    """For each of ``names``: how a fit evaluates it and its gradient. Girths and tapes along
+    the skin are the looped classes of :class:`~springjax.fit_rows.Loops`; a height or length
+    is its own evaluator on the few vertices it reads
+    (:func:`springjax.measurements.restricted_evaluator`); weight is a cubic form of the
+    unknowns (:func:`volume_form`).
 
-    def __init__(self, model, names: tuple[str, ...]):
+    ``mode`` is the loops' crossing slots (:func:`springjax.measurements.fit_plan`): ``"fast"``,
+    where a section that crosses more edges than its fast slots is NaN, or ``"wide"``.
+    """
+
+    def __init__(self, model, names: tuple[str, ...], mode: str = "fast"):
         self.names = names
         self.soles = np.array(model.template.floor_vertices, np.int32)
         self.n_vert = model.template.n_vertices
@@ -90,28 +101,46 @@ class Evaluators:
         self.index: dict[str, np.ndarray] = {}
         self.one: dict[str, Callable] = {}
         for n in names:
-            if n != "weight":
+            if n != "weight" and not looped(n):
                 self.index[n], self.one[n] = restricted_evaluator([n], model.template, self.soles)
-
-    def value(self, data: FitData, x, name):
-        """A measurement of the body v(x)."""
-        if name == "weight":
-            yt = jnp.concatenate([x, jnp.ones((1,), x.dtype)])
-            return data.density * jnp.einsum("pqr,p,q,r->", data.form, yt, yt, yt)
-        sub, base = data.subs[name]
-        return self.one[name](base + jnp.tensordot(x, sub, axes=1), data.density)[0]
+        self.mode = mode
+        self.loops = Loops(fit_plan(model.template, mode), names, self.soles)
 
     def value_and_gradient(self, data: FitData, x, name):
-        """A measurement of the body v(x) and its gradient w.r.t. x (one reverse pass)."""
+        """A height's, length's or weight's value on the body v(x) and its gradient w.r.t. x
+        (one reverse pass)."""
         if name == "weight":
-            return jax.value_and_grad(lambda y: self.value(data, y, name))(x)
+
+            def weight(y):
+                yt = jnp.concatenate([y, jnp.ones((1,), y.dtype)])
+                return data.density * jnp.einsum("pqr,p,q,r->", data.form, yt, yt, yt)
+
+            return jax.value_and_grad(weight)(x)
         sub, base = data.subs[name]
         v_sub = base + jnp.tensordot(x, sub, axes=1)
         val, g = jax.value_and_grad(lambda u: self.one[name](u, data.density)[0])(v_sub)
         return val, jnp.tensordot(sub, g, axes=([1, 2], [0, 1]))
 
-    def values_and_gradients(self, data: FitData, x, which):
-        pairs = [self.value_and_gradient(data, x, n) for n in which]
+    def values_and_jacobian(self, data: FitData, x, which: tuple, active=None):
+        """The measurements ``which`` of the body v(x) and their gradients, (N,) and (N, n_x);
+        zero where not ``active`` ((N,) booleans, a row skipped by ``lax.cond``; ``None``: all).
+        """
+        zero = (jnp.zeros((), x.dtype), jnp.zeros((len(x),), x.dtype))
+        rows = {n: i for i, n in enumerate(which)}
+        if active is None and all(n in rows for n in self.loops.names):
+            loop_on = None
+        else:
+            loop_on = jnp.stack(
+                [jnp.asarray(n in rows and (active is None or active[rows[n]])) for n in self.loops.names]
+            )
+        lv, lj = self.loops(x, data.bank_rows, data.bank_offset, data.place_rows, data.place_offset, loop_on)
+        at = {n: k for k, n in enumerate(self.loops.names)}
+        pairs = [
+            (lv[at[n]], lj[at[n]])
+            if n in at
+            else _masked(active, i, lambda n=n: self.value_and_gradient(data, x, n), zero)
+            for i, n in enumerate(which)
+        ]
         return jnp.stack([p[0] for p in pairs]), jnp.stack([p[1] for p in pairs])
 
     def full_body(self, data: FitData, x):
@@ -219,6 +248,10 @@ def fit_data(
         sqrt_w=jnp.asarray(np.sqrt(settings.prior_weight), dt),
         density=jnp.asarray(DEFAULT_DENSITY, dt),
         form=weight_form,
+        bank_rows=jnp.asarray(rows3[:, ev.loops.bank], dt),
+        bank_offset=jnp.asarray(offset3[ev.loops.bank], dt),
+        place_rows=jnp.asarray(rows3[:, ev.loops.place], dt),
+        place_offset=jnp.asarray(offset3[ev.loops.place], dt),
         subs=subs,
     )
 
@@ -240,16 +273,12 @@ def _measured(ev: Evaluators, data: FitData, table: tuple, active):
     of a linearisation computes their Jacobian once (one backward pass per target, through
     that measurement alone) and the backward rule is a matrix product. optimistix builds the
     least-squares Jacobian from one VJP per residual row, and most rows are prior terms."""
-    n_x = data.rows.shape[0]
-
-    def values(x):
-        zero = jnp.zeros((), x.dtype)
-        return jnp.stack([_masked(active, i, lambda n=n: ev.value(data, x, n), zero) for i, n in enumerate(table)])
 
     def values_and_jacobian(x):
-        zero = (jnp.zeros((), x.dtype), jnp.zeros((n_x,), x.dtype))
-        pairs = [_masked(active, i, lambda n=n: ev.value_and_gradient(data, x, n), zero) for i, n in enumerate(table)]
-        return jnp.stack([p[0] for p in pairs]), jnp.stack([p[1] for p in pairs])
+        return ev.values_and_jacobian(data, x, table, active)
+
+    def values(x):
+        return values_and_jacobian(x)[0]
 
     # Jitted, the several traces optimistix makes of the residual (closure conversion, shapes,
     # the loop body) share one jaxpr of the measurements. The primal is traced once more than
@@ -331,7 +360,7 @@ def spread_fn(ev: Evaluators, spread: tuple) -> Callable:
     """
 
     def one_person(data: FitData, x, r):
-        pred, g = ev.values_and_gradients(data, x, spread)
+        pred, g = ev.values_and_jacobian(data, x, spread)
         sd = jnp.linalg.norm(jax.scipy.linalg.solve_triangular(r, g.T, trans="T", lower=False), axis=0)
         return pred, sd
 

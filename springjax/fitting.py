@@ -52,6 +52,7 @@ from ._limits import SETUPS
 from ._threads import run_calls
 from .errors import InputError, SolveError
 from .fit_problem import TABLE, Evaluators, FitData, Settings, fit_data, solve_fn, spread_fn
+from .fit_rows import looped
 from .fit_solver import FitLevenbergMarquardt
 from .measurements import MEASUREMENTS, TAPE_MEASURES, ByName, check_one_name_per_quantity, resolve_names
 from .model import SpringModel
@@ -293,21 +294,33 @@ class Fitter:
         data_names = TABLE if masked else tuple(dict.fromkeys((*names, *spread)))
         stored = masked and compile_cache.enabled()
         self.settings = settings
-        self.programs: _Programs = SETUPS.get(
-            "fit",
-            model,
-            (table, spread, settings.structure(), masked),
-            # The store key hashes the template and springjax's source: only when building.
-            lambda: _Programs(
-                model, table, spread, settings, masked, _program_key(model, table, spread, settings) if stored else None
-            ),
-        )
+        self._structure = (model, table, spread, settings, masked, stored)
+        self.programs: _Programs = self._programs("fast")
         self.data: FitData = SETUPS.get(
             "fit_data", model, (data_names, settings), lambda: _stored_data(model, self.programs, data_names, settings)
         )
         self._rows = np.asarray([table.index(n) for n in names], np.int32)
         self._active = np.zeros(len(table), bool)
         self._active[self._rows] = True
+
+    def _programs(self, mode: str) -> "_Programs":
+        """The programs of this fit's structure with the loops' ``mode`` crossing slots."""
+        model, table, spread, settings, masked, stored = self._structure
+        return SETUPS.get(
+            "fit",
+            model,
+            (table, spread, settings.structure(), masked, mode),
+            # The store key hashes the template and springjax's source: only when building.
+            lambda: _Programs(
+                model,
+                table,
+                spread,
+                settings,
+                masked,
+                _program_key(model, table, spread, settings, mode) if stored else None,
+                mode,
+            ),
+        )
 
     def __call__(self, targets: Mapping[str, object], *, throw: bool = False) -> "FitResult":
         """Fit one body per person to ``targets``.
@@ -345,12 +358,26 @@ class Fitter:
         # The unstated predictions run after the solve, as programs of their own: inside the
         # solve's program they cost several times their separate cost.
         p.prepare(self.data, len(flat), bool(self.unstated))
-        *out, x, r = p.solve(self.data, table_tol, self._active, table_targets)
+        out = p.solve(self.data, table_tol, self._active, table_targets)
+        # A section that crosses more edges than its fast slots is NaN (a trial step there is
+        # rejected): a person whose solution reads one is solved again with wide slots.
+        bad = ~np.isfinite(np.asarray(out[3])[:, self._rows]).all(axis=1) | ~np.isfinite(np.asarray(out[7])).all(axis=1)
+        if bad.any():
+            wide = self._programs("wide")
+            wide.prepare(self.data, int(bad.sum()), False)
+            out = _replaced(out, bad, wide.solve(self.data, table_tol, self._active, table_targets[bad]))
+        *out, x, r = out
         out[3] = np.asarray(out[3])[:, self._rows]  # achieved: the targets' rows
         if not self.unstated:
             pred = sd = np.zeros((len(flat), 0), np.float32)
         else:
-            pred, sd = (np.asarray(a)[:, self._picked] for a in p.predict(self.data, x, r))
+            pred, sd = p.predict(self.data, x, r)
+            bad = ~np.isfinite(np.asarray(pred)).all(axis=1)
+            if bad.any():
+                wide = self._programs("wide")
+                wide.prepare(self.data, int(bad.sum()), True)
+                pred, sd = _replaced((pred, sd), bad, wide.predict(self.data, np.asarray(x)[bad], np.asarray(r)[bad]))
+            pred, sd = (np.asarray(a)[:, self._picked] for a in (pred, sd))
         fields = _assemble(
             out, pred, sd, flat.reshape(target_vec.shape), tol_vec, self._bounds, self.names, self.unstated, lead
         )
@@ -421,6 +448,16 @@ def warm(model: SpringModel, say: Callable[[str], None] = lambda msg: None) -> N
 
 
 model_module.AFTER_BUILD.append(warm)
+
+
+def _replaced(outs, rows: np.ndarray, again) -> list:
+    """``outs`` (arrays over people) with the people ``rows`` (booleans) taken from ``again``."""
+    merged = []
+    for a, b in zip(outs, again, strict=True):
+        a = np.array(a)
+        a[rows] = np.asarray(b)
+        merged.append(a)
+    return merged
 
 
 def _failures(success: np.ndarray, max_steps: int) -> str:
@@ -525,9 +562,11 @@ class _Programs:
     process loads them instead of tracing them, and builds the :class:`Evaluators` only if
     one is missing there."""
 
-    def __init__(self, model, table: tuple, spread: tuple, settings: Settings, masked: bool, key: str | None):
+    def __init__(
+        self, model, table: tuple, spread: tuple, settings: Settings, masked: bool, key: str | None, mode: str = "fast"
+    ):
         self.model, self.table, self.spread_names, self.settings = model, table, spread, settings
-        self.masked, self.key, self.max_steps = masked, key, settings.max_steps
+        self.masked, self.key, self.max_steps, self.mode = masked, key, settings.max_steps, mode
         self.built: dict = {}
 
     def evaluators(self) -> Evaluators:
@@ -535,8 +574,8 @@ class _Programs:
         # Per dtype: JAX keeps the device copy of a NumPy constant a trace has captured, so the
         # evaluators' int64 indices, captured by a float64 fit, would come back int64 in a
         # float32 one and fail strict promotion there.
-        key = (names, self.settings.dtype)
-        return SETUPS.get("fit_eval", self.model, key, lambda: Evaluators(self.model, names))
+        key = (names, self.settings.dtype, self.mode)
+        return SETUPS.get("fit_eval", self.model, key, lambda: Evaluators(self.model, names, self.mode))
 
     def _compiled(self, what: str, kind: str, args: tuple):
         """The compiled ``what`` ("solve" or "spread") for a batch ``kind`` ("one", "many"),
@@ -614,12 +653,12 @@ def _template_arrays(model: SpringModel) -> tuple[dict, dict]:
     return arrays, {"landmarks": t.landmarks, "n_par": len(model.mean_parameters), "code": compile_cache.code_key()}
 
 
-def _program_key(model: SpringModel, table: tuple, spread: tuple, settings: Settings) -> str:
+def _program_key(model: SpringModel, table: tuple, spread: tuple, settings: Settings, mode: str) -> str:
     """The store key of a fit structure's programs: a hash of what they are traced from (the
     template, the unknowns' count, the rows, the spread set, :meth:`Settings.structure` and
     :func:`compile_cache.code_key`); the model's other arrays are data."""
     arrays, meta = _template_arrays(model)
-    return "fit-" + content_hash(arrays, {**meta, "what": repr((table, spread, settings.structure()))})[:24]
+    return "fit-" + content_hash(arrays, {**meta, "what": repr((table, spread, settings.structure(), mode))})[:24]
 
 
 def _data_key(model: SpringModel, names: tuple, settings: Settings) -> str:
@@ -653,13 +692,15 @@ def _stored_data(model: SpringModel, programs: _Programs, names: tuple, settings
             return FitData(
                 **{f: jax.device_put(z[f]) for f in FitData._fields if f != "subs"},
                 subs={
-                    n: (jax.device_put(z[f"sub/{n}"]), jax.device_put(z[f"base/{n}"])) for n in names if n != "weight"
+                    n: (jax.device_put(z[f"sub/{n}"]), jax.device_put(z[f"base/{n}"]))
+                    for n in names
+                    if n != "weight" and not looped(n)
                 },
             )
         except (OSError, KeyError, ValueError):  # absent or damaged: build it again
             pass
     data = fit_data(model, programs.evaluators(), settings)
-    data = data._replace(subs={n: data.subs[n] for n in names if n != "weight"})
+    data = data._replace(subs={n: data.subs[n] for n in names if n in data.subs})
     if path is not None:
         arrays = {f: np.asarray(getattr(data, f)) for f in FitData._fields if f != "subs"}
         for n, (sub, base) in data.subs.items():

@@ -50,20 +50,22 @@ class _Class:
 
     rows: tuple
     verts: np.ndarray  # (G, V) vertex indices into the body
-    edges: np.ndarray  # (G, E, 2) edges, as indices into that row's ``verts``
-    neighbours: np.ndarray | None  # (G, E, 4) or None
+    edges: np.ndarray | jax.Array  # (G, E, 2) edges, as indices into that row's ``verts`` (traced in a fit's loops)
+    neighbours: np.ndarray | jax.Array | None  # (G, E, 4) or None
     first: int | None  # crossing slots tried first ("both" mode), else None
     most: int  # the most crossing slots
 
 
-def _partition(sizes: Sequence[tuple[int, int]], tags: Sequence[Hashable]) -> list[list[int]]:
+def _partition(
+    sizes: Sequence[tuple[int, int]], tags: Sequence[Hashable], class_cost: int = CLASS_COST
+) -> list[list[int]]:
     """Rows → classes: merge the pair that lowers the estimated cost most, while one does."""
     groups = [[i] for i in range(len(sizes))]
 
     def cost(g):
         e = max(sizes[i][0] for i in g)
         s = max(sizes[i][1] for i in g)
-        return len(g) * (e + SLOT_COST * s) + CLASS_COST
+        return len(g) * (e + SLOT_COST * s) + class_cost
 
     while True:
         best = None

@@ -16,6 +16,7 @@ springjax handles) is NaN in the result and named in :attr:`Measurements.undefin
 warning; the others are unaffected.
 """
 
+import dataclasses
 import warnings
 from collections.abc import Callable, Sequence
 
@@ -29,7 +30,7 @@ from ._limits import SETUPS
 from ._threads import run_calls
 from ._typing import AnyArray
 from .measure_eval import evaluator
-from .measure_plan import PLANE_OFFSET, Plan, planes, restricted_plan
+from .measure_plan import PLANE_OFFSET, RESTRICTED_WIDE_SLOTS, Plan, planes, restricted_plan
 from .measure_table import (
     MEASUREMENTS,
     PARAMETER_PARTS,
@@ -58,6 +59,7 @@ __all__ = [
     "UndefinedMeasurementWarning",
     "check_one_name_per_quantity",
     "edge_neighbours",
+    "fit_plan",
     "hull_arc",
     "measure",
     "measurement_names",
@@ -108,6 +110,15 @@ def _plan(template: Template) -> Plan:
     """The plan of every measurement on ``template``, built once per template and kept in
     :data:`springjax._limits.SETUPS`."""
     return SETUPS.get("indices", template, None, lambda: Plan.build(template))
+
+
+def fit_plan(template: Template, mode: str = "fast") -> Plan:
+    """The plan of every measurement on ``template``, on the vertices of the whole body, as a
+    fit's :class:`~springjax.fit_rows.Loops` evaluate it: ``"fast"`` holds each plane's fast
+    slots (a plane that crosses more makes the measurement NaN), ``"wide"``
+    :data:`~springjax.measure_plan.RESTRICTED_WIDE_SLOTS` crossings, the most
+    :func:`restricted_evaluator` holds."""
+    return dataclasses.replace(_plan(template), mode=mode, wide_slots=RESTRICTED_WIDE_SLOTS)
 
 
 def restricted_evaluator(

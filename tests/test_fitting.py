@@ -125,6 +125,42 @@ def test_restricted_evaluation_equals_measure(model):
         assert 1000.0 * np.einsum("pqr,p,q,r->", form, xt, xt, xt) == pytest.approx(weight, rel=1e-10)
 
 
+def test_looped_sections_and_tapes_equal_each_measurements_own_gradient(model):
+    # A fit evaluates its girths and tapes as a few looped classes (fit_rows.Loops), their
+    # planes placed outside the loops and differentiated by forward mode; each value and
+    # gradient must be what its own evaluator and one reverse pass give, masked or not, with
+    # fast and with wide slots.
+    names = ("chest_circumference", "hip_circumference", "hip_breadth", "stature")
+    names += ("arm_length", "total_crotch_length", "outside_leg_length")
+    fitter = Fitter(model, ["stature"], n_residual=6)
+    rng = np.random.default_rng(3)
+    for mode in ("fast", "wide"):
+        ev = Evaluators(model, names, mode)
+        assert set(ev.loops.names) == set(names) - {"stature"}
+        data = fit_data(model, ev, fitter.settings)
+        x = jnp.asarray(rng.normal(size=data.rows.shape[0]) * 0.5)
+        vals, jac = jax.jit(lambda d, x, ev=ev: ev.values_and_jacobian(d, x, names))(data, x)
+        active = jnp.asarray([True, False, True, False, True, False, True])
+        masked = jax.jit(lambda d, x, a, ev=ev: ev.values_and_jacobian(d, x, names, a))(data, x, active)
+        v = (np.asarray(data.offset) + np.asarray(x) @ np.asarray(data.rows)).reshape(-1, 3)
+        full = measure(v - [0.0, v[model.template.floor_vertices, 1].min(), 0.0], names)
+        for i, name in enumerate(names):
+            index, one = restricted_evaluator([name], model.template, ev.soles)
+            rows3 = np.asarray(data.rows).reshape(len(x), -1, 3)[:, index]
+            base = np.asarray(data.offset).reshape(-1, 3)[index]
+
+            def measured(y, one=one, base=base, rows3=rows3, density=data.density):
+                return one(base + jnp.tensordot(y, rows3, axes=1), density)[0]
+
+            value, grad = jax.jit(jax.value_and_grad(measured))(x)
+            assert float(vals[i]) == pytest.approx(float(value), abs=1e-10), (mode, name)
+            assert float(vals[i]) == pytest.approx(float(full[name]), abs=1e-9), (mode, name)
+            np.testing.assert_allclose(np.asarray(jac[i]), np.asarray(grad), atol=1e-9, err_msg=f"{mode} {name}")
+            on = bool(active[i])
+            assert float(masked[0][i]) == (float(vals[i]) if on else 0.0), (mode, name)
+            np.testing.assert_array_equal(np.asarray(masked[1][i]), np.asarray(jac[i]) * on)
+
+
 def test_default_solver_settles_in_few_steps_and_float32_uncertainty_matches(model):
     body = sample_population(1, seed=79).vertices[0]
     targets = {"stature": float(measure(body, "stature")["stature"])}

@@ -1,0 +1,315 @@
+"""A fit's girths and tapes along the skin as a few loops, one per class of alike rows.
+
+A fit needs each target measurement's value and gradient w.r.t. its unknowns x
+(:mod:`springjax.fit_problem`). Written out measurement by measurement, the table's 23 sections
+and 24 tape links would be 47 copies of the section and hull code, each with its reverse pass:
+most of the solve's program, whose size sets how long XLA takes to load it in a fresh process.
+Here the rows that cut the body form classes of alike size, as in
+:mod:`springjax.measure_eval`: a section measurement's final section (``"section"``), each
+plane an extremum girth picks from (``"pick"``), each tape link (``"link"``). A class is one
+``lax.fori_loop`` over its active rows, so its code is compiled once, whatever the number of
+rows. Row j's body gathers the row's vertices from one bank of them, its edges, and its plane
+or tape ends, then computes
+
+    m_j(x) = f_j(v_j(x), p_j(x)),   v_j = o_j + x·S_j,
+    ∂m_j/∂x = S_j·∂f_j/∂v + (∂p_j/∂x)ᵀ ∂f_j/∂p,
+
+with f_j the class's section (:func:`springjax.sections.section_extents`' perimeter, breadth
+or depth) or tape arc (:func:`springjax.sections.hull_arc`). S_j and o_j are the rows and offset
+of the row's vertices in the affine body, from the fit's data. p_j is the row's plane (origin,
+normal, reference) or tape ends (start, end, bulge). It is placed from the landmarks outside
+the loops (:func:`springjax.measure_plan.planes`; a few operations per measurement), with its
+Jacobian ∂p/∂x by forward mode. A row that is not active is not visited. The values are those
+of :func:`springjax.measure_eval.evaluator`: the same functions of the same rows, padded as its
+classes are padded.
+"""
+
+import dataclasses
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .measure_eval import _Class, _link_class, _partition, _section_class
+from .measure_plan import Plan, _bulge, _ring_normal, link_key, links, planes, section_key, tape_offsets
+from .measure_table import MEASUREMENTS, resolve_names
+
+__all__ = ["FIT_CLASS_COST", "Loops", "looped"]
+
+FIT_CLASS_COST = 8000
+"""A class's fixed cost in :func:`~springjax.measure_eval._partition`'s units (candidate edges;
+a crossing slot is :data:`~springjax.measure_eval.SLOT_COST`), four times the measurement
+evaluator's: a class is a loop compiled once, and on the default template this merges the
+table's 16 classes into 10, which cut the program of the whole table's values and gradients
+from 45k to 31k HLO lines and evaluated them no slower."""
+
+_OUTPUT = {"circumference": 0, "breadth": 1, "depth": 2}
+
+
+def looped(name: str) -> bool:
+    """Whether a measurement (a name or an alias) is evaluated by :class:`Loops` (it cuts the body)."""
+    m = MEASUREMENTS[resolve_names(name)[0]]
+    return m.section_like or m.kind == "surface"
+
+
+@dataclasses.dataclass(frozen=True)
+class _Loop:
+    """One class: its rows, where each row's vertices start in the bank, and their shapes."""
+
+    rows: tuple[int, ...]  # positions in the kind's row list
+    start: np.ndarray  # (G,) each row's first vertex in the bank
+    size: int  # the most vertices a row has
+    edges: np.ndarray  # (G, E, 2), as indices into the row's vertices
+    neighbours: np.ndarray | None  # (G, E, 4) or None
+    first: int | None  # crossing slots tried first, else None
+    most: int  # the most crossing slots
+    offsets: tuple[float, ...] = (0.0,)  # a link class's tape offsets
+
+    def one_row(self, j) -> _Class:
+        """The :class:`~springjax.measure_eval._Class` of row ``j`` alone (``j`` traced)."""
+        nbrs = None if self.neighbours is None else jnp.asarray(self.neighbours)[j][None]
+        return _Class(
+            rows=(None,),
+            verts=np.arange(self.size, dtype=np.int32)[None],
+            edges=jnp.asarray(self.edges)[j][None],
+            neighbours=nbrs,
+            first=self.first,
+            most=self.most,
+        )
+
+
+def _pad(arrays: list[np.ndarray], fill: int) -> np.ndarray:
+    n = max(len(a) for a in arrays)
+    return np.stack([np.concatenate([a, np.full((n - len(a), *a.shape[1:]), fill, a.dtype)]) for a in arrays])
+
+
+class Loops:
+    """The cutting measurements among ``names`` on the template of ``plan`` (vertex indices of
+    the whole body), as looped classes; ``floor`` the vertices among which the lowest lies.
+
+    Attributes:
+        names: the measurements evaluated here, in the order of ``names``.
+        bank: (NB,) template vertices of every row, each row's a contiguous run (padded at the
+            end so that a class's slice of any row stays inside).
+        place: (NP,) template vertices the planes and tape ends are placed from (landmarks,
+            the faces round the landmarks whose tapes bulge along the normal, the floor).
+    """
+
+    def __init__(self, plan: Plan, names: Sequence[str], floor: np.ndarray):
+        self.names = tuple(n for n in names if looped(n))
+        ms = {n: MEASUREMENTS[resolve_names(n)[0]] for n in self.names}
+        self.sections = [n for n in self.names if ms[n].section_like]
+        self.sweeps = {n: len(np.linspace(*ms[n].sweep)) for n in self.sections if ms[n].sweep is not None}  # type: ignore[misc]
+        self.picks = [(n, i) for n in self.sweeps for i in range(self.sweeps[n])]
+        self.surfaces = [n for n in self.names if ms[n].kind == "surface"]
+        self.link_of: dict[tuple, tuple] = {}
+        for n in self.surfaces:
+            for link in links(ms[n]):
+                self.link_of.setdefault(link_key(ms[n], link), (ms[n], link))
+        self.links = list(self.link_of)
+
+        # The bank: each section's and each link's vertices once, one after the other.
+        runs: list[np.ndarray] = []
+        start: dict[tuple, int] = {}
+        keys = [("s", section_key(ms[n])) for n in self.sections] + [("l", k) for k in self.links]
+        for key in dict.fromkeys(keys):
+            verts = plan.section_verts[key[1]] if key[0] == "s" else plan.link_verts[key[1]]
+            start[key] = int(sum(len(r) for r in runs))
+            runs.append(np.asarray(verts, np.int32))
+        biggest = max([len(r) for r in runs], default=1)
+        self.bank = np.concatenate([*runs, np.zeros(biggest, np.int32)])
+
+        def loops(rows: list, key_of, edges_of, tag_of) -> list[_Loop]:
+            keys = [key_of(r) for r in rows]
+            sizes = [(len(edges_of(k[1])), plan.slots[k[1]]) for k in keys]
+            out = []
+            for g in _partition(sizes, [tag_of(r) for r in rows], FIT_CLASS_COST):
+                ks = [keys[i] for i in g]
+                slots = [plan.crossing_slots(k[1]) for k in ks]
+                firsts = [s[0] for s in slots if s[0] is not None]
+                nbrs = [plan.section_neighbours.get(k[1]) if k[0] == "s" else None for k in ks]
+                runs_g = [plan.section_verts[k[1]] if k[0] == "s" else plan.link_verts[k[1]] for k in ks]
+                out.append(
+                    _Loop(
+                        rows=tuple(g),
+                        start=np.asarray([start[k] for k in ks], np.int32),
+                        size=max(len(r) for r in runs_g),
+                        edges=_pad([edges_of(k[1]) for k in ks], 0),
+                        neighbours=None if nbrs[0] is None else _pad(nbrs, -1),  # type: ignore[arg-type]
+                        first=max(firsts) if firsts else None,
+                        most=max(s[1] for s in slots),
+                        offsets=tape_offsets(self.link_of[ks[0][1]][0]) if ks[0][0] == "l" else (0.0,),
+                    )
+                )
+            return out
+
+        def has_neighbours(n):
+            return plan.section_neighbours.get(section_key(ms[n])) is not None
+
+        self.section_loops = loops(
+            self.sections, lambda n: ("s", section_key(ms[n])), plan.section_edges.__getitem__, has_neighbours
+        )
+        self.pick_loops = loops(
+            self.picks,
+            lambda r: ("s", section_key(ms[r[0]])),
+            plan.section_edges.__getitem__,
+            lambda r: has_neighbours(r[0]),
+        )
+        self.link_loops = loops(
+            self.links, lambda k: ("l", k), plan.link_edges.__getitem__, lambda k: tape_offsets(self.link_of[k][0])
+        )
+
+        # The vertices the placement reads, and each landmark's and ring's place among them.
+        landmarks = sorted({lm for m in ms.values() for lm in m.landmarks})
+        normal_ends = sorted({e for k, (_, link) in self.link_of.items() if link[2] == "normal" for e in link[:2]})
+        floor = np.asarray(floor, np.int64)
+        need = [np.asarray([plan.landmark_index[n] for n in landmarks], np.int64), floor]
+        need += [np.asarray(plan.ring_faces[n], np.int64).ravel() for n in normal_ends]
+        self.place = np.unique(np.concatenate(need)).astype(np.int32) if self.names else np.zeros(1, np.int32)
+        where = {int(v): i for i, v in enumerate(self.place)}
+        self._landmark = {n: where[plan.landmark_index[n]] for n in landmarks}
+        self._rings = {n: np.vectorize(where.get)(np.asarray(plan.ring_faces[n])) for n in normal_ends}
+        self._floor = np.asarray([where[int(v)] for v in floor], np.int32) if self.surfaces else floor[:0]
+        self._ms = ms
+
+    def _place(self, p: jax.Array) -> dict:
+        """The rows' planes and tape ends, and each surface's term down to the floor, from the
+        positions ``p`` of :attr:`place`."""
+
+        def pos(n):
+            return p[self._landmark[n]]
+
+        out = {}
+        for n in self.sections:
+            m = self._ms[n]
+            out[f"plane/{n}"] = jnp.stack([jnp.stack(q) for q in planes([pos(lm) for lm in m.landmarks], m, jnp)])
+        ends = []
+        for key in self.links:
+            m, link = self.link_of[key]
+            at = {lm: pos(lm) for lm in m.landmarks}
+            bulge = _bulge(jnp, m, link, at, lambda n: _ring_normal(jnp, p, self._rings[n]))
+            ends.append(jnp.stack([at[link[0]], at[link[1]], bulge]))
+        if ends:
+            out["ends"] = jnp.stack(ends)
+        if self.surfaces:
+            floor = jnp.min(p[self._floor, 1])
+            extra = [
+                pos(self._ms[n].landmarks[-1])[1] - floor if self._ms[n].to_floor else 0.0 * floor
+                for n in self.surfaces
+            ]
+            out["extra"] = jnp.stack(extra)
+        return out
+
+    def __call__(self, x, bank_rows, bank_offset, place_rows, place_offset, active=None):
+        """(values, Jacobian) of :attr:`names` at ``x``: (N,) and (N, n_x), zero where not
+        ``active`` ((N,) booleans; ``None``: all).
+
+        ``bank_rows`` (n_x, NB, 3) and ``bank_offset`` (NB, 3) are the affine body at
+        :attr:`bank`, ``place_rows`` and ``place_offset`` at :attr:`place`.
+        """
+        n_x = x.shape[0]
+        if not self.names:
+            return jnp.zeros((0,), x.dtype), jnp.zeros((0, n_x), x.dtype)
+        on = {n: (True if active is None else active[i]) for i, n in enumerate(self.names)}
+
+        def placed_at(y):
+            out = self._place(place_offset + jnp.tensordot(y, place_rows, axes=1))
+            return out, out
+
+        jac, placed = jax.jacfwd(placed_at, has_aux=True)(x)
+
+        def flags(rows):
+            if active is None:
+                return None
+            return jnp.stack([jnp.asarray(r, bool) for r in rows])
+
+        def visit(loop: _Loop, row_on, body, init):
+            """``body(j, carry)`` for each active row ``j`` of ``loop`` (position in the class)."""
+            if row_on is None:
+                return jax.lax.fori_loop(0, len(loop.rows), body, init)
+            order = jnp.nonzero(row_on, size=len(loop.rows), fill_value=0)[0].astype(jnp.int32)
+            count = jnp.sum(row_on.astype(jnp.int32))
+            return jax.lax.fori_loop(0, count, lambda i, c: body(order[i], c), init)
+
+        def gathered(loop: _Loop, j):
+            s = jnp.asarray(loop.start)[j]
+            rows = jax.lax.dynamic_slice_in_dim(bank_rows, s, loop.size, axis=1)
+            offset = jax.lax.dynamic_slice_in_dim(bank_offset, s, loop.size, axis=0)
+            return rows, offset + jnp.tensordot(x, rows, axes=1)
+
+        # The planes an extremum girth picks from: values only (the pick is not differentiated).
+        estimate = {}
+        for loop in self.pick_loops:
+            rows = [self.picks[r] for r in loop.rows]
+            plane = jnp.stack([placed[f"plane/{n}"][i] for n, i in rows])
+
+            def pick(j, est, loop=loop, plane=plane):
+                _, v = gathered(loop, j)
+                pl = jax.lax.stop_gradient(plane[j])
+                (per,), counts = _section_class(loop.one_row(j), jax.lax.stop_gradient(v), [tuple(pl)], pick=True)
+                return est.at[j].set(jnp.where(counts[0] > loop.most, jnp.inf, per[0]))
+
+            est = visit(loop, flags([on[n] for n, _ in rows]), pick, jnp.zeros(len(rows), x.dtype))
+            estimate.update({row: est[j] for j, row in enumerate(rows)})
+        chosen, overflow = {}, {}
+        for n, count in self.sweeps.items():
+            sign = 1.0 if self._ms[n].extremum == "max" else -1.0
+            est = jnp.stack([estimate[(n, i)] for i in range(count)])
+            best = jnp.argmax(jnp.where(jnp.isinf(est), jnp.inf, sign * est))
+            chosen[n] = (placed[f"plane/{n}"][best], jac[f"plane/{n}"][best])
+            overflow[n] = jnp.isinf(est[best])
+
+        def differentiated(loop: _Loop, where: list, cut, row_on):
+            """Each row's value and gradient: f(v, p) by ``cut``, p and ∂p/∂x from ``where``."""
+            p = jnp.stack([w[0] for w in where])
+            dp = jnp.stack([w[1] for w in where])
+
+            def body(j, carry):
+                vals, grads = carry
+                rows, v = gathered(loop, j)
+                val, (gv, gp) = jax.value_and_grad(lambda v, q: cut(loop, j, v, q), argnums=(0, 1))(v, p[j])
+                g = jnp.tensordot(rows, gv, axes=([1, 2], [0, 1])) + jnp.tensordot(gp, dp[j], axes=([0, 1], [0, 1]))
+                return vals.at[j].set(val), grads.at[j].set(g)
+
+            g = len(loop.rows)
+            return visit(loop, row_on, body, (jnp.zeros(g, x.dtype), jnp.zeros((g, n_x), x.dtype)))
+
+        def section(loop, j, v, q):
+            out, _ = _section_class(loop.one_row(j), v, [(q[0], q[1], q[2])])
+            kinds = [_OUTPUT[self._ms[self.sections[r]].kind] for r in loop.rows]
+            return jnp.stack(out)[:, 0][jnp.asarray(kinds, jnp.int32)[j]]
+
+        def arc(loop, j, v, q):
+            return _link_class(loop.one_row(j), v, [(q[0], q[1], q[2])], loop.offsets)[0]
+
+        values: dict[str, tuple] = {}
+        for loop in self.section_loops:
+            names = [self.sections[r] for r in loop.rows]
+            where = [chosen[n] if n in chosen else (placed[f"plane/{n}"][0], jac[f"plane/{n}"][0]) for n in names]
+            vals, grads = differentiated(loop, where, section, flags([on[n] for n in names]))
+            for j, n in enumerate(names):
+                if n in overflow:
+                    values[n] = (jnp.where(overflow[n], jnp.nan, vals[j]), jnp.where(overflow[n], 0.0, grads[j]))
+                else:
+                    values[n] = (vals[j], grads[j])
+        users: dict[tuple, list[str]] = {k: [] for k in self.links}
+        for n in self.surfaces:
+            for link in links(self._ms[n]):
+                users[link_key(self._ms[n], link)].append(n)
+        arcs = {}
+        for loop in self.link_loops:
+            keys = [self.links[r] for r in loop.rows]
+            where = [(placed["ends"][r], jac["ends"][r]) for r in loop.rows]
+            row_on = None if active is None else flags([jnp.any(jnp.stack([on[u] for u in users[k]])) for k in keys])
+            vals, grads = differentiated(loop, where, arc, row_on)
+            arcs.update({k: (vals[j], grads[j]) for j, k in enumerate(keys)})
+        for i, n in enumerate(self.surfaces):
+            parts = [arcs[link_key(self._ms[n], link)] for link in links(self._ms[n])]
+            values[n] = (sum(a[0] for a in parts) + placed["extra"][i], sum(a[1] for a in parts) + jac["extra"][i])
+        vals = jnp.stack([values[n][0] for n in self.names])
+        grads = jnp.stack([values[n][1] for n in self.names])
+        if active is not None:
+            vals = jnp.where(active, vals, 0.0)
+            grads = jnp.where(active[:, None], grads, 0.0)
+        return vals, grads
