@@ -7,8 +7,9 @@ its body the affine v(x) = offset + x @ rows, and its residual
 
 with a_t ∈ {0, 1} marking the rows that are targets. The table is every measurement
 (:data:`TABLE`), so one compiled solve serves every set of target names: a row that is not a
-target is skipped inside the program (``lax.cond``) and contributes zero rows to J, which
-leaves JᵀJ, the solution and R of J = QR as they would be without it.
+target is skipped inside the program (not visited by its girth or tape class's loop,
+:mod:`springjax.fit_rows`; a ``lax.cond`` for a height, length or weight) and contributes zero
+rows to J, which leaves JᵀJ, the solution and R of J = QR as they would be without it.
 
 Everything that depends on the model (the rows, the sub-blocks each measurement reads, the
 prior) is an argument of the programs, the :class:`FitData`, and not a constant inside them:

@@ -17,9 +17,11 @@ Mahalanobis prior that keeps the unstated measurements plausible (w = ``prior_we
 targets, many unknowns).
 
 v(x) is affine in x (the mappings and the Poisson decoder collapse to one matrix, see
-:mod:`springjax.model`), so each measurement is evaluated on just the vertices it reads
-(:func:`springjax.measurements.restricted_evaluator`: its section's edges, its landmarks), and
-weight, which reads the whole surface, as the cubic form V(x) = Σ T_pqr x̃_p x̃_q x̃_r. The
+:mod:`springjax.model`), so each measurement is evaluated on just the vertices it reads: the
+girths and tapes in a few loops over classes of alike sections and tape links
+(:mod:`springjax.fit_rows`), each height and length on its landmarks
+(:func:`springjax.measurements.restricted_evaluator`), and weight, which reads the whole
+surface, as the cubic form V(x) = Σ T_pqr x̃_p x̃_q x̃_r. The
 returned achieved values are those the solver measured at its last accepted point: they
 equal :func:`springjax.measure` of the returned body to rounding (the same functions, on the
 vertices they read).
