@@ -19,13 +19,15 @@ or depth) or tape arc (:func:`springjax.sections.hull_arc`). S_j and o_j are the
 of the row's vertices in the affine body, from the fit's data. p_j is the row's plane (origin,
 normal, reference) or tape ends (start, end, bulge). It is placed from the landmarks outside
 the loops (:func:`springjax.measure_plan.planes`; a few operations per measurement), with its
-Jacobian ∂p/∂x by forward mode. A row that is not active is not visited. The values are those
+Jacobian ∂p/∂x by forward mode, under a ``lax.cond`` that skips it where no measurement that
+uses it is active. A row that is not active is not visited. The values are those
 of :func:`springjax.measure_eval.evaluator`: the same functions of the same rows, padded as its
 classes are padded.
 """
 
 import dataclasses
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -173,32 +175,37 @@ class Loops:
         self._floor = np.asarray([where[int(v)] for v in floor], np.int32) if self.surfaces else floor[:0]
         self._ms = ms
 
-    def _place(self, p: jax.Array) -> dict:
-        """The rows' planes and tape ends, and each surface's term down to the floor, from the
-        positions ``p`` of :attr:`place`."""
+    def _items(self) -> list[tuple[str, Callable[[jax.Array], jax.Array], list[str]]]:
+        """What is placed from the positions ``p`` of :attr:`place`: (name, ``fn(p)``, the
+        measurements that use it) for each section's planes, each tape link's ends and bulge,
+        and each surface's term down to the floor."""
 
-        def pos(n):
+        def pos(p, n):
             return p[self._landmark[n]]
 
-        out = {}
-        for n in self.sections:
-            m = self._ms[n]
-            out[f"plane/{n}"] = jnp.stack([jnp.stack(q) for q in planes([pos(lm) for lm in m.landmarks], m, jnp)])
-        ends = []
-        for key in self.links:
-            m, link = self.link_of[key]
-            at = {lm: pos(lm) for lm in m.landmarks}
+        def plane(p, m):
+            return jnp.stack([jnp.stack(q) for q in planes([pos(p, lm) for lm in m.landmarks], m, jnp)])
+
+        def ends(p, m, link):
+            at = {lm: pos(p, lm) for lm in m.landmarks}
             bulge = _bulge(jnp, m, link, at, lambda n: _ring_normal(jnp, p, self._rings[n]))
-            ends.append(jnp.stack([at[link[0]], at[link[1]], bulge]))
-        if ends:
-            out["ends"] = jnp.stack(ends)
-        if self.surfaces:
+            return jnp.stack([at[link[0]], at[link[1]], bulge])
+
+        def extra(p, m):
             floor = jnp.min(p[self._floor, 1])
-            extra = [
-                pos(self._ms[n].landmarks[-1])[1] - floor if self._ms[n].to_floor else 0.0 * floor
-                for n in self.surfaces
-            ]
-            out["extra"] = jnp.stack(extra)
+            return pos(p, m.landmarks[-1])[1] - floor if m.to_floor else 0.0 * floor
+
+        users: dict[tuple, list[str]] = {k: [] for k in self.links}
+        for n in self.surfaces:
+            for link in links(self._ms[n]):
+                users[link_key(self._ms[n], link)].append(n)
+        out: list[tuple[str, Callable[[jax.Array], jax.Array], list[str]]]
+        out = [(f"plane/{n}", functools.partial(plane, m=self._ms[n]), [n]) for n in self.sections]
+        out += [
+            (f"ends/{i}", functools.partial(ends, m=m, link=lk), users[k])
+            for i, (k, (m, lk)) in enumerate(self.link_of.items())
+        ]
+        out += [(f"extra/{n}", functools.partial(extra, m=self._ms[n]), [n]) for n in self.surfaces]
         return out
 
     def __call__(self, x, bank_rows, bank_offset, place_rows, place_offset, active=None):
@@ -213,11 +220,30 @@ class Loops:
             return jnp.zeros((0,), x.dtype), jnp.zeros((0, n_x), x.dtype)
         on = {n: (True if active is None else active[i]) for i, n in enumerate(self.names)}
 
-        def placed_at(y):
-            out = self._place(place_offset + jnp.tensordot(y, place_rows, axes=1))
-            return out, out
+        # Each item and its Jacobian ∂p/∂x = (∂p/∂P)·rows (forward mode, one tangent per
+        # unknown), computed only where a measurement that uses it is active.
+        p_at = place_offset + jnp.tensordot(x, place_rows, axes=1)
+        placed, jac = {}, {}
+        for key, fn, used_by in self._items():
 
-        jac, placed = jax.jacfwd(placed_at, has_aux=True)(x)
+            def linearised(fn=fn):
+                value = fn(p_at)
+                tangents = jax.vmap(lambda t: jax.jvp(fn, (p_at,), (t,))[1])(place_rows)
+                return value, jnp.moveaxis(tangents, 0, -1)
+
+            if active is None:
+                placed[key], jac[key] = linearised()
+            else:
+                shape = jax.eval_shape(fn, p_at)
+                zero = (jnp.zeros(shape.shape, x.dtype), jnp.zeros((*shape.shape, n_x), x.dtype))
+                used = jnp.any(jnp.stack([jnp.asarray(on[u], bool) for u in used_by]))
+                placed[key], jac[key] = jax.lax.cond(used, linearised, lambda zero=zero: zero)
+        if self.links:
+            placed["ends"] = jnp.stack([placed[f"ends/{i}"] for i in range(len(self.links))])
+            jac["ends"] = jnp.stack([jac[f"ends/{i}"] for i in range(len(self.links))])
+        if self.surfaces:
+            placed["extra"] = jnp.stack([placed[f"extra/{n}"] for n in self.surfaces])
+            jac["extra"] = jnp.stack([jac[f"extra/{n}"] for n in self.surfaces])
 
         def flags(rows):
             if active is None:
