@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .measure_eval import _Class, _link_class, _partition, _section_class
+from .measure_eval import _Class, _link_class, _pad, _partition, _section_class
 from .measure_plan import Plan, _bulge, _ring_normal, link_key, links, planes, section_key, tape_offsets
 from .measure_table import MEASUREMENTS, resolve_names
 
@@ -81,11 +81,6 @@ class _Loop:
         )
 
 
-def _pad(arrays: list[np.ndarray], fill: int) -> np.ndarray:
-    n = max(len(a) for a in arrays)
-    return np.stack([np.concatenate([a, np.full((n - len(a), *a.shape[1:]), fill, a.dtype)]) for a in arrays])
-
-
 class Loops:
     """The cutting measurements among ``names`` on the template of ``plan`` (vertex indices of
     the whole body), as looped classes; ``floor`` the vertices among which the lowest lies.
@@ -110,6 +105,10 @@ class Loops:
             for link in links(ms[n]):
                 self.link_of.setdefault(link_key(ms[n], link), (ms[n], link))
         self.links = list(self.link_of)
+        self._users: dict[tuple, list[str]] = {k: [] for k in self.links}  # the surfaces each link is part of
+        for n in self.surfaces:
+            for link in links(ms[n]):
+                self._users[link_key(ms[n], link)].append(n)
 
         # The bank: each section's and each link's vertices once, one after the other.
         runs: list[np.ndarray] = []
@@ -195,14 +194,10 @@ class Loops:
             floor = jnp.min(p[self._floor, 1])
             return pos(p, m.landmarks[-1])[1] - floor if m.to_floor else 0.0 * floor
 
-        users: dict[tuple, list[str]] = {k: [] for k in self.links}
-        for n in self.surfaces:
-            for link in links(self._ms[n]):
-                users[link_key(self._ms[n], link)].append(n)
         out: list[tuple[str, Callable[[jax.Array], jax.Array], list[str]]]
         out = [(f"plane/{n}", functools.partial(plane, m=self._ms[n]), [n]) for n in self.sections]
         out += [
-            (f"ends/{i}", functools.partial(ends, m=m, link=lk), users[k])
+            (f"ends/{i}", functools.partial(ends, m=m, link=lk), self._users[k])
             for i, (k, (m, lk)) in enumerate(self.link_of.items())
         ]
         out += [(f"extra/{n}", functools.partial(extra, m=self._ms[n]), [n]) for n in self.surfaces]
@@ -319,15 +314,13 @@ class Loops:
                     values[n] = (jnp.where(overflow[n], jnp.nan, vals[j]), jnp.where(overflow[n], 0.0, grads[j]))
                 else:
                     values[n] = (vals[j], grads[j])
-        users: dict[tuple, list[str]] = {k: [] for k in self.links}
-        for n in self.surfaces:
-            for link in links(self._ms[n]):
-                users[link_key(self._ms[n], link)].append(n)
         arcs = {}
         for loop in self.link_loops:
             keys = [self.links[r] for r in loop.rows]
             where = [(placed["ends"][r], jac["ends"][r]) for r in loop.rows]
-            row_on = None if active is None else flags([jnp.any(jnp.stack([on[u] for u in users[k]])) for k in keys])
+            row_on = (
+                None if active is None else flags([jnp.any(jnp.stack([on[u] for u in self._users[k]])) for k in keys])
+            )
             vals, grads = differentiated(loop, where, arc, row_on)
             arcs.update({k: (vals[j], grads[j]) for j, k in enumerate(keys)})
         for i, n in enumerate(self.surfaces):
