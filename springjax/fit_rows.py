@@ -44,7 +44,7 @@ FIT_CLASS_COST = 8000
 a crossing slot is :data:`~springjax.measure_eval.SLOT_COST`), four times the measurement
 evaluator's: a class is a loop compiled once, and on the default template this merges the
 table's 16 classes into 10, which cut the program of the whole table's values and gradients
-from 45k to 31k HLO lines and evaluated them no slower."""
+from 45k to 31k HLO lines."""
 
 _OUTPUT = {"circumference": 0, "breadth": 1, "depth": 2}
 
