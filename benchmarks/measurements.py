@@ -177,7 +177,7 @@ def speed(t, n):
     jax.block_until_ready(measurer(bodies[0]).values())  # set-up, trace and compile, first call
     first = time.perf_counter() - t0
     names = measurer.names
-    one = measurer._ones["both"]
+    one = measurer.one("both")
     d = jnp.float32(1000.0)
     single = warm_time(lambda: measurer(bodies[0]), 20)
     batched = warm_time(lambda: measurer(bodies), 2) / n

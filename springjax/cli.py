@@ -616,7 +616,7 @@ def fit(
     result = fit_measurements(model, targets)
     meshfiles.write_mesh(out, np.asarray(result.vertices), model.template.faces)
     if png:
-        _render_png(out.with_suffix(".png"), [result.vertices], model.template.faces, ["fitted body"])
+        _render_png(out.with_suffix(".png"), [result.vertices], model.template.quads, ["fitted body"])
     typer.echo(result.table(targets))
     if bool(result.implausible):
         typer.secho(
@@ -735,7 +735,7 @@ def demo(
     meshfiles.write_mesh(out / "fitted_body.obj", np.asarray(fitted.vertices), faces)
     bodies.append(fitted.vertices)
     titles.append("fitted to 4 measurements")
-    _render_png(out / "demo.png", bodies, faces, titles)
+    _render_png(out / "demo.png", bodies, model.template.quads, titles)  # quads: half the polygons
     table = fitted.table(targets) + "\npredicted, not given:"
     for name in unstated:
         value, sd = float(fitted.predicted[name]), float(fitted.uncertainty[name])

@@ -26,10 +26,11 @@ from typing import Any
 
 import jax
 import jaxlib
+import numpy as np
 from jax import export
 
 from . import _version, assets
-from .store import atomic_write_bytes
+from .store import atomic_write_bytes, content_hash
 
 __all__ = [
     "ENV_SWITCH",
@@ -41,6 +42,7 @@ __all__ = [
     "is_stored",
     "program_dir",
     "prune",
+    "template_digest",
     "use_compile_cache",
 ]
 
@@ -53,8 +55,8 @@ MAX_BYTES = 1 << 30
 
 def use_compile_cache() -> Path | None:
     """Turn JAX's persistent compilation cache on in ``cache_dir()/jax`` (``jax-zstd`` where
-    JAX compresses with zstd, :func:`codec`), trimmed to
-    :data:`MAX_BYTES`, unless a folder is set already or :data:`ENV_SWITCH` is ``0``.
+    JAX compresses with zstd, :func:`codec`), trimmed to :data:`MAX_BYTES`, for programs of
+    any compile time, unless a folder is set already or :data:`ENV_SWITCH` is ``0``.
 
     Returns:
         The folder in use (the user's own where one is set), or ``None`` when it is off.
@@ -68,6 +70,10 @@ def use_compile_cache() -> Path | None:
     folder = assets.cache_dir() / ("jax" if name == "zlib" else f"jax-{name}")
     prune(folder, MAX_BYTES)
     jax.config.update("jax_compilation_cache_dir", str(folder))
+    # Keep every program, not only those that took a second to compile: a command's dozens of
+    # small ones (each eager operation is one) otherwise compile anew in every process, and
+    # loading one is several times quicker than compiling it.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return folder
 
 
@@ -139,6 +145,22 @@ def code_key() -> str:
     setup = (_version.__version__, jax.__version__, jaxlib.__version__, jax.default_backend())
     h.update(repr((*setup, os.environ.get("XLA_FLAGS", ""))).encode())
     return h.hexdigest()[:16]
+
+
+@functools.cache
+def template_digest(template) -> str:
+    """sha256 (hex) of what a program traced from a :class:`~springjax.template.Template`
+    can depend on: its vertices, faces, parts, floor vertices, regions and landmarks, and
+    :func:`code_key`. Part of the store key of every program built from a template."""
+    t = template
+    arrays = {
+        "vertices": t.vertices,
+        "faces": t.faces,
+        "parts": t.vertex_parts,
+        "floor": np.asarray(t.floor_vertices),
+        **{f"region/{k}": np.asarray(v) for k, v in t.regions.items()},
+    }
+    return content_hash(arrays, {"landmarks": t.landmarks, "code": code_key()})
 
 
 # The lapack kernels that jax.export does not yet list as stable; the program is only ever

@@ -34,19 +34,22 @@ round trip; it is far slower here (see ``benchmarks/poisson.py``), so it is not 
 """
 
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
-from jax.experimental import sparse as jsparse
 from jax.interpreters import batching, mlir
 from jaxtyping import Array, Float, Int
-from scipy.sparse.linalg import splu
 
 from ._typing import AnyArray
 from .template import Template
+
+if TYPE_CHECKING:  # imported where used: jax.experimental.sparse and SciPy's sparse solvers take
+    # a third of a second, and generating, measuring and fitting never need them
+    from jax.experimental import sparse as jsparse
 
 __all__ = [
     "PoissonSolver",
@@ -167,6 +170,8 @@ class _HostFactor:
             self._factor = cholesky(matrix)
             self._solve = self._factor
         else:
+            from scipy.sparse.linalg import splu  # noqa: PLC0415 (see the imports)
+
             self._factor = splu(
                 matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
             )
@@ -347,7 +352,7 @@ class PoissonSolver(eqx.Module):
     corner_index: Int[Array, "V D"]
     corner_coeff: Float[Array, "F 3 3"]
     centroid: Float[Array, " 3"]
-    laplacian: jsparse.BCOO
+    laplacian: "jsparse.BCOO"
     inv_diagonal: Float[Array, " n"]
     n_vertices: int = eqx.field(static=True)
     n_faces: int = eqx.field(static=True)
@@ -388,6 +393,8 @@ class PoissonSolver(eqx.Module):
         self.corner_index = jnp.asarray(index)
         self.corner_coeff = jnp.asarray(_corner_coefficients(template))
         self.centroid = jnp.asarray(v.mean(axis=0))
+        from jax.experimental import sparse as jsparse  # noqa: PLC0415 (see the imports)
+
         self.laplacian = jsparse.BCOO.from_scipy_sparse(lap.tocoo())
         self.inv_diagonal = jnp.asarray(1.0 / lap.diagonal())
         self.n_vertices = n_v
@@ -430,11 +437,13 @@ class PoissonSolver(eqx.Module):
                 return _host_call(factor, (b,), core_ndims=(2,), out_core=b.shape[-2:])
 
         else:
+            from jax.scipy.sparse.linalg import cg  # noqa: PLC0415 (see the imports)
+
             tol = self.cg_tol
 
             def solve(_matvec, b):
                 precond = inv_d.astype(b.dtype)[:, None]
-                x, _ = jax.scipy.sparse.linalg.cg(_matvec, b, tol=tol, maxiter=20_000, M=lambda r: precond * r)
+                x, _ = cg(_matvec, b, tol=tol, maxiter=20_000, M=lambda r: precond * r)
                 return x
 
         return jax.lax.custom_linear_solve(matvec, rhs, solve, symmetric=True)

@@ -643,41 +643,34 @@ class _Programs:
         return _in_chunks(one, many, batched, shared)
 
 
-def _template_arrays(model: SpringModel) -> tuple[dict, dict]:
-    t = model.template
-    arrays = {
-        "vertices": t.vertices,
-        "faces": t.faces,
-        "parts": t.vertex_parts,
-        "floor": np.asarray(t.floor_vertices),
-        **{f"region/{k}": np.asarray(v) for k, v in t.regions.items()},
-    }
-    return arrays, {"landmarks": t.landmarks, "n_par": len(model.mean_parameters), "code": compile_cache.code_key()}
+def _template_meta(model: SpringModel) -> dict:
+    """What a fit program traced from ``model`` depends on besides its data: the template
+    (:func:`compile_cache.template_digest`, springjax's code included) and the unknowns' count."""
+    return {"template": compile_cache.template_digest(model.template), "n_par": len(model.mean_parameters)}
 
 
 def _program_key(model: SpringModel, table: tuple, spread: tuple, settings: Settings, mode: str) -> str:
     """The store key of a fit structure's programs: a hash of what they are traced from (the
     template, the unknowns' count, the rows, the spread set, :meth:`Settings.structure` and
     :func:`compile_cache.code_key`); the model's other arrays are data."""
-    arrays, meta = _template_arrays(model)
-    return "fit-" + content_hash(arrays, {**meta, "what": repr((table, spread, settings.structure(), mode))})[:24]
+    meta = _template_meta(model)
+    return "fit-" + content_hash({}, {**meta, "what": repr((table, spread, settings.structure(), mode))})[:24]
 
 
 def _data_key(model: SpringModel, names: tuple, settings: Settings) -> str:
     """The store key of a :class:`FitData`: a hash of the model arrays it is built from, the
     names and the settings."""
     basis, offset = model.linear_map(settings.mapping)
-    arrays, meta = _template_arrays(model)
-    arrays.update(
-        basis=np.asarray(basis),
-        offset=np.asarray(offset),
-        pca_basis=np.asarray(model.pca_basis[: settings.n_residual]),
-        pca_std=np.asarray(model.pca_std),
-        cov=np.asarray(model.cov_parameters),
-        mean=np.asarray(model.mean_parameters),
-        global_map=np.asarray(model.global_map),
-    )
-    return "fitdata-" + content_hash(arrays, {**meta, "what": repr((names, settings))})[:24]
+    arrays = {
+        "basis": np.asarray(basis),
+        "offset": np.asarray(offset),
+        "pca_basis": np.asarray(model.pca_basis[: settings.n_residual]),
+        "pca_std": np.asarray(model.pca_std),
+        "cov": np.asarray(model.cov_parameters),
+        "mean": np.asarray(model.mean_parameters),
+        "global_map": np.asarray(model.global_map),
+    }
+    return "fitdata-" + content_hash(arrays, {**_template_meta(model), "what": repr((names, settings))})[:24]
 
 
 def _stored_data(model: SpringModel, programs: _Programs, names: tuple, settings: Settings) -> FitData:

@@ -26,7 +26,6 @@ import hashlib
 from collections.abc import Callable, Iterable
 from functools import cache
 
-import igl
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -198,6 +197,8 @@ def part_centre_distances(template: Template) -> np.ndarray:
 
     def build() -> dict[str, np.ndarray]:
         v = np.asarray(template.vertices, dtype=np.float64)
+        import igl  # noqa: PLC0415 (here: the distances are cached, so most processes never need libigl)
+
         f = np.asarray(template.faces, dtype=np.int64)
         rows = []
         for j in range(len(template.part_names)):

@@ -17,6 +17,7 @@ warning; the others are unaffected.
 """
 
 import dataclasses
+import threading
 import warnings
 from collections.abc import Callable, Sequence
 
@@ -25,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float
 
-from . import validate
+from . import compile_cache, validate
 from ._limits import SETUPS
 from ._threads import run_calls
 from ._typing import AnyArray
@@ -43,6 +44,7 @@ from .measure_table import (
     resolve_names,
 )
 from .sections import edge_neighbours, hull_arc, section_extents
+from .store import content_hash
 from .template import Template, load_template
 
 __all__ = [
@@ -185,6 +187,31 @@ def _in_chunks(fn, flat: jax.Array, density: jax.Array) -> jax.Array:
     return parts[0] if len(parts) == 1 else jnp.concatenate(parts)
 
 
+class _StoredProgram:
+    """``build()``'s batched program, compiled once per input shape and dtype through the
+    program store (:func:`springjax.compile_cache.exported`): a fresh process that measured
+    the same names on the same template before loads the program instead of tracing it.
+
+    ``what`` names everything ``build()`` depends on besides springjax's code: the template,
+    the names and the plan mode."""
+
+    def __init__(self, build: Callable[[], Callable], what: tuple):
+        template, *rest = what
+        self.build, self.what = build, (compile_cache.template_digest(template), repr(rest))
+        self.compiled: dict[tuple, Callable] = {}
+        self._lock = threading.Lock()  # chunks run on several threads; each shape is built once
+
+    def __call__(self, flat: jax.Array, density: jax.Array) -> jax.Array:
+        shape = (flat.shape, flat.dtype.name, density.dtype.name)
+        with self._lock:
+            if shape not in self.compiled:
+                key = "measure-" + content_hash(
+                    {}, {"what": [*self.what, repr(shape)], "code": compile_cache.code_key()}
+                )
+                self.compiled[shape] = compile_cache.exported(key[:32], self.build, flat, density)
+        return self.compiled[shape](flat, density)
+
+
 class Measurer:
     """Measurements of bodies in correspondence with one template, set up once and then called.
 
@@ -210,25 +237,35 @@ class Measurer:
     def __init__(self, template: Template | None = None, names: str | Sequence[str] | None = None):
         self.template = template or load_template()
         self.names = resolve_names(names)
-        plan = _plan(self.template)
         # The fast program handles as many crossings per plane as a body 4 sd from the
         # population's mean needs; a body whose plane crosses more comes back NaN from it and
         # goes through the wide program (compiled when first needed). Under a caller's trace the
         # one-body evaluator takes the fast path where it fits, the wide one where not.
-        self._ones = {mode: evaluator(self.names, plan.with_mode(mode)) for mode in ("fast", "wide", "both")}
-        self._programs: dict[str, Callable] = {}
+        self._ones: dict[str, Callable] = {}
+        self._programs: dict[str, _StoredProgram] = {}
         self.program = self._program("fast")
 
-    def _program(self, mode: str) -> Callable:
+    def one(self, mode: str = "both") -> Callable[[jax.Array, jax.Array], jax.Array]:
+        """The one-body evaluator ``one(vertices (V, 3), density)`` → (len(names),) of the plan
+        mode ``"fast"``, ``"wide"`` or ``"both"`` (fast where the fast slots hold, else wide),
+        built on first use: a process that loads its stored programs never needs it."""
+        if mode not in self._ones:
+            self._ones[mode] = evaluator(self.names, _plan(self.template).with_mode(mode))
+        return self._ones[mode]
+
+    def _program(self, mode: str) -> "_StoredProgram":
         if mode not in self._programs:
-            one = self._ones[mode]
 
-            def batched(flat, density):
-                # Bodies go through in small groups (lax.map) so memory stays bounded for any batch.
-                return jax.lax.map(lambda x: one(x, density), flat, batch_size=8)
+            def build() -> Callable:
+                one = self.one(mode)
 
-            # lax.map outside jit would re-trace and recompile on every call.
-            self._programs[mode] = jax.jit(batched)
+                def batched(flat, density):
+                    # Bodies go through in small groups (lax.map) so memory stays bounded for any batch.
+                    return jax.lax.map(lambda x: one(x, density), flat, batch_size=8)
+
+                return batched
+
+            self._programs[mode] = _StoredProgram(build, (self.template, self.names, mode))
         return self._programs[mode]
 
     def __call__(
@@ -262,7 +299,7 @@ class Measurer:
         lead = v.shape[:-2]
         flat = v.reshape(-1, t.n_vertices, 3)
         if isinstance(flat, jax.core.Tracer) or isinstance(d, jax.core.Tracer):
-            both = self._ones["both"]
+            both = self.one("both")
             vals = jax.vmap(lambda x: both(x, d))(flat) if flat.shape[0] != 1 else both(flat[0], d)[None]
             vals = vals.reshape(*lead, len(self.names))
             return Measurements({n: vals[..., i] for i, n in enumerate(self.names)})

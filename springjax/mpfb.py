@@ -19,12 +19,14 @@ Files read:
 import dataclasses
 import difflib
 import gzip
+import hashlib
 import json
 from functools import cache
 
 import numpy as np
 
 from . import assets
+from .store import FileCache
 
 __all__ = [
     "BODY_VERTEX_COUNT",
@@ -125,14 +127,28 @@ def parse_obj(
     )
 
 
+_BASE_MESH_CACHE = FileCache(assets.cache_dir, "basemesh")
+_BASE_MESH_FORMAT = 1  # bump when parse_obj or the kept arrays change
+
+
 @cache
 def load_base_mesh() -> BaseMesh:
-    """Read ``3dobjs/base.obj`` and keep the body: vertices 0..13379 and the ``body`` quads."""
-    text = assets.read_bytes("3dobjs/base.obj").decode("utf-8")
-    verts, groups, uvs, uv_groups = parse_obj(text)
-    if "body" not in groups:
-        raise assets.AssetError("3dobjs/base.obj has no 'body' group; the data is not MPFB2 hm08.")
-    quads = groups["body"]
+    """Read ``3dobjs/base.obj`` and keep the body: vertices 0..13379 and the ``body`` quads.
+
+    The parsed arrays are kept in the cache folder, keyed by the file's sha256: parsing the
+    OBJ text in Python is most of a process's model load, and the file never changes.
+    """
+    data = assets.read_bytes("3dobjs/base.obj")
+
+    def parse() -> dict[str, np.ndarray]:
+        verts, groups, uvs, uv_groups = parse_obj(data.decode("utf-8"))
+        if "body" not in groups:
+            raise assets.AssetError("3dobjs/base.obj has no 'body' group; the data is not MPFB2 hm08.")
+        return {"vertices": verts, "quads": groups["body"], "uvs": uvs, "uv_quads": uv_groups["body"]}
+
+    key = f"{hashlib.sha256(data).hexdigest()[:16]}-f{_BASE_MESH_FORMAT}"
+    arrays = _BASE_MESH_CACHE.get(key, parse)
+    verts, quads = arrays["vertices"], arrays["quads"]
     if quads.shape != (BODY_QUAD_COUNT, 4) or quads.max() >= BODY_VERTEX_COUNT:
         raise assets.AssetError(
             f"3dobjs/base.obj body group has shape {quads.shape} (expected ({BODY_QUAD_COUNT}, 4)) "
@@ -141,7 +157,7 @@ def load_base_mesh() -> BaseMesh:
     body = verts[:BODY_VERTEX_COUNT].copy()
     for arr in (body, quads):
         arr.setflags(write=False)
-    return BaseMesh(vertices=body, quads=quads, uv_quads=uv_groups["body"], uvs=uvs)
+    return BaseMesh(vertices=body, quads=quads, uv_quads=arrays["uv_quads"], uvs=arrays["uvs"])
 
 
 def parse_target(data: bytes, name: str = "<bytes>") -> Target:

@@ -44,7 +44,8 @@ def render_views(
     Args:
         ax_list: matplotlib axes, one per entry of ``views``.
         vertices: (V, 3) metres, Y up, +Z forward.
-        faces: (F, 3) triangles.
+        faces: (F, k) polygons: triangles, or the template's quads (half as many polygons to
+            draw, the same picture), each facing the way its first three corners turn.
         face_colours: (F, 3) RGB in [0, 1]; a light skin tone by default.
         points: optional (P, 3) points (e.g. landmarks) drawn on top, visible side only.
         views: ``"front"`` (looking along -Z), ``"side"`` (from the body's left, along -X),

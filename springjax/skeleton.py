@@ -36,7 +36,6 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Array, Float
-from scipy.optimize import lsq_linear
 
 from . import assets, mpfb
 from ._typing import AnyArray
@@ -196,6 +195,8 @@ def _regressor(template: Template, parents: np.ndarray, targets: np.ndarray) -> 
 
 def _nearest_uniform(v: np.ndarray, cand: np.ndarray, target: np.ndarray):
     """(w, cand, miss): min ‖w − u‖² s.t. Σw = 1, Σ w v = target, w ≥ 0 (constraints weighted)."""
+    from scipy.optimize import lsq_linear  # noqa: PLC0415 (here: only building a skeleton needs it)
+
     n = len(cand)
     a_mat = np.vstack([np.eye(n), TIGHT * np.vstack([np.ones(n), v[cand].T])])
     b_vec = np.concatenate([np.full(n, 1.0 / n), TIGHT * np.concatenate([[1.0], target])])

@@ -25,7 +25,6 @@ from functools import cache, cached_property
 
 import numpy as np
 import scipy.sparse as sp
-import trimesh
 
 from . import mesh, mpfb
 
@@ -234,6 +233,8 @@ class Template:
 
     def to_trimesh(self, vertices: np.ndarray | None = None):
         """A ``trimesh.Trimesh`` of the template (or of ``vertices`` in correspondence)."""
+        import trimesh  # noqa: PLC0415 (here: most commands never need trimesh)
+
         v = self.vertices if vertices is None else np.asarray(vertices, dtype=np.float64)
         return trimesh.Trimesh(v, self.faces, process=False)
 

@@ -7,9 +7,9 @@ import pytest
 import trimesh
 from scipy.spatial import ConvexHull
 
+from springjax import compile_cache, mesh
 from springjax import measure_plan as plan
 from springjax import measurements as M
-from springjax import mesh
 from springjax import sections as S
 from springjax._reference import reference_section
 from springjax.population import sample_population
@@ -354,13 +354,28 @@ def test_any_batch_size_reuses_a_few_programs(bodies, monkeypatch):
     measurer = M.Measurer(M.load_template(), names)
     one_by_one = np.stack([np.stack([np.asarray(measurer(b)[n]) for n in names]) for b in bodies])
     fn = measurer.program
-    before = fn._cache_size()
+    before = len(fn.compiled)
     for n in (3, 4, 8):
         got = measurer(bodies[:n])
         np.testing.assert_allclose(np.stack([got[k] for k in names], 1), one_by_one[:n], rtol=1e-6)
-    assert fn._cache_size() - before == 1  # the 4-body program (1 body was compiled above)
+    assert len(fn.compiled) - before == 1  # the 4-body program (1 body was compiled above)
     many = measurer(np.concatenate([bodies, bodies[:2]]))  # 10 = 4 + 4 + 2
     np.testing.assert_allclose(many["stature"], np.concatenate([one_by_one[:, 1], one_by_one[:2, 1]]), rtol=1e-6)
-    assert fn._cache_size() - before == 2  # and the 2-body one
+    assert len(fn.compiled) - before == 2  # and the 2-body one
     # The one-shot form gives the same values.
     np.testing.assert_allclose(M.measure(bodies[:3], names)["stature"], one_by_one[:3, 1], rtol=1e-6)
+
+
+def test_a_new_measurer_loads_its_program_from_the_store(bodies, tmp_path, monkeypatch):
+    """A Measurer of names measured before (in this process or an earlier one) loads the
+    stored program: it never builds its evaluator, and measures the same values."""
+    monkeypatch.setenv("SPRINGJAX_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv(compile_cache.ENV_SWITCH, "1")
+    names = ["stature", "hip_circumference"]
+    first = M.Measurer(M.load_template(), names)(bodies[:2])
+    assert list(compile_cache.program_dir().glob("measure-*.jaxexport"))
+    second = M.Measurer(M.load_template(), names)
+    again = second(bodies[:2])
+    assert not second._ones  # loaded from the store, not traced
+    for n in names:
+        np.testing.assert_array_equal(np.asarray(again[n]), np.asarray(first[n]))
