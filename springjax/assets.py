@@ -218,9 +218,21 @@ def _extract(wheel: Path, target: Path) -> None:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+# Parsed manifests by path, with the (mtime, size) they were read at: every data file read
+# checks its hash against the manifest, and parsing its JSON each time cost a process ~0.1 s.
+_MANIFESTS: dict[Path, tuple[tuple[int, int], dict]] = {}
+
+
 def _load_manifest(folder: Path) -> dict | None:
+    """The folder's manifest (read-only by convention), or ``None`` where it is missing,
+    unreadable or not this wheel's; re-read whenever the file changes."""
+    path = folder / MANIFEST_NAME
     try:
-        manifest = json.loads((folder / MANIFEST_NAME).read_text())
+        st = path.stat()
+        stamp = (st.st_mtime_ns, st.st_size)
+        if path in _MANIFESTS and _MANIFESTS[path][0] == stamp:
+            return _MANIFESTS[path][1]
+        manifest = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
     if (
@@ -230,6 +242,7 @@ def _load_manifest(folder: Path) -> dict | None:
         or not isinstance(manifest.get("files"), dict)
     ):
         return None
+    _MANIFESTS[path] = (stamp, manifest)
     return manifest
 
 

@@ -29,6 +29,7 @@ convex combinations of vertices near the joint, so they stay inside that stretch
 (V, 16), what linear blend skinning (:mod:`springjax.pose`) blends the parts' motions with.
 """
 
+import hashlib
 import json
 from functools import cache
 
@@ -39,6 +40,7 @@ from jaxtyping import Array, Float
 
 from . import assets, mpfb
 from ._typing import AnyArray
+from .store import FileCache
 from .template import Template, bone_part, load_template
 
 __all__ = ["JOINT_BONES", "PARENT", "Skeleton", "load_skeleton", "skeleton_for"]
@@ -102,13 +104,19 @@ class Skeleton:
             multiplying by the mostly-zero (V, 16) matrix.
         template_joints: (16, 3) the template's joints (= W V_template; the rig's, to 1e-6 m).
 
+    Args:
+        template: the template the bodies correspond to.
+        rig_joints: each part's joint to reproduce (metres); ``None`` for the default rig's
+            (:func:`rig_joints`), whose regressor is kept in the cache folder.
+        bone_weights: the rig's skinning weights per bone (:func:`springjax.mpfb.load_skin_weights`).
+
     Example:
         >>> s = load_skeleton()
         >>> s.part_names[s.root], s.parent_of("forearm_l")
         ('lower_torso', 'upper_arm_l')
     """
 
-    def __init__(self, template: Template, rig_joints: dict[str, np.ndarray], bone_weights: dict):
+    def __init__(self, template: Template, rig_joints: dict[str, np.ndarray] | None, bone_weights: dict):
         self.part_names = tuple(template.part_names)
         index = {n: i for i, n in enumerate(self.part_names)}
         self.parents = np.array([index.get(PARENT[n] or "", -1) for n in self.part_names])
@@ -121,7 +129,10 @@ class Skeleton:
                     order.append(k)
                     seen.add(k)
         self.order = tuple(order)
-        self.regressor = _regressor(template, self.parents, np.stack([rig_joints[n] for n in self.part_names]))
+        if rig_joints is None:
+            self.regressor = _stored_regressor(template, self.parents)
+        else:
+            self.regressor = _regressor(template, self.parents, np.stack([rig_joints[n] for n in self.part_names]))
         self.skin_weights = _skin_weights(template, bone_weights)
         self.skin_slots = _slots(self.skin_weights)
         self.template_joints = self.regressor @ np.asarray(template.vertices, np.float64)
@@ -156,6 +167,32 @@ class Skeleton:
             return jnp.sum(w[..., None] * v[self._index], axis=-2)
         # A batch: one product with the dense (16, V) regressor beats gathering per body.
         return jnp.einsum("jv,...vc->...jc", jnp.asarray(self._dense, dtype=v.dtype), v)
+
+
+_REGRESSOR_CACHE = FileCache(assets.cache_dir, "regressor")
+_REGRESSOR_FORMAT = 1  # bump when _regressor or _nearest_uniform change
+
+
+def _stored_regressor(template: Template, parents: np.ndarray) -> sp.csr_matrix:
+    """:func:`_regressor` for the default rig's joints (:func:`rig_joints`), kept in the cache
+    folder: placing the rig parses the whole base mesh and each joint is a small bounded
+    least-squares problem, most of a second that every posing process would spend.
+
+    The key hashes what the weights derive from: the template's vertices and parts, the
+    parents, and the rig and base-mesh files."""
+    h = hashlib.sha256(f"{_REGRESSOR_FORMAT}".encode())
+    for a in (template.vertices, template.vertex_parts, parents):
+        h.update(np.ascontiguousarray(a).tobytes())
+    for rel in ("rigs/standard/rig.default.json", "3dobjs/base.obj"):
+        h.update(assets.read_bytes(rel))
+
+    def build() -> dict[str, np.ndarray]:
+        joints = rig_joints(template)
+        w = _regressor(template, parents, np.stack([joints[n] for n in template.part_names]))
+        return {"data": w.data, "indices": w.indices, "indptr": w.indptr, "shape": np.asarray(w.shape)}
+
+    w = _REGRESSOR_CACHE.get(h.hexdigest()[:24], build)
+    return sp.csr_matrix((w["data"], w["indices"], w["indptr"]), shape=tuple(int(n) for n in w["shape"]))
 
 
 def _regressor(template: Template, parents: np.ndarray, targets: np.ndarray) -> sp.csr_matrix:
@@ -254,7 +291,7 @@ def rig_joints(template: Template) -> dict[str, np.ndarray]:
 def load_skeleton() -> Skeleton:
     """The skeleton of the default template (built once per process from the rig)."""
     t = load_template()
-    return Skeleton(t, rig_joints(t), mpfb.load_skin_weights())
+    return Skeleton(t, None, mpfb.load_skin_weights())
 
 
 _OTHERS: dict[int, tuple[Template, Skeleton]] = {}
@@ -266,5 +303,5 @@ def skeleton_for(template: Template) -> Skeleton:
     if template is load_template():
         return load_skeleton()
     if id(template) not in _OTHERS or _OTHERS[id(template)][0] is not template:
-        _OTHERS[id(template)] = (template, Skeleton(template, rig_joints(template), mpfb.load_skin_weights()))
+        _OTHERS[id(template)] = (template, Skeleton(template, None, mpfb.load_skin_weights()))
     return _OTHERS[id(template)][1]

@@ -147,5 +147,7 @@ def test_concurrent_first_use(tmp_path, wheel_file):
     assert all(p.returncode == 0 for p in procs)
     assert len({o[0] for o in outs}) == 1
     assert all(o[1] == "13378" for o in outs)
-    leftovers = [p.name for p in cache.iterdir() if p.name not in (".lock", Path(outs[0][0]).name)]
+    # Besides the data: the parsed base mesh (mpfb's FileCache), and no half-written file.
+    kept = (".lock", Path(outs[0][0]).name)
+    leftovers = [p.name for p in cache.iterdir() if p.name not in kept and not p.name.startswith("basemesh-")]
     assert leftovers == []

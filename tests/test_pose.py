@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 import springjax as sj
-from springjax import deformation
+from springjax import deformation, mpfb
 from springjax import pose as P
 from springjax.deformation import solver_for
-from springjax.skeleton import PARENT, load_skeleton, rig_joints
+from springjax.skeleton import PARENT, Skeleton, load_skeleton, rig_joints, skeleton_for
 from springjax.template import PART_NAMES
 
 
@@ -261,3 +261,11 @@ def test_both_posers_are_differentiable_in_the_body(skeleton, template, bodies):
         eps = 1e-6
         fd = (f(v + eps * direction) - f(v - eps * direction)) / (2 * eps)
         assert float(tangent) == pytest.approx(float(fd), rel=1e-6)
+
+
+def test_the_stored_joint_regressor_is_the_one_built_from_the_rig(template):
+    """load_skeleton reads its regressor from the cache folder; it is the rig's exactly."""
+    built = Skeleton(template, rig_joints(template), mpfb.load_skin_weights())
+    stored = skeleton_for(template)
+    assert (built.regressor != stored.regressor).nnz == 0
+    np.testing.assert_array_equal(built.template_joints, stored.template_joints)
