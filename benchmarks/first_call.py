@@ -16,7 +16,9 @@ the other benchmarks time warm programs only. Each case here starts a new interp
 - ``springjax fit`` with three targets, wall time of the whole command, with those caches: a
   set never used before, then the same set again;
 - ``springjax demo`` run twice with one compile cache: the second is the warm figure;
-- the first ``measure`` of the tape set, and the first ``register`` of a simulated scan.
+- the first ``measure`` of the tape set and the first ``register`` of a simulated scan, each
+  new to those caches, then again in a new process (the program store and the compilation
+  cache hold them by then).
 
 The figures are printed against the targets of the time-to-first-result issue: each first fit
 ≤ 2 s, ``springjax fit`` ≤ 6 s never used / ≤ 3 s used before, ``springjax demo`` warm ≤ 8 s.
@@ -134,7 +136,6 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--skip-register", action="store_true", help="leave out the first register (about a minute)")
     args = ap.parse_args()
-    no_cache = {"SPRINGJAX_COMPILE_CACHE": "0", "JAX_COMPILATION_CACHE_DIR": ""}
     results: dict = {}
 
     # Build or load the default model once, outside the timed processes.
@@ -183,16 +184,23 @@ def main() -> None:
         print(f"springjax demo, first                    {cold:6.2f} s")
         print(f"springjax demo, warm                     {verdict(warm, 8.0)}")
 
-    m = child(_MEASURE, no_cache)
-    results["measure"] = m
-    print(
-        f"first measure (all measurements)         {m['first_measure']:6.2f} s; warm {m['warm_measure'] * 1000:.1f} ms "
-        f"({m['first_measure'] / m['warm_measure']:.0f}× the warm call)"
-    )
-    if not args.skip_register:
-        r = child(_REGISTER, no_cache)
-        results["register"] = r
-        print(f"first register of a simulated scan       {r['first_register']:6.2f} s (success {r['success']})")
+        # A name set, and a register, new to these caches; then each again in a new process.
+        for when in ("first", "again"):
+            m = child(_MEASURE, cache)
+            results[f"measure_{when}"] = m
+            print(
+                f"{when} measure (all measurements)".ljust(41)
+                + f"{m['first_measure']:6.2f} s; warm {m['warm_measure'] * 1000:.1f} ms "
+                f"({m['first_measure'] / m['warm_measure']:.0f}× the warm call)"
+            )
+        if not args.skip_register:
+            for when in ("first", "again"):
+                r = child(_REGISTER, cache)
+                results[f"register_{when}"] = r
+                print(
+                    f"{when} register of a simulated scan".ljust(41)
+                    + f"{r['first_register']:6.2f} s (success {r['success']})"
+                )
 
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
