@@ -17,6 +17,7 @@ warning; the others are unaffected.
 """
 
 import dataclasses
+import functools
 import threading
 import warnings
 from collections.abc import Callable, Sequence
@@ -161,9 +162,11 @@ def restricted_evaluator(
 MEASURE_CHUNK = 64
 
 
-@jax.jit
-def _columns(vals: jax.Array) -> tuple[jax.Array, ...]:
-    """The last axis of ``vals`` as separate arrays, in one dispatch (not one slice per name)."""
+@functools.partial(jax.jit, static_argnums=1)
+def _columns(vals: jax.Array, lead: tuple[int, ...]) -> tuple[jax.Array, ...]:
+    """The last axis of ``vals`` (N, K) as K separate arrays of shape ``lead``, in one dispatch
+    (not one reshape and one slice per name)."""
+    vals = vals.reshape(*lead, vals.shape[-1])
     return tuple(vals[..., i] for i in range(vals.shape[-1]))
 
 
@@ -171,7 +174,7 @@ def _in_chunks(fn, flat: jax.Array, density: jax.Array) -> jax.Array:
     """``fn(flat, density)`` in chunks of :data:`MEASURE_CHUNK` bodies, the last one padded
     with copies of its last body to a power of two; on one thread per core (concrete arrays)."""
     n = flat.shape[0]
-    if n == 0:
+    if n == 0 or (n <= MEASURE_CHUNK and n & (n - 1) == 0):  # one chunk, no padding: no slicing
         return fn(flat, density)
 
     def run(call):
@@ -253,6 +256,18 @@ class Measurer:
             self._ones[mode] = evaluator(self.names, _plan(self.template).with_mode(mode))
         return self._ones[mode]
 
+    def _density(self, density, dtype) -> jax.Array:
+        """``density`` as a ``dtype`` scalar, the last one kept: a fresh device scalar per call
+        was a tenth of a single body's measuring."""
+        if isinstance(density, jax.core.Tracer):
+            return jnp.asarray(density, dtype=dtype)
+        key = (float(density), np.dtype(dtype).name)
+        last: tuple = getattr(self, "_last_density", (None, None))  # one read: other threads call too
+        if last[0] != key:
+            last = (key, jnp.asarray(density, dtype=dtype))
+            self._last_density = last
+        return last[1]
+
     def _program(self, mode: str) -> "_StoredProgram":
         if mode not in self._programs:
 
@@ -294,10 +309,12 @@ class Measurer:
         validate.bodies(vertices, t)
         if not isinstance(density, jax.core.Tracer):
             validate.number(density, "density", low=100, high=5000, hint=" (kg/m³; a body is about 1000)")
+        lead = tuple(np.shape(vertices)[:-2])
+        if isinstance(vertices, np.ndarray):  # reshaped on the host: one transfer, no reshape op
+            vertices = vertices.reshape(-1, t.n_vertices, 3)
         v = jnp.asarray(vertices)
-        d = jnp.asarray(density, dtype=v.dtype)
-        lead = v.shape[:-2]
-        flat = v.reshape(-1, t.n_vertices, 3)
+        d = self._density(density, v.dtype)
+        flat = v if v.ndim == 3 else v.reshape(-1, t.n_vertices, 3)
         if isinstance(flat, jax.core.Tracer) or isinstance(d, jax.core.Tracer):
             both = self.one("both")
             vals = jax.vmap(lambda x: both(x, d))(flat) if flat.shape[0] != 1 else both(flat[0], d)[None]
@@ -309,7 +326,7 @@ class Measurer:
         if len(redo):  # a plane crossed more edges than the fast program holds
             vals = vals.at[redo].set(_in_chunks(self._program("wide"), flat[redo], d))
             host = np.asarray(vals)
-        out = Measurements(zip(self.names, _columns(vals.reshape(*lead, len(self.names))), strict=True))
+        out = Measurements(zip(self.names, _columns(vals, lead), strict=True))
         nan = np.isnan(host)
         if nan.any():
             for i in np.flatnonzero(nan.any(axis=0)):
