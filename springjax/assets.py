@@ -219,7 +219,7 @@ def _extract(wheel: Path, target: Path) -> None:
 
 
 # Parsed manifests by path, with the (mtime, size) they were read at: every data file read
-# checks its hash against the manifest, and parsing its JSON each time cost a process ~0.1 s.
+# checks its hash against the manifest, which need not be parsed again each time.
 _MANIFESTS: dict[Path, tuple[tuple[int, int], dict]] = {}
 
 

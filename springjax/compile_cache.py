@@ -72,7 +72,7 @@ def use_compile_cache() -> Path | None:
     jax.config.update("jax_compilation_cache_dir", str(folder))
     # Keep every program, not only those that took a second to compile: a command's dozens of
     # small ones (each eager operation is one) otherwise compile anew in every process, and
-    # loading one is several times quicker than compiling it.
+    # loading one is quicker than compiling it.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return folder
 

@@ -47,8 +47,8 @@ from jaxtyping import Array, Float, Int
 from ._typing import AnyArray
 from .template import Template
 
-if TYPE_CHECKING:  # imported where used: jax.experimental.sparse and SciPy's sparse solvers take
-    # a third of a second, and generating, measuring and fitting never need them
+if TYPE_CHECKING:  # imported where used: jax.experimental.sparse and SciPy's sparse solvers are
+    # slow to import, and generating, measuring and fitting never need them
     from jax.experimental import sparse as jsparse
 
 __all__ = [

@@ -257,8 +257,8 @@ class Measurer:
         return self._ones[mode]
 
     def _density(self, density, dtype) -> jax.Array:
-        """``density`` as a ``dtype`` scalar, the last one kept: a fresh device scalar per call
-        was a tenth of a single body's measuring."""
+        """``density`` as a ``dtype`` scalar, the last one kept: a fresh device scalar per call is
+        a transfer and a dispatch that repeated calls with one density do not need."""
         if isinstance(density, jax.core.Tracer):
             return jnp.asarray(density, dtype=dtype)
         key = (float(density), np.dtype(dtype).name)

@@ -1,9 +1,10 @@
 """Mesh files: write bodies as OBJ or PLY, atomically (:func:`springjax.store.atomic_write_bytes`).
 
 Both formats are written here with NumPy, not through trimesh: a command that writes one mesh
-(``springjax fit``) then never imports trimesh and SciPy, which is most of a second of its
-start-up. The files are the plain forms every reader takes: OBJ ``v``/``f`` lines (1-based
-indices), and binary little-endian PLY with ``double`` positions and an ``int`` index list.
+(``springjax fit``) then never imports trimesh and the SciPy modules it pulls in, the largest
+part of such a command's start-up after JAX itself. The files are the plain forms every
+reader takes: OBJ ``v``/``f`` lines (1-based indices), and binary little-endian PLY with
+``double`` positions and an ``int`` index list.
 """
 
 import os

@@ -176,7 +176,7 @@ _REGRESSOR_FORMAT = 1  # bump when _regressor or _nearest_uniform change
 def _stored_regressor(template: Template, parents: np.ndarray) -> sp.csr_matrix:
     """:func:`_regressor` for the default rig's joints (:func:`rig_joints`), kept in the cache
     folder: placing the rig parses the whole base mesh and each joint is a small bounded
-    least-squares problem, most of a second that every posing process would spend.
+    least-squares problem, work that every posing process would otherwise repeat.
 
     The key hashes what the weights derive from: the template's vertices and parts, the
     parents, and the rig and base-mesh files."""
