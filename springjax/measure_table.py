@@ -88,10 +88,12 @@ class Measurement:
         horizontal: for ``length``: measured in the floor plane (y dropped).
         last_fraction: for ``length``: only this fraction of the chain's last link counts.
         band: for sections, how far (m) from its plane on the template an edge may lie and
-            still be a candidate: 12 cm by default; 5 cm for the head, neck, forearm, elbow and
-            wrist, whose planes crossed template edges at most 1.5 cm from the template's plane
-            over 300 bodies 4 sd from the population's mean and 40 of its extremes (the torso's
-            and legs' up to 8.3 cm).
+            still be a candidate: 12 cm by default; 5 cm for the head, forearm, elbow and wrist,
+            whose planes crossed template edges at most 1.5 cm from the template's plane over
+            300 bodies 4 sd from the population's mean and 40 of its extremes (the torso's and
+            legs' up to 8.3 cm). The neck had 5 cm too, until the population recalibrated to
+            ANSUR II: on its heaviest bodies the mid-neck plane crosses neck edges farther out,
+            and 5 cm lost part of the section (a 638 mm girth for a 674 mm one).
         aliases: other names of the same quantity.
         binds: for the paper's semantic parameters, the rigid parts the parameter belongs to
             (its geodesic mask φ, paper §IV-B); ``()`` for the rest.
@@ -236,7 +238,7 @@ _SEMANTIC = [
     _m("neck_circumference", "circumference", ["neck"],
        "across the mid-neck: half-way suprasternale-chin (front) and cervicale-nuchale (back), level across "
        "(the paper's 'check')", landmarks=["suprasternale", "chin", "cervicale", "nuchale"],
-       plane=("front_back", 0.5), band=0.05, standard="ISO 8559-1 neck girth (mid-neck)",
+       plane=("front_back", 0.5), standard="ISO 8559-1 neck girth (mid-neck)",
        aliases=["check_circumference", "neck_girth", "neck", "neck_girth_tape"], binds=["neck"]),
     _m("shoulder_breadth", "length", ["upper_torso"], "acromion to acromion, straight (biacromial)",
        landmarks=["acromion_l", "acromion_r"], standard="ISO 7250-1 biacromial breadth",

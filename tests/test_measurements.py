@@ -12,7 +12,7 @@ from springjax import measure_plan as plan
 from springjax import measurements as M
 from springjax import sections as S
 from springjax._reference import reference_section
-from springjax.population import sample_population
+from springjax.population import WEIGHT_MAX, SamplerSettings, sample_population
 
 TOL_ANALYTIC = 5e-4  # 0.5 mm, the issue's bound for analytic shapes
 TOL_REFERENCE = 1e-3  # 1 mm against the trimesh/ConvexHull reference
@@ -379,3 +379,11 @@ def test_a_new_measurer_loads_its_program_from_the_store(bodies, tmp_path, monke
     assert not second._ones  # loaded from the store, not traced
     for n in names:
         np.testing.assert_array_equal(np.asarray(again[n]), np.asarray(first[n]))
+
+
+def test_the_neck_girth_of_the_heaviest_bodies_is_the_whole_section(template):
+    """On the population's heaviest bodies the mid-neck plane crosses neck edges far from the
+    template's plane; every one of them is a candidate, so the girth is the reference's."""
+    heavy = sample_population(1, seed=7, settings=SamplerSettings(weight=(WEIGHT_MAX, 0.01))).vertices[0]
+    got = float(M.Measurer(template, ["neck_circumference"])(heavy)["neck_circumference"])
+    assert got == pytest.approx(reference_section(heavy, "neck_circumference", template)[0], abs=5e-4)
