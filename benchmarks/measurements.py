@@ -7,9 +7,10 @@ Run: python benchmarks/measurements.py [--n 100] [--outside 20] [--robust 1000] 
    (the sampler's extremes: heaviest, thinnest, tallest, shortest): every girth, breadth and depth
    against the trimesh slice + SciPy ``ConvexHull`` reference (target ≤ 0.5 mm), every tape along
    the skin against the same reference for tapes (``springjax._reference.reference_tape``), and
-   each tape link whose skin is convex (the section under it is its own hull and has no gap,
-   within 1%; not the neck base, which a tape follows at a level) against libigl's exact
-   geodesic between its ends, on the first 30 bodies of each set (target ≤ 1%).
+   each tape link whose skin is convex (the whole mesh's section in the tape's plane joins its
+   ends on the bulge side and is at most 1% longer than the tape: the tape bridges no hollow or
+   gap; not the neck base, which a tape follows at a level, nor a wide tape) against libigl's
+   exact geodesic between its ends, on the first 30 bodies of each set (target ≤ 1%).
 2. **Defined everywhere**: undefined measurements on ``robust`` bodies of the default model 4 sd
    (Mahalanobis) from its population's mean, in random directions (target 0).
 3. **Speed** of the full set, float32, on this machine's cores: one body; ``speed`` bodies
@@ -29,6 +30,9 @@ import jax.numpy as jnp
 import numpy as np
 import trimesh
 from _timing import warm_time
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.spatial import cKDTree
 
 import springjax as sj
 from springjax import measure_plan as plan
@@ -59,50 +63,59 @@ def _reference_all(v, t):
     return out
 
 
+def _skin_path(whole, a, b, nrm, e2):
+    """Length of the section of the whole mesh by the plane (a, nrm) from a to b along the skin,
+    on the bulge side (e₂ > 0): the shortest chain of slice segments joining them, or ∞ where
+    the section does not join them there (a gap, or a detour round the other side)."""
+    seg = trimesh.intersections.mesh_plane(whole, nrm, a)  # (S, 2, 3)
+    seg = seg[((seg.mean(axis=1) - a) @ e2) > 0]
+    if not len(seg):
+        return np.inf
+    pts = seg.reshape(-1, 3)
+    # A point where two faces meet is computed by both: merge within 1e-7 m.
+    pairs = cKDTree(pts).query_pairs(1e-7, output_type="ndarray")
+    same = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(pts), len(pts)))
+    n, node = connected_components(same, directed=False)
+    length = np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1)
+    graph = coo_matrix((length, (node[0::2], node[1::2])), shape=(n, n)).tocsr()
+    ends = [node[int(np.argmin(np.linalg.norm(pts - x, axis=1)))] for x in (a, b)]
+    if max(np.linalg.norm(pts - x, axis=1).min() for x in (a, b)) > 1e-6:
+        return np.inf
+    return float(dijkstra(graph, directed=False, indices=ends[0])[ends[1]])
+
+
 def _convex_links(v, t, c):
     """(name, link, tape, geodesic) for each tape link whose skin is convex on this body."""
     rows = []
     vj = jnp.asarray(v)
+    whole = trimesh.Trimesh(v, t.faces, process=False)
     for n in TAPES:
         m = MEASUREMENTS[n]
-        faces = t.faces[np.isin(t.face_parts, [t.part_index(p) for p in m.parts])]
-        sub = trimesh.Trimesh(v, faces, process=False)
         pos = {k: v[t.landmarks[k]] for k in m.landmarks}
         for link in plan.links(m):
-            key = plan.link_key(m, link)
             bulge = plan._bulge(np, m, link, pos, lambda k: plan._ring_normal(np, v, c.ring_faces[k]))
             a, b = pos[link[0]], pos[link[1]]
-            tape = float(
-                hull_arc(
-                    vj[c.link_verts[key]], c.link_edges[key], vj[t.landmarks[link[0]]], vj[t.landmarks[link[1]]],
-                    jnp.asarray(bulge), plan.tape_offsets(m),
-                )
-            )  # fmt: skip
-            # The raw section under the tape (the path's own plane): convex if it is no longer
-            # than the tape.
+            fan = []  # one plane, or a taut link's fan of them: (arc, bulge) each
+            for key in plan.link_rows(m, link):
+                turned = plan.turned(np, bulge, a, b, plan.row_turn(key))
+                arc = hull_arc(
+                    vj[c.link_verts[key]], c.link_edges[key], jnp.asarray(a), jnp.asarray(b), jnp.asarray(turned),
+                    plan.tape_offsets(m),
+                )  # fmt: skip
+                fan.append((float(arc), turned))
+            tape = float(plan.shortest(np, [f[0] for f in fan]))
+            least, bulge = min(fan, key=lambda f: f[0])  # the convexity test: in the least arc's plane
+            # The skin under the tape (the whole mesh's section in the least arc's plane, from
+            # end to end): convex where the tape lies on it, i.e. it is no longer than the tape.
             chord = b - a
-            e1 = chord / np.linalg.norm(chord)
             nrm = np.cross(chord, bulge)
             nrm /= np.linalg.norm(nrm)
-            e2 = np.cross(nrm, e1)
-            seg = trimesh.intersections.mesh_plane(sub, nrm, a) - a
-            q = np.stack([seg @ e1, seg @ e2], axis=-1)  # (S, 2 ends, 2)
-            length = np.linalg.norm(chord)
-            # Each slice segment clipped to 0 <= q1 <= |c|, counted where it is on the bulge side.
-            q0, q1 = q[:, 0], q[:, 1]
-            dq = q1[:, 0] - q0[:, 0]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ta, tb = (0 - q0[:, 0]) / dq, (length - q0[:, 0]) / dq
-            lo = np.where(dq == 0, 0.0, np.clip(np.minimum(ta, tb), 0, 1))
-            hi = np.where(dq == 0, 1.0, np.clip(np.maximum(ta, tb), 0, 1))
-            inside_q1 = (dq != 0) | ((q0[:, 0] >= 0) & (q0[:, 0] <= length))
-            mid = q0 + (0.5 * (lo + hi))[:, None] * (q1 - q0)
-            keep = inside_q1 & (hi > lo) & (mid[:, 1] > 0)
-            raw = float((np.linalg.norm(q1 - q0, axis=1) * (hi - lo))[keep].sum())
-            # A tape held at a level round the neck (not free to slide), a wide tape, and a
-            # section with gaps or hollows under the tape (raw length off the tape's) are not
-            # geodesics.
-            if m.closed or m.bridge or abs(raw / tape - 1) > 0.01:
+            e2 = np.cross(nrm, chord / np.linalg.norm(chord))
+            skin = _skin_path(whole, a, b, nrm, e2)
+            # A tape held at a level round the neck (not free to slide), a wide tape, and a tape
+            # that bridges a hollow or a gap (the skin under it longer than it, or not joining
+            # its ends) are not geodesics.
+            if m.closed or m.bridge or not skin <= 1.01 * least:
                 continue
             geo = float(
                 igl.exact_geodesic(

@@ -15,7 +15,7 @@ from scipy.spatial import ConvexHull
 
 import springjax as sj
 from springjax._reference import reference_section, reference_tape
-from springjax.measure_plan import PLANE_OFFSET, planes
+from springjax.measure_plan import PLANE_OFFSET, links, planes
 from springjax.measurements import MEASUREMENTS, SEMANTIC_PARAMETERS, measure
 from springjax.render import render_views
 
@@ -30,6 +30,9 @@ def _rule(m) -> str:
         extra.append("bulging " + "/".join(dict.fromkeys(m.bulges)))
         if m.bridge:
             extra.append(f"tape {200 * m.bridge:.0f} cm wide")
+        if m.taut:
+            ends = [f"{a}→{b}" for i, (a, b, _) in enumerate(links(m)) if i in m.taut]
+            extra.append(f"taut over {', '.join(ends)}: the shortest of a fan of planes")
         if m.closed:
             extra.append("closed")
     return m.definition + (f" ({'; '.join(extra)})" if extra else "")

@@ -15,7 +15,18 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, cKDTree
 
-from .measure_plan import _bulge, _faces_round, _ring_normal, links, planes, tape_offsets
+from .measure_plan import (
+    _bulge,
+    _faces_round,
+    _ring_normal,
+    link_rows,
+    links,
+    planes,
+    row_turn,
+    shortest,
+    tape_offsets,
+    turned,
+)
 from .measure_table import MEASUREMENTS
 from .template import Template
 
@@ -70,7 +81,8 @@ def reference_tape(vertices: np.ndarray, name: str, template: Template) -> tuple
     """A tape length along the skin (a ``surface`` measurement) by slicing and ``ConvexHull``.
 
     Each link's plane (the same rule as :mod:`springjax.measure_plan`: through both ends,
-    holding the bulge direction) slices the parts with ``trimesh.intersections.mesh_plane`` (and
+    holding the bulge direction, and for a taut link each plane of its fan, the arc the fan's
+    :func:`~springjax.measure_plan.shortest`) slices the parts with ``trimesh.intersections.mesh_plane`` (and
     the parallel planes of the tape's width); the tape is the hull of the slice points on the
     bulge side of the chord, between its ends, less the chord.
 
@@ -89,32 +101,39 @@ def reference_tape(vertices: np.ndarray, name: str, template: Template) -> tuple
         bulge = _bulge(
             np, m, link, pos, lambda n: _ring_normal(np, v, _faces_round(template.faces, template.landmarks[n]))
         )
-        chord = b - a
-        length = float(np.linalg.norm(chord))
-        e1 = chord / length
-        n = np.cross(chord, bulge)
-        n /= np.linalg.norm(n)
-        e2 = np.cross(n, e1)
-        pts = [np.zeros((0, 3))]
-        for s in tape_offsets(m):
-            pts.append(trimesh.intersections.mesh_plane(sub, n, a + s * n).reshape(-1, 3))
-        p = np.concatenate(pts) - a
-        q = np.stack([p @ e1, p @ e2], axis=1)
-        q = q[(q[:, 0] >= 0) & (q[:, 0] <= length) & (q[:, 1] > 1e-9)]  # above round-off: a flat hull
-        q = np.concatenate([q, [[0.0, 0.0], [length, 0.0]]])
-        if len(q) < 3:  # a straight tape
-            total += length
-            paths.append(np.stack([a, b]))
-            continue
-        hull = ConvexHull(q)
-        total += float(hull.area) - length
-        # The tape is the hull's upper chain over the chord: a graph over q₁ from one end to the other.
-        top = [i for i in hull.vertices if i < len(q) - 2]
-        top.sort(key=lambda i: (q[i, 0], q[i, 1] if q[i, 0] < length / 2 else -q[i, 1]))
-        arc = [len(q) - 2, *top, len(q) - 1]
-        paths.append(a + q[arc, :1] * e1 + q[arc, 1:] * e2)
+        # A taut link: each plane of its fan, and the fan's shortest (the path drawn is the least arc's).
+        fan = [_slice_arc(sub, a, b, turned(np, bulge, a, b, row_turn(k)), tape_offsets(m)) for k in link_rows(m, link)]
+        total += float(shortest(np, [arc for arc, _ in fan]))
+        paths.append(min(fan, key=lambda x: x[0])[1])
     if m.to_floor:
         last = pos[m.landmarks[-1]]
         total += float(last[1] - v[:, 1].min())
         paths.append(np.stack([last, last * [1, 0, 1] + [0, v[:, 1].min(), 0]]))
     return total, paths
+
+
+def _slice_arc(
+    sub: trimesh.Trimesh, a: np.ndarray, b: np.ndarray, bulge: np.ndarray, offsets
+) -> tuple[float, np.ndarray]:
+    """One tape plane's arc from a to b by ``mesh_plane`` and ``ConvexHull``, and its polyline."""
+    chord = b - a
+    length = float(np.linalg.norm(chord))
+    e1 = chord / length
+    n = np.cross(chord, bulge)
+    n /= np.linalg.norm(n)
+    e2 = np.cross(n, e1)
+    pts = [np.zeros((0, 3))]
+    for s in offsets:
+        pts.append(trimesh.intersections.mesh_plane(sub, n, a + s * n).reshape(-1, 3))
+    p = np.concatenate(pts) - a
+    q = np.stack([p @ e1, p @ e2], axis=1)
+    q = q[(q[:, 0] >= 0) & (q[:, 0] <= length) & (q[:, 1] > 1e-9)]  # above round-off: a flat hull
+    q = np.concatenate([q, [[0.0, 0.0], [length, 0.0]]])
+    if len(q) < 3:  # a straight tape
+        return length, np.stack([a, b])
+    hull = ConvexHull(q)
+    # The tape is the hull's upper chain over the chord: a graph over q₁ from one end to the other.
+    top = [i for i in hull.vertices if i < len(q) - 2]
+    top.sort(key=lambda i: (q[i, 0], q[i, 1] if q[i, 0] < length / 2 else -q[i, 1]))
+    arc = [len(q) - 2, *top, len(q) - 1]
+    return float(hull.area) - length, a + q[arc, :1] * e1 + q[arc, 1:] * e2

@@ -34,7 +34,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from .measure_eval import _Class, _link_class, _pad, _partition, _section_class
-from .measure_plan import Plan, _bulge, _ring_normal, link_key, links, planes, section_key, tape_offsets
+from .measure_plan import (
+    Plan,
+    _bulge,
+    _ring_normal,
+    link_rows,
+    links,
+    planes,
+    row_turn,
+    section_key,
+    shortest,
+    tape_offsets,
+    turned,
+)
 from .measure_table import MEASUREMENTS, resolve_names
 
 __all__ = ["FIT_CLASS_COST", "Loops", "looped"]
@@ -103,12 +115,14 @@ class Loops:
         self.link_of: dict[tuple, tuple] = {}
         for n in self.surfaces:
             for link in links(ms[n]):
-                self.link_of.setdefault(link_key(ms[n], link), (ms[n], link))
-        self.links = list(self.link_of)
-        self._users: dict[tuple, list[str]] = {k: [] for k in self.links}  # the surfaces each link is part of
+                for key in link_rows(ms[n], link):
+                    self.link_of.setdefault(key, (ms[n], link))
+        self.links = list(self.link_of)  # a row per plane of each link (a taut link has a fan of them)
+        self._users: dict[tuple, list[str]] = {k: [] for k in self.links}  # the surfaces each row is part of
         for n in self.surfaces:
             for link in links(ms[n]):
-                self._users[link_key(ms[n], link)].append(n)
+                for key in link_rows(ms[n], link):
+                    self._users[key].append(n)
 
         # The bank: each section's and each link's vertices once, one after the other.
         runs: list[np.ndarray] = []
@@ -185,10 +199,11 @@ class Loops:
         def plane(p, m):
             return jnp.stack([jnp.stack(q) for q in planes([pos(p, lm) for lm in m.landmarks], m, jnp)])
 
-        def ends(p, m, link):
+        def ends(p, m, link, turn):
             at = {lm: pos(p, lm) for lm in m.landmarks}
             bulge = _bulge(jnp, m, link, at, lambda n: _ring_normal(jnp, p, self._rings[n]))
-            return jnp.stack([at[link[0]], at[link[1]], bulge])
+            a, b = at[link[0]], at[link[1]]
+            return jnp.stack([a, b, turned(jnp, bulge, a, b, turn)])
 
         def extra(p, m):
             floor = jnp.min(p[self._floor, 1])
@@ -197,7 +212,7 @@ class Loops:
         out: list[tuple[str, Callable[[jax.Array], jax.Array], list[str]]]
         out = [(f"plane/{n}", functools.partial(plane, m=self._ms[n]), [n]) for n in self.sections]
         out += [
-            (f"ends/{i}", functools.partial(ends, m=m, link=lk), self._users[k])
+            (f"ends/{i}", functools.partial(ends, m=m, link=lk, turn=row_turn(k)), self._users[k])
             for i, (k, (m, lk)) in enumerate(self.link_of.items())
         ]
         out += [(f"extra/{n}", functools.partial(extra, m=self._ms[n]), [n]) for n in self.surfaces]
@@ -323,8 +338,17 @@ class Loops:
             )
             vals, grads = differentiated(loop, where, arc, row_on)
             arcs.update({k: (vals[j], grads[j]) for j, k in enumerate(keys)})
+
+        def fan(rows):
+            """A link's arc and its gradient: its one row's, or the :func:`shortest` of a taut link's fan."""
+            if len(rows) == 1:
+                return arcs[rows[0]]
+            f = jnp.stack([arcs[r][0] for r in rows])
+            value, weights = jax.value_and_grad(lambda f: shortest(jnp, list(f)))(f)
+            return value, weights @ jnp.stack([arcs[r][1] for r in rows])
+
         for i, n in enumerate(self.surfaces):
-            parts = [arcs[link_key(self._ms[n], link)] for link in links(self._ms[n])]
+            parts = [fan(link_rows(self._ms[n], link)) for link in links(self._ms[n])]
             values[n] = (sum(a[0] for a in parts) + placed["extra"][i], sum(a[1] for a in parts) + jac["extra"][i])
         vals = jnp.stack([values[n][0] for n in self.names])
         grads = jnp.stack([values[n][1] for n in self.names])

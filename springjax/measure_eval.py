@@ -24,7 +24,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .measure_plan import Plan, _bulge, _level, _ring_normal, link_key, links, planes, section_key, tape_offsets
+from .measure_plan import (
+    Plan,
+    _bulge,
+    _level,
+    _ring_normal,
+    link_rows,
+    links,
+    planes,
+    row_turn,
+    section_key,
+    shortest,
+    tape_offsets,
+    turned,
+)
 from .measure_table import MEASUREMENTS, Measurement
 from .sections import (
     N_DIRECTIONS,
@@ -166,7 +179,8 @@ def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array],
             by_section.setdefault(section_key(m), m)
         if m.kind == "surface":
             for link in links(m):
-                by_link.setdefault(link_key(m, link), (m, link))
+                for key in link_rows(m, link):
+                    by_link.setdefault(key, (m, link))
     sweeps = [k for k, m in by_section.items() if m.sweep is not None]
     n_planes = {k: len(np.linspace(*by_section[k].sweep)) for k in sweeps}  # type: ignore[misc]
     picks = _classes(
@@ -224,7 +238,8 @@ def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array],
                 m, link = by_link[key]
                 pos = {n: v[c.landmark_index[n]] for n in m.landmarks}
                 bulge = _bulge(jnp, m, link, pos, lambda n: _ring_normal(jnp, v, c.ring_faces[n]))
-                ends.append((pos[link[0]], pos[link[1]], bulge))
+                a, b = pos[link[0]], pos[link[1]]
+                ends.append((a, b, turned(jnp, bulge, a, b, row_turn(key))))
             arc = _link_class(k, v, ends, tape_offsets(by_link[k.rows[0]][0]))
             arcs.update({key: arc[j] for j, key in enumerate(k.rows)})
         return jnp.stack([_evaluate_one(v, m, c, density, floor, sections, arcs) for m in ms])
@@ -245,7 +260,7 @@ def _evaluate_one(v, m: Measurement, c: Plan, density, floor, sections: dict, ar
         return {"circumference": per, "breadth": breadth, "depth": depth}[m.kind]
     pts = [v[c.landmark_index[n]] for n in m.landmarks]
     if m.kind == "surface":
-        total = sum(arcs[link_key(m, link)] for link in links(m))
+        total = sum(shortest(jnp, [arcs[k] for k in link_rows(m, link)]) for link in links(m))
         return total + (pts[-1][1] - floor if m.to_floor else 0.0)
     if m.kind == "height":
         if m.plane is not None:

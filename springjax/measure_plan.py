@@ -14,7 +14,8 @@ evaluates one body by it, calling the pure geometry of :mod:`springjax.sections`
   back to l₀ where ``closed``), plus y(l_last) − y_floor where ``to_floor``. A link bulges to a
   body axis, to the sum of the unit surface normals at its ends n̂(l_i) + n̂(l_{i+1}) (each the
   area-weighted normal of the vertex's faces), or level away from the centroid of the path's
-  landmarks;
+  landmarks. A ``taut`` link is read in each plane of a fan turned about its chord
+  (:func:`turned`, by :data:`TAUT_TURNS`), and its arc is the fan's :func:`shortest`;
 * **circumference / breadth / depth**: :func:`~springjax.sections.section_extents` of the plane;
   an extremum girth sections every plane of its sweep without derivatives, picks the largest (or
   smallest) by Cauchy's estimate P ≈ (2π/K) Σ_k h(θ_k), and sections that plane again with them;
@@ -37,7 +38,7 @@ from .measure_table import BULGES, MEASUREMENTS, Measurement, resolve_names
 from .sections import MAX_CROSSINGS, edge_neighbours
 from .template import Template
 
-__all__ = ["PLANE_OFFSET", "SECTION_BAND", "Plan", "planes", "restricted_plan"]
+__all__ = ["PLANE_OFFSET", "SECTION_BAND", "TAUT_TURNS", "Plan", "planes", "restricted_plan", "shortest", "turned"]
 
 PLANE_OFFSET = 5e-4
 # Candidate edges of a tape link are those of its parts within this distance of its plane(s) on
@@ -49,6 +50,11 @@ SECTION_BAND = 0.12
 RESTRICTED_WIDE_SLOTS = 256
 # A tape link's candidates: also within this distance of the strip between its ends.
 LINK_MARGIN = 0.06
+# The turns (degrees, about the chord, from the bulge's plane) of a taut link's fan of planes. On
+# the sampler's 20 extreme bodies the shortest cervicale-acromion arc lay 10-20° from the bulge's
+# plane on most, and 50° on the heaviest (there the bulge's own plane read 8.6% long); the fan
+# holds the bulge's own plane, so a taut link never reads longer than it did without one.
+TAUT_TURNS = (-20.0, 0.0, 20.0, 40.0, 60.0)
 
 
 def section_key(m: Measurement) -> tuple:
@@ -69,6 +75,60 @@ def tape_offsets(m: Measurement) -> tuple[float, ...]:
 
 def link_key(m: Measurement, link: tuple[str, str, str]) -> tuple:
     return (m.parts, *link, m.bridge, m.landmarks if link[2] == "outward" else ())
+
+
+def link_rows(m: Measurement, link: tuple[str, str, str]) -> list[tuple]:
+    """The keys of the planes a link is read in: its :func:`link_key`, or one per turn of a taut link's fan."""
+    key = link_key(m, link)
+    if links(m).index(link) not in m.taut:
+        return [key]
+    return [(*key, "turned", t) for t in TAUT_TURNS]
+
+
+def row_turn(key: tuple) -> float:
+    """The turn (degrees) of a :func:`link_rows` key's plane from its bulge's plane."""
+    return float(key[-1]) if len(key) > 2 and key[-2] == "turned" else 0.0
+
+
+def turned(xp, bulge, start, end, degrees: float):
+    """The bulge direction turned by ``degrees`` about the chord c = end − start.
+
+    With ĉ = c/|c|, g the unit part of ``bulge`` across the chord, g = (b − ĉ⟨ĉ, b⟩)/‖·‖, and
+    h = ĉ × g, the plane that holds the chord and cos θ·g + sin θ·h is the bulge's plane turned
+    by θ about the chord. θ = 0 returns ``bulge`` itself.
+    """
+    if degrees == 0.0:
+        return bulge
+    c = end - start
+    c = c / xp.linalg.norm(c)
+    g = bulge - c * xp.sum(c * bulge)
+    g = g / xp.linalg.norm(g)
+    theta = np.radians(degrees)
+    return float(np.cos(theta)) * g + float(np.sin(theta)) * xp.cross(c, g)
+
+
+def shortest(xp, arcs):
+    """A taut link's arc: the least of its fan's arcs f_k, refined by the parabola through the
+    least and its two neighbours (equal turns apart),
+
+        L = f₀ − (f₊ − f₋)² / (8 (f₊ + f₋ − 2 f₀)),
+
+    the parabola's lowest value; at the fan's ends, or on a flat triple, the least arc itself.
+    With f₀ ≤ f₋, f₊ the correction is at most (f₊ + f₋ − 2 f₀)/8, so L stays within the
+    triple's spread. A tape pulled taut over a convex stretch of skin slides to its shortest
+    path: the arc of the plane nearest to it. A NaN arc (a plane that crossed more edges than
+    its slots) gives NaN. One arc is returned as it is.
+    """
+    if len(arcs) == 1:
+        return arcs[0]
+    f = xp.stack(arcs)
+    i = xp.argmin(f)
+    j = xp.clip(i, 1, len(arcs) - 2)
+    lo, mid, hi = f[j - 1], f[j], f[j + 1]
+    spread = hi + lo - 2.0 * mid
+    inner = (i == j) & (spread > 0)
+    correction = (hi - lo) ** 2 / (8.0 * xp.where(inner, spread, 1.0))
+    return f[i] - xp.where(inner, correction, 0.0)
 
 
 def planes(lm: list, m: Measurement, xp) -> list[tuple]:
@@ -137,7 +197,7 @@ class Plan:
         section_verts: per :func:`section_key`, the vertices of the candidate edges of its planes;
             section_edges: those edges, as indices into ``section_verts`` (a section reads
             ``vertices[section_verts]`` only).
-        link_verts, link_edges: the same per :func:`link_key`, for a tape link.
+        link_verts, link_edges: the same per plane of a tape link (:func:`link_rows`).
         ring_faces: landmark → the (k, 3) faces round it (for links that bulge along normals).
         faces: the faces (for the volume); empty where the subset lacks them. Faces 2q and
             2q + 1 that split one quad (a, b, c, d) as (a, b, c), (a, c, d) are kept as that
@@ -203,10 +263,12 @@ class Plan:
                 for n in m.landmarks:
                     rings.setdefault(n, _faces_round(faces, template.landmarks[n]))
                 for link in links(m):
-                    key = link_key(m, link)
-                    if key not in link_edges:
-                        bulge = _bulge(np, m, link, pos, lambda n: _ring_normal(np, v, rings[n]))
+                    for key in link_rows(m, link):
+                        if key in link_edges:
+                            continue
                         a, b = pos[link[0]], pos[link[1]]
+                        bulge = _bulge(np, m, link, pos, lambda n: _ring_normal(np, v, rings[n]))
+                        bulge = turned(np, bulge, a, b, row_turn(key))
                         link_edges[key], most = _link_candidates(v, mesh.edges(f), a, b, bulge, tape_offsets(m))
                         slots[key] = _capacity(most, len(link_edges[key]))
         section_verts, edges = _localise(edges)
@@ -311,7 +373,7 @@ def restricted_plan(names: Sequence[str], plan: Plan, n_vertices: int, floor_ver
     ms = [MEASUREMENTS[n] for n in resolve_names(list(names))]
     floor_vertices = np.asarray(floor_vertices, dtype=np.int64)
     section_keys = [section_key(m) for m in ms if m.section_like]
-    link_keys = [link_key(m, k) for m in ms if m.kind == "surface" for k in links(m)]
+    link_keys = [r for m in ms if m.kind == "surface" for k in links(m) for r in link_rows(m, k)]
     normals = {n for m in ms if m.kind == "surface" for a, b, k in links(m) if k == "normal" for n in (a, b)}
     if any(m.kind == "weight" for m in ms):
         index = np.arange(n_vertices)

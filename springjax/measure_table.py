@@ -83,6 +83,13 @@ class Measurement:
             in the two planes this far either side of the path's plane, so it spans a narrow
             groove along the path (on a surface convex across the path it reads low by about
             bridge²/2R, R the radius across: 0.75 mm for 1.5 cm on a 15 cm back).
+        taut: for ``surface``: the links (by position) a tape pulled taut slides along: over a
+            rounded shoulder the tape does not stay in the plane of its ``bulges`` direction but
+            slides to its shortest path, so the link is read in a fan of planes turned about
+            its chord by :data:`~springjax.measure_plan.TAUT_TURNS` and takes the shortest
+            (:func:`~springjax.measure_plan.shortest`). On the heaviest bodies the cervicale to
+            acromion plane by its bulge alone read 8.6% over the exact geodesic; the fan's
+            shortest is within 1% on all 20 of the sampler's extremes.
         to_floor: for ``surface``: add the vertical drop from the last landmark to the floor.
         closed: for ``surface``: the path returns to its first landmark (a girth by landmarks).
         horizontal: for ``length``: measured in the floor plane (y dropped).
@@ -112,6 +119,7 @@ class Measurement:
     pieces: str = "all"
     bulges: tuple[str, ...] = ()
     bridge: float = 0.0
+    taut: tuple[int, ...] = ()
     to_floor: bool = False
     closed: bool = False
     horizontal: bool = False
@@ -147,6 +155,10 @@ class Measurement:
             unknown = [b for b in self.bulges if b not in BULGES]
             if unknown:
                 return f"unknown bulges {unknown}; known: {list(BULGES)}"
+            if any(not 0 <= i < links for i in self.taut) or len(set(self.taut)) != len(self.taut):
+                return f"taut names links by position (0 to {links - 1}), each once, not {self.taut}"
+            if self.taut and (self.bridge or self.closed):
+                return "a taut link slides to its shortest path: not on a wide (bridged) or closed tape"
         return ""
 
     @property
@@ -302,7 +314,7 @@ _TAPE = [
        aliases=["mid_thigh_girth", "mid_thigh"]),
     # Lengths along the skin.
     _m("shoulder_length", "surface", _ARM_PARTS, "side neck point to acromion over the shoulder",
-       landmarks=["side_neck_point_l", "acromion_l"], bulges=["up"], standard="ISO 8559-1 shoulder length"),
+       landmarks=["side_neck_point_l", "acromion_l"], bulges=["up"], taut=[0], standard="ISO 8559-1 shoulder length"),
     _m("across_back_width", "surface", ["upper_torso"],
        "over the back between the posterior armpit folds", landmarks=["back_armpit_fold_l", "back_armpit_fold_r"],
        bulges=["back"], standard="ISO 8559-1 back width (across back)", aliases=["across_back", "back_width"]),
@@ -312,11 +324,11 @@ _TAPE = [
        aliases=["sleeve_length", "sleeve_outseam", "shoulder_elbow_wrist"]),
     _m("side_neck_to_wrist_length", "surface", _ARM_PARTS,
        "side neck point over the acromion and the elbow to the wrist, along the skin",
-       landmarks=["side_neck_point_l", *_ARM], bulges=["up", "normal", "normal"],
+       landmarks=["side_neck_point_l", *_ARM], bulges=["up", "normal", "normal"], taut=[0],
        standard="ISO 8559-1 neck shoulder elbow wrist length", aliases=["neck_shoulder_elbow_wrist_length"]),
     _m("cervicale_to_wrist_length", "surface", _ARM_PARTS,
        "cervicale over the shoulder (acromion) and the elbow to the wrist, along the skin",
-       landmarks=["cervicale", *_ARM], bulges=["up_back", "normal", "normal"],
+       landmarks=["cervicale", *_ARM], bulges=["up_back", "normal", "normal"], taut=[0],
        standard="ISO 8559-1 cervicale to wrist length", aliases=["back_neck_to_wrist", "spine_to_wrist_length"]),
     _m("shoulder_to_mid_hand", "length", ("upper_arm_l", "forearm_l", "hand_l"),
        "acromion - radiale - stylion, then half-way stylion-dactylion, straight segments",

@@ -31,6 +31,7 @@ from . import compile_cache, validate
 from ._limits import SETUPS
 from ._threads import run_calls
 from ._typing import AnyArray
+from .errors import InputError
 from .measure_eval import evaluator
 from .measure_plan import PLANE_OFFSET, RESTRICTED_WIDE_SLOTS, Plan, planes, restricted_plan
 from .measure_table import (
@@ -238,6 +239,11 @@ class Measurer:
     """
 
     def __init__(self, template: Template | None = None, names: str | Sequence[str] | None = None):
+        if template is not None and not isinstance(template, Template):
+            raise InputError(
+                f"Measurer's first argument is the template, not {type(template).__name__}: "
+                "give the names as the second argument or by keyword, e.g. Measurer(names=['stature', 'waist'])"
+            )
         self.template = template or load_template()
         self.names = resolve_names(names)
         # The fast program handles as many crossings per plane as a body 4 sd from the

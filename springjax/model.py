@@ -49,7 +49,8 @@ __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_mo
 # girth below the crotch and the ankle circumference the smallest above the malleolus (sweeps), so
 # the semantic parameters changed again.
 # 6: the population's measurement ranges, the hash covers the whole file. 7: the calibrated population.
-MODEL_FORMAT_VERSION = 7
+# 8: the tapes over the shoulder are taut (measure_table.Measurement.taut), so their ranges changed.
+MODEL_FORMAT_VERSION = 8
 
 # Bodies (an even subsample of the training set) whose measurements give the model's ranges.
 RANGE_BODIES = 600

@@ -131,7 +131,7 @@ def test_looped_sections_and_tapes_equal_each_measurements_own_gradient(model):
     # gradient must be what its own evaluator and one reverse pass give, masked or not, with
     # fast and with wide slots.
     names = ("chest_circumference", "hip_circumference", "hip_breadth", "stature")
-    names += ("arm_length", "total_crotch_length", "outside_leg_length")
+    names += ("arm_length", "total_crotch_length", "outside_leg_length", "cervicale_to_wrist_length")  # taut: a fan
     fitter = Fitter(model, ["stature"], n_residual=6)
     rng = np.random.default_rng(3)
     for mode in ("fast", "wide"):
@@ -140,7 +140,7 @@ def test_looped_sections_and_tapes_equal_each_measurements_own_gradient(model):
         data = fit_data(model, ev, fitter.settings)
         x = jnp.asarray(rng.normal(size=data.rows.shape[0]) * 0.5)
         vals, jac = jax.jit(lambda d, x, ev=ev: ev.values_and_jacobian(d, x, names))(data, x)
-        active = jnp.asarray([True, False, True, False, True, False, True])
+        active = jnp.asarray([True, False, True, False, True, False, True, True])
         masked = jax.jit(lambda d, x, a, ev=ev: ev.values_and_jacobian(d, x, names, a))(data, x, active)
         v = (np.asarray(data.offset) + np.asarray(x) @ np.asarray(data.rows)).reshape(-1, 3)
         full = measure(v - [0.0, v[model.template.floor_vertices, 1].min(), 0.0], names)
@@ -157,8 +157,9 @@ def test_looped_sections_and_tapes_equal_each_measurements_own_gradient(model):
             assert float(vals[i]) == pytest.approx(float(full[name]), abs=1e-9), (mode, name)
             np.testing.assert_allclose(np.asarray(jac[i]), np.asarray(grad), atol=1e-9, err_msg=f"{mode} {name}")
             on = bool(active[i])
-            assert float(masked[0][i]) == (float(vals[i]) if on else 0.0), (mode, name)
-            np.testing.assert_array_equal(np.asarray(masked[1][i]), np.asarray(jac[i]) * on)
+            # To round-off: XLA may fuse a taut link's fan differently in the masked program.
+            assert float(masked[0][i]) == pytest.approx(float(vals[i]) if on else 0.0, rel=1e-12, abs=0), (mode, name)
+            np.testing.assert_allclose(np.asarray(masked[1][i]), np.asarray(jac[i]) * on, rtol=1e-12, atol=1e-15)
 
 
 def test_default_solver_settles_in_few_steps_and_float32_uncertainty_matches(model):

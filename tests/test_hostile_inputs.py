@@ -29,6 +29,7 @@ from typer.testing import CliRunner
 import springjax as sj
 from springjax.cli import app
 from springjax.errors import DatasetError, InputError, ModelError
+from springjax.model import MODEL_FORMAT_VERSION
 from springjax.store import npz_bytes, read_npz
 
 runner = CliRunner()
@@ -211,6 +212,7 @@ def _rows() -> list[tuple[str, Callable[[World], Any], Raises | Gives | Exits]]:
         ("train: Z-up bodies", lambda w: sj.SpringModel.train(np.repeat(w.zup()[None], 12, axis=0)), Raises(InputError, r"\(body 0\) stands along \+z")),
         ("train: 5 bodies", lambda w: sj.SpringModel.train(np.repeat(w.body[None], 5, axis=0)), Raises(ValueError, "at least 10 bodies")),
         ("Measurer: unknown name", lambda w: sj.Measurer(w.t, ["statue"]), Raises(InputError, "Did you mean stature")),
+        ("Measurer: names where the template goes", lambda w: sj.Measurer(["stature"]), Raises(InputError, "first argument is the template, not list", arg="template")),
         ("Fitter: called with other targets", lambda w: sj.Fitter(w.model, ["stature"])({"waist": 0.8}), Raises(InputError, "this Fitter fits")),
         ("deformation_matrices: 5 vertices", lambda w: sj.deformation_matrices(w.t, w.body[:5]), Raises(ValueError, "13380, 3")),
         ("reconstruct: NaN matrices", lambda w: sj.reconstruct(w.t, np.full((w.t.n_faces, 3, 3), np.nan)), Raises(ValueError, "NaN")),
@@ -226,7 +228,7 @@ def _rows() -> list[tuple[str, Callable[[World], Any], Raises | Gives | Exits]]:
         ("SamplerSettings: sex misspelt", lambda w: sj.SamplerSettings(sex="other"), Raises(ValueError, "sex must be")),
         # ---- model and dataset files ----
         ("model: parameter names reordered", lambda w: sj.SpringModel.load(w.edited(w.model_file, meta=lambda m: m["parameter_names"].reverse())), Raises(ModelError, "does not match its recorded hash")),
-        ("model: version stored as a string", lambda w: sj.SpringModel.load(w.edited(w.model_file, meta=lambda m: m.update(version=str(m["version"])))), Raises(ModelError, r"version '7'; this springjax reads .* version 7")),
+        ("model: version stored as a string", lambda w: sj.SpringModel.load(w.edited(w.model_file, meta=lambda m: m.update(version=str(m["version"])))), Raises(ModelError, rf"version '{MODEL_FORMAT_VERSION}'; this springjax reads .* version {MODEL_FORMAT_VERSION}")),
         ("model: meta without n_vertices", lambda w: sj.SpringModel.load(w.edited(w.model_file, meta=lambda m: m.pop("n_vertices"))), Raises(ModelError, r"lacks \['n_vertices'\]")),
         ("model: meta a list", lambda w: sj.SpringModel.load(w.edited(w.model_file, meta=lambda m: m.clear())), Raises(ModelError, "springjax-model")),
         ("model: an array edited", lambda w: sj.SpringModel.load(w.edited(w.model_file, arrays=lambda a: a.update(pca_std=a["pca_std"] * 2))), Raises(ModelError, "hash")),

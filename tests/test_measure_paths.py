@@ -17,6 +17,7 @@ from springjax import measure_table as table
 from springjax import measurements as M
 from springjax._reference import reference_section
 from springjax.measure_eval import _partition
+from springjax.population import WEIGHT_MAX, SamplerSettings, sample_population
 from springjax.sections import hull_arc
 
 
@@ -62,6 +63,51 @@ def test_a_tape_round_a_cylinder_is_close_to_its_helix():
         dth = np.arctan2(v[j, 2], v[j, 0]) - np.arctan2(v[i, 2], v[i, 0])
         helix = np.hypot(r * dth, v[j, 1] - v[i, 1])
         assert _arc(v, f, i, j, mid, max_crossings=2048) == pytest.approx(helix, rel=5e-4)
+
+
+def test_a_taut_tape_turns_its_plane_to_the_great_circle():
+    # A bulge 30° off the great circle's plane gives a small circle's arc, longer than the great
+    # circle; the fan of planes about the chord finds the great circle again.
+    s = trimesh.creation.icosphere(subdivisions=5, radius=0.1)
+    v, f = np.asarray(s.vertices), np.asarray(s.faces)
+    i = 10
+    j = int(np.argmin(np.abs(v @ v[i])))  # a quarter of the great circle apart
+    great = 0.1 * np.arccos(np.clip(v[i] @ v[j] / 0.01, -1, 1))
+    off = plan.turned(np, (v[i] + v[j]) / 2, v[i], v[j], -30.0)
+    assert _arc(v, f, i, j, off, max_crossings=2048) > 1.02 * great
+    fan = [_arc(v, f, i, j, plan.turned(np, off, v[i], v[j], t), max_crossings=2048) for t in plan.TAUT_TURNS]
+    assert float(plan.shortest(np, fan)) == pytest.approx(great, rel=2e-3)
+    assert float(plan.shortest(np, fan)) < min(fan)  # the parabola's refinement, between two turns
+
+
+def test_turning_a_bulge_keeps_it_across_the_chord_and_the_shortest_of_a_fan_is_its_parabolas():
+    a, b, bulge = np.array([0.0, 0, 0]), np.array([1.0, 0, 0]), np.array([0.3, 1.0, 0])
+    assert plan.turned(np, bulge, a, b, 0.0) is bulge
+    np.testing.assert_allclose(plan.turned(np, bulge, a, b, 90.0), [0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(plan.turned(np, bulge, a, b, -45.0), [0, 0.5**0.5, -(0.5**0.5)], atol=1e-12)
+    # Samples of (θ − 0.3)² + 2 at θ = −2 … 2: the parabola through the least and its neighbours is exact.
+    fan = [(t - 0.3) ** 2 + 2.0 for t in (-2.0, -1.0, 0.0, 1.0, 2.0)]
+    assert float(plan.shortest(np, fan)) == pytest.approx(2.0, abs=1e-12)
+    assert float(plan.shortest(jnp, [jnp.asarray(x) for x in fan])) == pytest.approx(2.0, abs=1e-6)
+    assert plan.shortest(np, [3.0, 2.0, 1.0]) == 1.0  # the least at the fan's end: itself
+    assert plan.shortest(np, [0.7]) == 0.7
+    assert np.isnan(plan.shortest(np, [1.0, np.nan, 2.0]))
+    g = jax.grad(lambda f: plan.shortest(jnp, list(f)))(jnp.asarray([3.0, 1.0, 2.0, 5.0]))
+    assert float(jnp.sum(g)) == pytest.approx(1.0)  # a shift of every arc shifts the tape alike
+
+
+def _link_tape(v, c, m, link):
+    """A link's tape as the evaluator reads it: the shortest of its planes (one, or a taut link's fan)."""
+    vj = jnp.asarray(v)
+    pos = {n: vj[c.landmark_index[n]] for n in m.landmarks}
+    bulge = plan._bulge(jnp, m, link, pos, lambda n: plan._ring_normal(jnp, vj, c.ring_faces[n]))
+    a, b = pos[link[0]], pos[link[1]]
+    fan = [
+        float(hull_arc(vj[c.link_verts[k]], c.link_edges[k], a, b, plan.turned(jnp, bulge, a, b, plan.row_turn(k)),
+                       plan.tape_offsets(m)))
+        for k in plan.link_rows(m, link)
+    ]  # fmt: skip
+    return float(plan.shortest(np, fan))
 
 
 def _grooved_strip(depth):
@@ -142,18 +188,27 @@ def test_tapes_on_convex_stretches_of_the_body_agree_with_exact_geodesics(templa
     v = np.asarray(template.vertices, np.float64)
     c = M._plan(template)
     m = M.MEASUREMENTS[name]
-    pos = {n: jnp.asarray(v[c.landmark_index[n]]) for n in m.landmarks}
-    offsets = plan.tape_offsets(m)
     tape, geodesic = 0.0, 0.0
     for k, link in enumerate(plan.links(m)):
         if which is not None and k != which:
             continue
-        bulge = plan._bulge(jnp, m, link, pos, lambda n: plan._ring_normal(jnp, jnp.asarray(v), c.ring_faces[n]))
-        key = plan.link_key(m, link)
-        sub = jnp.asarray(v[c.link_verts[key]])
-        tape += float(hull_arc(sub, c.link_edges[key], pos[link[0]], pos[link[1]], bulge, offsets))
+        tape += _link_tape(v, c, m, link)
         geodesic += _geodesic(v, template.faces, template.landmarks[link[0]], template.landmarks[link[1]])
     assert tape == pytest.approx(geodesic, rel=0.01)
+
+
+def test_a_taut_tape_over_the_heaviest_shoulders_is_their_geodesic(template):
+    # On the sampler's heaviest body the cervicale-acromion plane by its bulge read 8.6% over
+    # the exact geodesic, the side-neck-point one 2.5%: the tape slides over the trapezius.
+    v = sample_population(1, seed=7, settings=SamplerSettings(weight=(WEIGHT_MAX, 0.01))).vertices[0]
+    v = np.asarray(v, np.float64)
+    c = M._plan(template)
+    for name in ("cervicale_to_wrist_length", "shoulder_length"):
+        m = M.MEASUREMENTS[name]
+        link = plan.links(m)[0]
+        assert m.taut == (0,)
+        geodesic = _geodesic(v, template.faces, template.landmarks[link[0]], template.landmarks[link[1]])
+        assert _link_tape(v, c, m, link) == pytest.approx(geodesic, rel=0.01)
 
 
 def test_surface_lengths_on_the_template_read_like_a_tape(template):
@@ -254,6 +309,14 @@ def test_a_bad_rule_is_refused_when_the_table_is_built():
         )
     with pytest.raises(ValueError, match="needs a plane"):
         table.Measurement("bad", "circumference", "m", ("neck",), "", landmarks=("chin",))
+    with pytest.raises(ValueError, match="taut names links by position"):
+        table.Measurement(
+            "bad", "surface", "m", ("neck",), "", landmarks=("chin", "nuchale"), bulges=("up",), taut=(1,)
+        )
+    with pytest.raises(ValueError, match="not on a wide"):
+        table.Measurement(
+            "bad", "surface", "m", ("neck",), "", landmarks=("chin", "nuchale"), bulges=("up",), taut=(0,), bridge=0.01
+        )
 
 
 def test_every_measurement_is_defined_on_bodies_far_outside_the_population(small_model):
