@@ -51,12 +51,14 @@ from .measure_table import MEASUREMENTS, resolve_names
 
 __all__ = ["FIT_CLASS_COST", "Loops", "looped"]
 
-FIT_CLASS_COST = 8000
+FIT_CLASS_COST = 12000
 """A class's fixed cost in :func:`~springjax.measure_eval._partition`'s units (candidate edges;
-a crossing slot is :data:`~springjax.measure_eval.SLOT_COST`), four times the measurement
-evaluator's: a class is a loop compiled once, and on the default template this merges the
-table's 16 classes into 10, which cut the program of the whole table's values and gradients
-from 45k to 31k HLO lines."""
+a crossing slot is :data:`~springjax.measure_eval.SLOT_COST`), six times the measurement
+evaluator's: a class is a loop compiled once, and its code is what a fresh process loads. At
+four times (8000) the table's 16 classes merged into 10, which cut the program of the whole
+table's values and gradients from 45k to 31k HLO lines; the taut links' fans (8 more link
+rows) then formed an eleventh loop, which made a first fit in a fresh process 0.2-0.3 s slower
+to load. At 12000 they join the other links' loop (10 classes again)."""
 
 _OUTPUT = {"circumference": 0, "breadth": 1, "depth": 2}
 
@@ -113,11 +115,15 @@ class Loops:
         self.picks = [(n, i) for n in self.sweeps for i in range(self.sweeps[n])]
         self.surfaces = [n for n in self.names if ms[n].kind == "surface"]
         self.link_of: dict[tuple, tuple] = {}
+        fans: dict[tuple, tuple] = {}  # each link's rows: one, or a taut link's fan (consecutive in links)
         for n in self.surfaces:
             for link in links(ms[n]):
-                for key in link_rows(ms[n], link):
+                rows = tuple(link_rows(ms[n], link))
+                fans.setdefault(rows[0], rows)
+                for key in rows:
                     self.link_of.setdefault(key, (ms[n], link))
-        self.links = list(self.link_of)  # a row per plane of each link (a taut link has a fan of them)
+        self._fans = list(fans.values())
+        self.links = [k for rows in self._fans for k in rows]  # a row per plane of each link
         self._users: dict[tuple, list[str]] = {k: [] for k in self.links}  # the surfaces each row is part of
         for n in self.surfaces:
             for link in links(ms[n]):
@@ -199,11 +205,12 @@ class Loops:
         def plane(p, m):
             return jnp.stack([jnp.stack(q) for q in planes([pos(p, lm) for lm in m.landmarks], m, jnp)])
 
-        def ends(p, m, link, turn):
+        def ends(p, m, link, turns):
+            """(R, 3, 3): start, end and bulge of each of a link's R rows (its fan's turns)."""
             at = {lm: pos(p, lm) for lm in m.landmarks}
             bulge = _bulge(jnp, m, link, at, lambda n: _ring_normal(jnp, p, self._rings[n]))
             a, b = at[link[0]], at[link[1]]
-            return jnp.stack([a, b, turned(jnp, bulge, a, b, turn)])
+            return jnp.stack([jnp.stack([a, b, turned(jnp, bulge, a, b, t)]) for t in turns])
 
         def extra(p, m):
             floor = jnp.min(p[self._floor, 1])
@@ -212,8 +219,13 @@ class Loops:
         out: list[tuple[str, Callable[[jax.Array], jax.Array], list[str]]]
         out = [(f"plane/{n}", functools.partial(plane, m=self._ms[n]), [n]) for n in self.sections]
         out += [
-            (f"ends/{i}", functools.partial(ends, m=m, link=lk, turn=row_turn(k)), self._users[k])
-            for i, (k, (m, lk)) in enumerate(self.link_of.items())
+            (
+                f"ends/{i}",
+                functools.partial(ends, m=m, link=lk, turns=tuple(row_turn(k) for k in rows)),
+                self._users[rows[0]],
+            )
+            for i, rows in enumerate(self._fans)
+            for m, lk in [self.link_of[rows[0]]]
         ]
         out += [(f"extra/{n}", functools.partial(extra, m=self._ms[n]), [n]) for n in self.surfaces]
         return out
@@ -249,8 +261,8 @@ class Loops:
                 used = jnp.any(jnp.stack([jnp.asarray(on[u], bool) for u in used_by]))
                 placed[key], jac[key] = jax.lax.cond(used, linearised, lambda zero=zero: zero)
         if self.links:
-            placed["ends"] = jnp.stack([placed[f"ends/{i}"] for i in range(len(self.links))])
-            jac["ends"] = jnp.stack([jac[f"ends/{i}"] for i in range(len(self.links))])
+            placed["ends"] = jnp.concatenate([placed[f"ends/{i}"] for i in range(len(self._fans))])
+            jac["ends"] = jnp.concatenate([jac[f"ends/{i}"] for i in range(len(self._fans))])
         if self.surfaces:
             placed["extra"] = jnp.stack([placed[f"extra/{n}"] for n in self.surfaces])
             jac["extra"] = jnp.stack([jac[f"extra/{n}"] for n in self.surfaces])

@@ -87,9 +87,10 @@ class Measurement:
             rounded shoulder the tape does not stay in the plane of its ``bulges`` direction but
             slides to its shortest path, so the link is read in a fan of planes turned about
             its chord by :data:`~springjax.measure_plan.TAUT_TURNS` and takes the shortest
-            (:func:`~springjax.measure_plan.shortest`). On the heaviest bodies the cervicale to
-            acromion plane by its bulge alone read 8.6% over the exact geodesic; the fan's
-            shortest is within 1% on all 20 of the sampler's extremes.
+            (:func:`~springjax.measure_plan.shortest`). On the sampler's heaviest body the
+            cervicale to acromion plane by its bulge alone read 8.6% over the exact geodesic
+            (the side neck point's 2.5%); the fan's shortest is within 1% of it
+            (``tests/test_measure_paths.py``, ``benchmarks/measurements.py``).
         to_floor: for ``surface``: add the vertical drop from the last landmark to the floor.
         closed: for ``surface``: the path returns to its first landmark (a girth by landmarks).
         horizontal: for ``length``: measured in the floor plane (y dropped).
