@@ -21,16 +21,14 @@ its sections and landmarks (:class:`Evaluators`, from the template).
 
 import functools
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jax import export
 
 from .fit_rows import Loops, looped
-from .fit_solver import last_jacobian
 from .measurements import DEFAULT_DENSITY, MEASUREMENTS, fit_plan, restricted_evaluator
 
 __all__ = ["TABLE", "Evaluators", "FitData", "Settings", "fit_data", "solve_fn", "spread_fn", "unexplained_std"]
@@ -46,7 +44,7 @@ class Settings(NamedTuple):
     n_residual: int
     prior_weight: float
     residual_scale: float
-    solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser
+    solver: Any  # an optimistix solver; None: the default, fit_solver.FitLevenbergMarquardt()
     max_steps: int
     dtype: jnp.dtype
 
@@ -317,6 +315,12 @@ def solve_fn(ev: Evaluators, table: tuple, settings: Settings, *, masked: bool) 
     k_res = settings.n_residual
 
     def solve(data: FitData, tol, active, target):
+        # Imported when a solve is traced: a stored one is loaded and run without optimistix.
+        import optimistix as optx  # noqa: PLC0415 (see the comment)
+
+        from .fit_solver import FitLevenbergMarquardt, last_jacobian  # noqa: PLC0415 (the same)
+
+        solver = FitLevenbergMarquardt() if settings.solver is None else settings.solver
         dt = settings.dtype
         measured = _measured(ev, data, table, active if masked else None)
         weight = active.astype(dt) if masked else jnp.ones(len(table), dt)
@@ -330,7 +334,7 @@ def solve_fn(ev: Evaluators, table: tuple, settings: Settings, *, masked: bool) 
         x0 = jnp.zeros(ev.n_par + k_res, dt)
         sol: optx.Solution = optx.least_squares(
             residual,
-            settings.solver,
+            solver,
             x0,
             args=(target, tol),
             has_aux=True,

@@ -43,10 +43,10 @@ import functools
 import os
 from collections.abc import Callable, Mapping
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from . import compile_cache, validate
 from . import model as model_module
@@ -55,13 +55,12 @@ from ._threads import run_calls
 from .errors import InputError, SolveError
 from .fit_problem import TABLE, Evaluators, FitData, Settings, fit_data, solve_fn, spread_fn
 from .fit_rows import looped
-from .fit_solver import FitLevenbergMarquardt
 from .measurements import MEASUREMENTS, TAPE_MEASURES, ByName, check_one_name_per_quantity, resolve_names
 from .model import SpringModel
 from .store import atomic_write_bytes, content_hash, npz_bytes, read_npz
 from .units import PLAUSIBLE, unit_hint
 
-__all__ = ["FitLevenbergMarquardt", "FitResult", "Fitter", "fit_measurements", "warm"]
+__all__ = ["FitResult", "Fitter", "fit_measurements", "warm"]
 
 _CHUNK = 16  # people per compiled batch
 
@@ -239,7 +238,7 @@ class Fitter:
         n_residual: int = 40,
         residual_scale: float | int = 1.0,
         mapping: str = "local",
-        solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
+        solver: eqx.Module | None = None,
         max_steps: int = 60,
         uncertainty_for: str | tuple[str, ...] | list[str] | None = None,
         programs: str | None = None,
@@ -266,6 +265,8 @@ class Fitter:
         n_residual = int(validate.number(n_residual, "n_residual", low=0, integer=True))
         max_steps = int(validate.number(max_steps, "max_steps", low=1, integer=True))
         validate.choice(mapping, "mapping", ("local", "global"))
+        if solver is not None:
+            _check_solver(solver)
         programs = programs if programs is not None else os.environ.get(ENV_PROGRAMS, "shared")
         validate.choice(programs, "programs", PROGRAMS)
         uncertainty_for = validate.name_list(uncertainty_for, "uncertainty_for")
@@ -284,14 +285,14 @@ class Fitter:
             int(min(n_residual, model.pca_basis.shape[0])),
             float(prior_weight),
             float(residual_scale),
-            solver or _DEFAULT_SOLVER,
+            solver,  # None: the default (fit_solver.FitLevenbergMarquardt)
             int(max_steps),
             jax.dtypes.canonicalize_dtype(jnp.float64),  # the default float dtype: the solve's (fit_data)
         )
         self._bounds = _bounds(model, (*model.parameter_names, *self.names, *self.unstated))
         # The default solver solves every target set with one program over the whole table,
         # the targets marked (fit_problem); another solver gets a program of its own targets.
-        masked = programs == "shared" and settings.solver is _DEFAULT_SOLVER
+        masked = programs == "shared" and settings.solver is None
         table = TABLE if masked else names
         data_names = TABLE if masked else tuple(dict.fromkeys((*names, *spread)))
         stored = masked and compile_cache.enabled()
@@ -400,7 +401,7 @@ def fit_measurements(
     n_residual: int = 40,
     residual_scale: float | int = 1.0,
     mapping: str = "local",
-    solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
+    solver: eqx.Module | None = None,
     max_steps: int = 60,
     uncertainty_for: str | tuple[str, ...] | list[str] | None = None,
     programs: str | None = None,
@@ -482,8 +483,25 @@ def _bounds(model: SpringModel, names: tuple[str, ...]) -> np.ndarray:
     return np.stack([lo - RANGE_MARGIN * width, hi + RANGE_MARGIN * width]).astype(np.float32)
 
 
-# One default solver object: a fresh default equals it, so the compiled fits are shared.
-_DEFAULT_SOLVER = FitLevenbergMarquardt()
+def _check_solver(solver) -> None:
+    """Refuse a ``solver`` that is not an optimistix least-squares solver or minimiser."""
+    import optimistix as optx  # noqa: PLC0415 (imported where used: a default fit never needs it)
+
+    if not isinstance(solver, (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser)):
+        raise InputError(
+            f"solver must be an optimistix least-squares solver or minimiser (e.g. optimistix.LevenbergMarquardt("
+            f"rtol=1e-6, atol=1e-6)), or None for the default, got {type(solver).__name__}"
+        )
+
+
+def __getattr__(name: str):
+    # FitLevenbergMarquardt is springjax.fit_solver's: importing it loads optimistix, which a
+    # fit whose solve is stored does not need.
+    if name == "FitLevenbergMarquardt":
+        from .fit_solver import FitLevenbergMarquardt  # noqa: PLC0415 (see the comment)
+
+        return FitLevenbergMarquardt
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _assemble(out, pred, sd, target_vec, tol_vec, bounds, names, unstated, lead) -> dict:

@@ -54,6 +54,17 @@ def test_console_script_entry_point():
     assert res.returncode == 0 and "template" in res.stdout
 
 
+def test_the_fit_command_loads_no_heavy_module_it_does_not_use():
+    # What `springjax fit` imports before it runs a stored solve: no optimistix or lineax (only a
+    # solve that is traced needs them), no trimesh, matplotlib or libigl.
+    code = (
+        "import sys; import springjax.cli, springjax.fitting, springjax.model, springjax.meshfiles; "
+        "print(sorted(m for m in ('optimistix', 'lineax', 'trimesh', 'matplotlib', 'igl') if m in sys.modules))"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert res.stdout.strip() == "[]"
+
+
 def test_written_files_have_normal_permissions(tmp_path):
     umask = os.umask(0)
     os.umask(umask)

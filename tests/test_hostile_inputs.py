@@ -212,6 +212,7 @@ def _rows() -> list[tuple[str, Callable[[World], Any], Raises | Gives | Exits]]:
         ("train: Z-up bodies", lambda w: sj.SpringModel.train(np.repeat(w.zup()[None], 12, axis=0)), Raises(InputError, r"\(body 0\) stands along \+z")),
         ("train: 5 bodies", lambda w: sj.SpringModel.train(np.repeat(w.body[None], 5, axis=0)), Raises(ValueError, "at least 10 bodies")),
         ("Measurer: unknown name", lambda w: sj.Measurer(w.t, ["statue"]), Raises(InputError, "Did you mean stature")),
+        ("Fitter: a solver that is not one", lambda w: sj.Fitter(w.model, ["stature"], solver=lambda r, y: y), Raises(InputError, "solver must be an optimistix least-squares solver", arg="solver")),
         ("Measurer: names where the template goes", lambda w: sj.Measurer(["stature"]), Raises(InputError, "first argument is the template, not list", arg="template")),
         ("Fitter: called with other targets", lambda w: sj.Fitter(w.model, ["stature"])({"waist": 0.8}), Raises(InputError, "this Fitter fits")),
         ("deformation_matrices: 5 vertices", lambda w: sj.deformation_matrices(w.t, w.body[:5]), Raises(ValueError, "13380, 3")),
