@@ -328,6 +328,15 @@ def data_dir(*, refresh: bool = False) -> Path:
     return result
 
 
+def file_digest(relpath: str) -> str:
+    """The sha256 (hex) of one data file by its path inside ``mpfb2/``: the manifest's record
+    (the file itself is checked against it whenever :func:`read_bytes` reads it), or, for a
+    data folder without a manifest, the hash of its bytes. A key for arrays derived from it."""
+    manifest = _load_manifest(data_dir())
+    entry = None if manifest is None else manifest["files"].get(relpath)
+    return entry[1] if entry is not None else hashlib.sha256(read_bytes(relpath)).hexdigest()
+
+
 def read_bytes(relpath: str) -> bytes:
     """Read one data file by its path inside ``mpfb2/``, verifying it against the manifest.
 

@@ -18,15 +18,22 @@ template and then hold for every body in correspondence.
 
 **Regions** are vertex sets the registration and the measurements need: hands, soles, the
 top of the head, armpits and crotch.
+
+Parts, landmarks and regions are derived once and kept in the cache folder (deriving them
+reads the rig's skinning weights, most of a process's template load), keyed by the data
+files' hashes and this module's and :mod:`springjax.mesh`'s source, which hold the rules.
 """
 
 import dataclasses
+import hashlib
 from functools import cache, cached_property
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
-from . import mesh, mpfb
+from . import assets, mesh, mpfb
+from .store import FileCache
 
 __all__ = ["BONE_TO_PART", "LANDMARK_RULES", "PART_NAMES", "Template", "load_template"]
 
@@ -440,6 +447,36 @@ def _compute_regions(
     return regions
 
 
+_TEMPLATE_CACHE = FileCache(assets.cache_dir, "template")
+_DATA_FILES = ("3dobjs/base.obj", "rigs/standard/weights.default.json")
+
+
+def _derived_key() -> str:
+    """What the derived arrays depend on: the data files and the code of their rules."""
+    h = hashlib.sha256()
+    for rel in _DATA_FILES:
+        h.update(assets.file_digest(rel).encode())
+    for module in (__file__, mesh.__file__, mpfb.__file__):
+        h.update(Path(module).read_bytes())
+    return h.hexdigest()[:24]
+
+
+def _derive(v: np.ndarray, faces: np.ndarray) -> dict[str, np.ndarray]:
+    """The template's parts (per vertex, and its bone), landmarks and regions, from the rules."""
+    adjacency = mesh.vertex_adjacency(faces, len(v))
+    vparts, bones = _vertex_parts_from_weights(len(v), adjacency)
+    normals = mesh.vertex_normals(v, faces)
+    landmarks = _compute_landmarks(v, vparts, bones, adjacency, normals)
+    regions = _compute_regions(v, vparts, normals, landmarks)
+    return {
+        "vertex_parts": vparts.astype(np.int32),
+        "vertex_bones": np.asarray(bones),
+        "landmark_names": np.asarray(list(landmarks)),
+        "landmark_index": np.asarray(list(landmarks.values()), np.int64),
+        **{f"region/{k}": np.asarray(r) for k, r in regions.items()},
+    }
+
+
 @cache
 def load_template() -> Template:
     """Load the template body (cached per process; the arrays are read-only).
@@ -458,13 +495,12 @@ def load_template() -> Template:
     v[:, 1] -= v[:, 1].min()
     quads = base.quads.astype(np.int32)
     faces = mesh.triangulate_quads(quads)
-    adjacency = mesh.vertex_adjacency(faces, len(v))
-    vparts, bones = _vertex_parts_from_weights(len(v), adjacency)
-    vparts = vparts.astype(np.int32)
+    derived = _TEMPLATE_CACHE.get(_derived_key(), lambda: _derive(v, faces))
+    vparts = derived["vertex_parts"].astype(np.int32)
     fparts = _face_parts(faces, vparts)
-    normals = mesh.vertex_normals(v, faces)
-    landmarks = _compute_landmarks(v, vparts, bones, adjacency, normals)
-    regions = _compute_regions(v, vparts, normals, landmarks)
+    landmarks = {str(n): int(i) for n, i in zip(derived["landmark_names"], derived["landmark_index"], strict=True)}
+    regions = {k.removeprefix("region/"): a for k, a in derived.items() if k.startswith("region/")}
+    bones = [str(b) for b in derived["vertex_bones"]]
     for arr in (v, faces, quads, vparts, fparts, *regions.values()):
         arr.setflags(write=False)
     return Template(

@@ -1,5 +1,6 @@
 """The data cache: hash checks, atomic extraction, rebuilds, concurrency, clear errors."""
 
+import hashlib
 import json
 import os
 import subprocess
@@ -151,3 +152,8 @@ def test_concurrent_first_use(tmp_path, wheel_file):
     kept = (".lock", Path(outs[0][0]).name)
     leftovers = [p.name for p in cache.iterdir() if p.name not in kept and not p.name.startswith("basemesh-")]
     assert leftovers == []
+
+
+def test_a_files_digest_is_its_manifest_record_and_its_bytes_hash():
+    rel = "rigs/standard/weights.default.json"
+    assert assets.file_digest(rel) == hashlib.sha256(assets.read_bytes(rel)).hexdigest()

@@ -9,6 +9,7 @@ import trimesh
 
 import springjax as sj
 from springjax import mesh
+from springjax.template import _derive
 
 # Landmark -> (allowed parts, plausible height as a fraction of stature). Heights from
 # adult anthropometry (ANSUR II / CAESAR ratios), widened to fit the MakeHuman A-pose.
@@ -187,3 +188,17 @@ def test_docs_list_every_landmark(template):
     doc = (Path(__file__).parents[1] / "docs" / "template.md").read_text()
     for name, i in template.landmarks.items():
         assert f"| {name} | {i} |" in doc, f"docs/template.md is stale for {name}"
+
+
+def test_the_kept_parts_landmarks_and_regions_equal_a_fresh_derivation(template):
+    # load_template reads them from the cache folder; the rules run again must give the same.
+    fresh = _derive(np.asarray(template.vertices), np.asarray(template.faces))
+    np.testing.assert_array_equal(fresh["vertex_parts"], template.vertex_parts)
+    assert tuple(str(b) for b in fresh["vertex_bones"]) == template.vertex_bones
+    assert (
+        dict(zip(fresh["landmark_names"].tolist(), fresh["landmark_index"].tolist(), strict=True)) == template.landmarks
+    )
+    regions = {k.removeprefix("region/"): a for k, a in fresh.items() if k.startswith("region/")}
+    assert regions.keys() == template.regions.keys()
+    for name, r in regions.items():
+        np.testing.assert_array_equal(r, template.regions[name], err_msg=name)
