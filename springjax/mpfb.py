@@ -19,7 +19,6 @@ Files read:
 import dataclasses
 import difflib
 import gzip
-import hashlib
 import json
 from functools import cache
 
@@ -138,15 +137,15 @@ def load_base_mesh() -> BaseMesh:
     The parsed arrays are kept in the cache folder, keyed by the file's sha256: parsing the
     OBJ text in Python is most of a process's model load, and the file never changes.
     """
-    data = assets.read_bytes("3dobjs/base.obj")
 
     def parse() -> dict[str, np.ndarray]:
+        data = assets.read_bytes("3dobjs/base.obj")
         verts, groups, uvs, uv_groups = parse_obj(data.decode("utf-8"))
         if "body" not in groups:
             raise assets.AssetError("3dobjs/base.obj has no 'body' group; the data is not MPFB2 hm08.")
         return {"vertices": verts, "quads": groups["body"], "uvs": uvs, "uv_quads": uv_groups["body"]}
 
-    key = f"{hashlib.sha256(data).hexdigest()[:16]}-f{_BASE_MESH_FORMAT}"
+    key = f"{assets.file_digest('3dobjs/base.obj')[:16]}-f{_BASE_MESH_FORMAT}"  # read only to parse
     arrays = _BASE_MESH_CACHE.get(key, parse)
     verts, quads = arrays["vertices"], arrays["quads"]
     if quads.shape != (BODY_QUAD_COUNT, 4) or quads.max() >= BODY_VERTEX_COUNT:

@@ -51,7 +51,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import assets, mesh, mpfb
-from .store import FileCache
+from .store import FileCache, sparse_arrays, sparse_matrix
 from .template import Template, load_template
 
 __all__ = [
@@ -341,11 +341,10 @@ def _cached_target_matrix(names: tuple[str, ...], n_vertices: int) -> sp.csr_mat
     ).hexdigest()[:16]
 
     def build() -> dict[str, np.ndarray]:
-        m = _build_target_matrix(names, n_vertices)
-        return {"data": m.data, "indices": m.indices, "indptr": m.indptr, "shape": np.array(m.shape)}
+        return sparse_arrays(_build_target_matrix(names, n_vertices))
 
     a = _TARGET_CACHE.get(key, build, valid=lambda a: tuple(a["shape"]) == (len(names), 3 * n_vertices))
-    return sp.csr_matrix((a["data"], a["indices"], a["indptr"]), shape=tuple(int(x) for x in a["shape"]))
+    return sparse_matrix(a)
 
 
 @cache

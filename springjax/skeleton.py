@@ -40,7 +40,7 @@ from jaxtyping import Array, Float
 
 from . import assets, mpfb
 from ._typing import AnyArray
-from .store import FileCache
+from .store import FileCache, sparse_arrays, sparse_matrix
 from .template import Template, bone_part, load_template
 
 __all__ = ["JOINT_BONES", "PARENT", "Skeleton", "load_skeleton", "skeleton_for"]
@@ -170,7 +170,7 @@ class Skeleton:
 
 
 _REGRESSOR_CACHE = FileCache(assets.cache_dir, "regressor")
-_REGRESSOR_FORMAT = 1  # bump when _regressor or _nearest_uniform change
+_REGRESSOR_FORMAT = 2  # bump when _regressor or _nearest_uniform change (2: the files' digests in the key)
 
 
 def _stored_regressor(template: Template, parents: np.ndarray) -> sp.csr_matrix:
@@ -184,15 +184,13 @@ def _stored_regressor(template: Template, parents: np.ndarray) -> sp.csr_matrix:
     for a in (template.vertices, template.vertex_parts, parents):
         h.update(np.ascontiguousarray(a).tobytes())
     for rel in ("rigs/standard/rig.default.json", "3dobjs/base.obj"):
-        h.update(assets.read_bytes(rel))
+        h.update(assets.file_digest(rel).encode())  # the manifest's sha256: the files are not read
 
     def build() -> dict[str, np.ndarray]:
         joints = rig_joints(template)
-        w = _regressor(template, parents, np.stack([joints[n] for n in template.part_names]))
-        return {"data": w.data, "indices": w.indices, "indptr": w.indptr, "shape": np.asarray(w.shape)}
+        return sparse_arrays(_regressor(template, parents, np.stack([joints[n] for n in template.part_names])))
 
-    w = _REGRESSOR_CACHE.get(h.hexdigest()[:24], build)
-    return sp.csr_matrix((w["data"], w["indices"], w["indptr"]), shape=tuple(int(n) for n in w["shape"]))
+    return sparse_matrix(_REGRESSOR_CACHE.get(h.hexdigest()[:24], build))
 
 
 def _regressor(template: Template, parents: np.ndarray, targets: np.ndarray) -> sp.csr_matrix:

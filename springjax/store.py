@@ -31,6 +31,8 @@ __all__ = [
     "npz_bytes",
     "read_npz",
     "read_versioned",
+    "sparse_arrays",
+    "sparse_matrix",
     "write_versioned",
 ]
 
@@ -166,6 +168,19 @@ def read_versioned(
         if content_hash(arrays, rest) != meta.get(hash_key):
             raise error(f"{path}: its content does not match its recorded hash (damaged or edited file)")
     return meta, arrays
+
+
+def sparse_arrays(matrix) -> dict[str, np.ndarray]:
+    """A SciPy CSR matrix as the arrays a :class:`FileCache` keeps: data, indices, indptr, shape."""
+    return {"data": matrix.data, "indices": matrix.indices, "indptr": matrix.indptr, "shape": np.asarray(matrix.shape)}
+
+
+def sparse_matrix(arrays: Mapping[str, np.ndarray]):
+    """The CSR matrix of :func:`sparse_arrays`' arrays (a ``scipy.sparse.csr_matrix``)."""
+    import scipy.sparse as sp  # noqa: PLC0415 (this module stays light: most commands never read one)
+
+    shape = tuple(int(n) for n in arrays["shape"])
+    return sp.csr_matrix((arrays["data"], arrays["indices"], arrays["indptr"]), shape=shape)
 
 
 class FileCache:
