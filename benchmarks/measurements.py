@@ -72,15 +72,16 @@ def _skin_path(whole, a, b, nrm, e2):
     if not len(seg):
         return np.inf
     pts = seg.reshape(-1, 3)
+    to_ends = [np.linalg.norm(pts - x, axis=1) for x in (a, b)]
+    if max(d.min() for d in to_ends) > 1e-6:
+        return np.inf
     # A point where two faces meet is computed by both: merge within 1e-7 m.
     pairs = cKDTree(pts).query_pairs(1e-7, output_type="ndarray")
     same = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(pts), len(pts)))
     n, node = connected_components(same, directed=False)
     length = np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1)
     graph = coo_matrix((length, (node[0::2], node[1::2])), shape=(n, n)).tocsr()
-    ends = [node[int(np.argmin(np.linalg.norm(pts - x, axis=1)))] for x in (a, b)]
-    if max(np.linalg.norm(pts - x, axis=1).min() for x in (a, b)) > 1e-6:
-        return np.inf
+    ends = [node[int(np.argmin(d))] for d in to_ends]
     return float(dijkstra(graph, directed=False, indices=ends[0])[ends[1]])
 
 
@@ -93,16 +94,18 @@ def _convex_links(v, t, c):
         m = MEASUREMENTS[n]
         pos = {k: v[t.landmarks[k]] for k in m.landmarks}
         for link in plan.links(m):
-            bulge = plan._bulge(np, m, link, pos, lambda k: plan._ring_normal(np, v, c.ring_faces[k]))
             a, b = pos[link[0]], pos[link[1]]
+            keys = plan.link_rows(m, link)
             fan = []  # one plane, or a taut link's fan of them: (arc, bulge) each
-            for key in plan.link_rows(m, link):
-                turned = plan.turned(np, bulge, a, b, plan.row_turn(key))
+            for key, (_, _, bulge) in zip(
+                keys, plan.link_ends(np, m, link, pos, lambda k: plan._ring_normal(np, v, c.ring_faces[k]), keys),
+                strict=True,
+            ):  # fmt: skip
                 arc = hull_arc(
-                    vj[c.link_verts[key]], c.link_edges[key], jnp.asarray(a), jnp.asarray(b), jnp.asarray(turned),
+                    vj[c.link_verts[key]], c.link_edges[key], jnp.asarray(a), jnp.asarray(b), jnp.asarray(bulge),
                     plan.tape_offsets(m),
                 )  # fmt: skip
-                fan.append((float(arc), turned))
+                fan.append((float(arc), bulge))
             tape = float(plan.shortest(np, [f[0] for f in fan]))
             least, bulge = min(fan, key=lambda f: f[0])  # the convexity test: in the least arc's plane
             # The skin under the tape (the whole mesh's section in the least arc's plane, from

@@ -15,18 +15,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, cKDTree
 
-from .measure_plan import (
-    _bulge,
-    _faces_round,
-    _ring_normal,
-    link_rows,
-    links,
-    planes,
-    row_turn,
-    shortest,
-    tape_offsets,
-    turned,
-)
+from .measure_plan import _faces_round, _ring_normal, link_ends, link_rows, links, planes, shortest, tape_offsets
 from .measure_table import MEASUREMENTS
 from .template import Template
 
@@ -95,14 +84,17 @@ def reference_tape(vertices: np.ndarray, name: str, template: Template) -> tuple
     sub = trimesh.Trimesh(v, faces, process=False)
     pos = {n: v[template.landmarks[n]] for n in m.landmarks}
     total, paths = 0.0, []
+
+    def normal_of(n):
+        return _ring_normal(np, v, _faces_round(template.faces, template.landmarks[n]))
+
     for link in links(m):
-        a, b = pos[link[0]], pos[link[1]]
-        # The bulge is part of the definition (like the planes): the plan's own rule.
-        bulge = _bulge(
-            np, m, link, pos, lambda n: _ring_normal(np, v, _faces_round(template.faces, template.landmarks[n]))
-        )
-        # A taut link: each plane of its fan, and the fan's shortest (the path drawn is the least arc's).
-        fan = [_slice_arc(sub, a, b, turned(np, bulge, a, b, row_turn(k)), tape_offsets(m)) for k in link_rows(m, link)]
+        # The planes are part of the definition (like the sections'): the plan's own rule. A taut
+        # link: each plane of its fan, and the fan's shortest (the path drawn is the least arc's).
+        fan = [
+            _slice_arc(sub, *ends, tape_offsets(m))
+            for ends in link_ends(np, m, link, pos, normal_of, link_rows(m, link))
+        ]
         total += float(shortest(np, [arc for arc, _ in fan]))
         paths.append(min(fan, key=lambda x: x[0])[1])
     if m.to_floor:

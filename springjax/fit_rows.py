@@ -36,16 +36,14 @@ import numpy as np
 from .measure_eval import _Class, _link_class, _pad, _partition, _section_class
 from .measure_plan import (
     Plan,
-    _bulge,
     _ring_normal,
+    link_ends,
     link_rows,
     links,
     planes,
-    row_turn,
     section_key,
     shortest,
     tape_offsets,
-    turned,
 )
 from .measure_table import MEASUREMENTS, resolve_names
 
@@ -116,19 +114,16 @@ class Loops:
         self.surfaces = [n for n in self.names if ms[n].kind == "surface"]
         self.link_of: dict[tuple, tuple] = {}
         fans: dict[tuple, tuple] = {}  # each link's rows: one, or a taut link's fan (consecutive in links)
+        self._users: dict[tuple, list[str]] = {}  # the surfaces each row is part of
         for n in self.surfaces:
             for link in links(ms[n]):
                 rows = tuple(link_rows(ms[n], link))
                 fans.setdefault(rows[0], rows)
                 for key in rows:
                     self.link_of.setdefault(key, (ms[n], link))
+                    self._users.setdefault(key, []).append(n)
         self._fans = list(fans.values())
         self.links = [k for rows in self._fans for k in rows]  # a row per plane of each link
-        self._users: dict[tuple, list[str]] = {k: [] for k in self.links}  # the surfaces each row is part of
-        for n in self.surfaces:
-            for link in links(ms[n]):
-                for key in link_rows(ms[n], link):
-                    self._users[key].append(n)
 
         # The bank: each section's and each link's vertices once, one after the other.
         runs: list[np.ndarray] = []
@@ -205,12 +200,11 @@ class Loops:
         def plane(p, m):
             return jnp.stack([jnp.stack(q) for q in planes([pos(p, lm) for lm in m.landmarks], m, jnp)])
 
-        def ends(p, m, link, turns):
-            """(R, 3, 3): start, end and bulge of each of a link's R rows (its fan's turns)."""
+        def ends(p, m, link, rows):
+            """(R, 3, 3): start, end and bulge of each of a link's R rows (its fan's planes)."""
             at = {lm: pos(p, lm) for lm in m.landmarks}
-            bulge = _bulge(jnp, m, link, at, lambda n: _ring_normal(jnp, p, self._rings[n]))
-            a, b = at[link[0]], at[link[1]]
-            return jnp.stack([jnp.stack([a, b, turned(jnp, bulge, a, b, t)]) for t in turns])
+            placed = link_ends(jnp, m, link, at, lambda n: _ring_normal(jnp, p, self._rings[n]), rows)
+            return jnp.stack([jnp.stack(e) for e in placed])
 
         def extra(p, m):
             floor = jnp.min(p[self._floor, 1])
@@ -221,7 +215,7 @@ class Loops:
         out += [
             (
                 f"ends/{i}",
-                functools.partial(ends, m=m, link=lk, turns=tuple(row_turn(k) for k in rows)),
+                functools.partial(ends, m=m, link=lk, rows=rows),
                 self._users[rows[0]],
             )
             for i, rows in enumerate(self._fans)

@@ -26,17 +26,15 @@ import numpy as np
 
 from .measure_plan import (
     Plan,
-    _bulge,
     _level,
     _ring_normal,
+    link_ends,
     link_rows,
     links,
     planes,
-    row_turn,
     section_key,
     shortest,
     tape_offsets,
-    turned,
 )
 from .measure_table import MEASUREMENTS, Measurement
 from .sections import (
@@ -237,9 +235,7 @@ def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array],
             for key in k.rows:
                 m, link = by_link[key]
                 pos = {n: v[c.landmark_index[n]] for n in m.landmarks}
-                bulge = _bulge(jnp, m, link, pos, lambda n: _ring_normal(jnp, v, c.ring_faces[n]))
-                a, b = pos[link[0]], pos[link[1]]
-                ends.append((a, b, turned(jnp, bulge, a, b, row_turn(key))))
+                ends += link_ends(jnp, m, link, pos, lambda n: _ring_normal(jnp, v, c.ring_faces[n]), [key])
             arc = _link_class(k, v, ends, tape_offsets(by_link[k.rows[0]][0]))
             arcs.update({key: arc[j] for j, key in enumerate(k.rows)})
         return jnp.stack([_evaluate_one(v, m, c, density, floor, sections, arcs) for m in ms])

@@ -29,6 +29,7 @@ the plane; half a millimetre away it is smooth, and a girth changes by far less 
 
 import dataclasses
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
@@ -38,7 +39,17 @@ from .measure_table import BULGES, MEASUREMENTS, Measurement, resolve_names
 from .sections import MAX_CROSSINGS, edge_neighbours
 from .template import Template
 
-__all__ = ["PLANE_OFFSET", "SECTION_BAND", "TAUT_TURNS", "Plan", "planes", "restricted_plan", "shortest", "turned"]
+__all__ = [
+    "PLANE_OFFSET",
+    "SECTION_BAND",
+    "TAUT_TURNS",
+    "Plan",
+    "link_ends",
+    "planes",
+    "restricted_plan",
+    "shortest",
+    "turned",
+]
 
 PLANE_OFFSET = 5e-4
 # Candidate edges of a tape link are those of its parts within this distance of its plane(s) on
@@ -105,6 +116,14 @@ def turned(xp, bulge, start, end, degrees: float):
     g = g / xp.linalg.norm(g)
     theta = np.radians(degrees)
     return float(np.cos(theta)) * g + float(np.sin(theta)) * xp.cross(c, g)
+
+
+def link_ends(xp, m: Measurement, link, pos: dict, normal_of: Callable, rows) -> list[tuple[Any, Any, Any]]:
+    """(start, end, bulge) of each plane a link is read in, one per key of ``rows`` (from
+    :func:`link_rows`): its ends, and its bulge (:func:`_bulge`) :func:`turned` by the row's turn."""
+    a, b = pos[link[0]], pos[link[1]]
+    bulge = _bulge(xp, m, link, pos, normal_of)
+    return [(a, b, turned(xp, bulge, a, b, row_turn(k))) for k in rows]
 
 
 def shortest(xp, arcs):
@@ -263,12 +282,9 @@ class Plan:
                 for n in m.landmarks:
                     rings.setdefault(n, _faces_round(faces, template.landmarks[n]))
                 for link in links(m):
-                    for key in link_rows(m, link):
-                        if key in link_edges:
-                            continue
-                        a, b = pos[link[0]], pos[link[1]]
-                        bulge = _bulge(np, m, link, pos, lambda n: _ring_normal(np, v, rings[n]))
-                        bulge = turned(np, bulge, a, b, row_turn(key))
+                    rows = [k for k in link_rows(m, link) if k not in link_edges]
+                    ends = link_ends(np, m, link, pos, lambda n: _ring_normal(np, v, rings[n]), rows)
+                    for key, (a, b, bulge) in zip(rows, ends, strict=True):
                         link_edges[key], most = _link_candidates(v, mesh.edges(f), a, b, bulge, tape_offsets(m))
                         slots[key] = _capacity(most, len(link_edges[key]))
         section_verts, edges = _localise(edges)

@@ -100,13 +100,12 @@ def _link_tape(v, c, m, link):
     """A link's tape as the evaluator reads it: the shortest of its planes (one, or a taut link's fan)."""
     vj = jnp.asarray(v)
     pos = {n: vj[c.landmark_index[n]] for n in m.landmarks}
-    bulge = plan._bulge(jnp, m, link, pos, lambda n: plan._ring_normal(jnp, vj, c.ring_faces[n]))
-    a, b = pos[link[0]], pos[link[1]]
+    rows = plan.link_rows(m, link)
+    ends = plan.link_ends(jnp, m, link, pos, lambda n: plan._ring_normal(jnp, vj, c.ring_faces[n]), rows)
     fan = [
-        float(hull_arc(vj[c.link_verts[k]], c.link_edges[k], a, b, plan.turned(jnp, bulge, a, b, plan.row_turn(k)),
-                       plan.tape_offsets(m)))
-        for k in plan.link_rows(m, link)
-    ]  # fmt: skip
+        float(hull_arc(vj[c.link_verts[k]], c.link_edges[k], *e, plan.tape_offsets(m)))
+        for k, e in zip(rows, ends, strict=True)
+    ]
     return float(plan.shortest(np, fan))
 
 
