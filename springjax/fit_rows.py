@@ -55,8 +55,8 @@ a crossing slot is :data:`~springjax.measure_eval.SLOT_COST`), six times the mea
 evaluator's: a class is a loop compiled once, and its code is what a fresh process loads. At
 four times (8000) the table's 16 classes merged into 10, which cut the program of the whole
 table's values and gradients from 45k to 31k HLO lines; the taut links' fans (8 more link
-rows) then formed an eleventh loop, which made a first fit in a fresh process 0.2-0.3 s slower
-to load. At 12000 they join the other links' loop (10 classes again)."""
+rows) then formed an eleventh loop, a larger program for a fresh process to load. At 12000
+they join the other links' loop (10 classes again)."""
 
 _OUTPUT = {"circumference": 0, "breadth": 1, "depth": 2}
 
