@@ -581,7 +581,9 @@ class SpringModel(eqx.Module):
         if meta["n_vertices"] != t.n_vertices or arrays["local_basis"].shape[1] != 3 * t.n_vertices:
             raise ModelError(f"{path} was trained for a template of {meta['n_vertices']} vertices, not {t.n_vertices}")
         return cls(
-            **{k: jnp.asarray(arrays[k]) for k in cls._ARRAYS},
+            # device_put, not jnp.asarray: the latter traces and compiles (or loads) a small
+            # conversion program for each array's shape, a tenth of a second per process.
+            **{k: jax.device_put(arrays[k]) for k in cls._ARRAYS},
             parameter_names=tuple(meta["parameter_names"]),
             template=t,
             info=meta["info"],
