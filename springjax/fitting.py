@@ -151,7 +151,7 @@ class FitResult:
         return "\n".join(lines)
 
 
-def _check_targets(targets: Mapping[str, object]) -> tuple[tuple[str, ...], jax.Array]:
+def _check_targets(targets: Mapping[str, object]) -> tuple[tuple[str, ...], np.ndarray]:
     """The canonical target names and the (…, T) target values, after checking that every value
     is finite, positive and plausible for a body in metres / kilograms (:mod:`springjax.units`)."""
     if targets is not None and not isinstance(targets, Mapping):
@@ -182,7 +182,7 @@ def _check_targets(targets: Mapping[str, object]) -> tuple[tuple[str, ...], jax.
             raise InputError(
                 f"target {name} = {bad:g} {unit} is outside the plausible range [{lo}, {hi}] {unit}.{hint}"
             )
-    return names, jnp.asarray(stacked)
+    return names, stacked  # NumPy: a JAX array would compile a conversion program for its shape
 
 
 class Fitter:
@@ -343,7 +343,7 @@ class Fitter:
         """
         return self._fit(*_check_targets(targets), throw=throw)
 
-    def _fit(self, names: tuple[str, ...], target_vec: jax.Array, *, throw: bool) -> "FitResult":
+    def _fit(self, names: tuple[str, ...], target_vec: np.ndarray, *, throw: bool) -> "FitResult":
         """The fits of checked targets (:func:`_check_targets`), columns named by ``names``."""
         if names != self.names:
             if sorted(names) != sorted(self.names):
@@ -682,7 +682,7 @@ def _data_key(model: SpringModel, names: tuple, settings: Settings) -> str:
     arrays = {
         "basis": np.asarray(basis),
         "offset": np.asarray(offset),
-        "pca_basis": np.asarray(model.pca_basis[: settings.n_residual]),
+        "pca_basis": np.asarray(model.pca_basis)[: settings.n_residual],  # sliced in NumPy: no program
         "pca_std": np.asarray(model.pca_std),
         "cov": np.asarray(model.cov_parameters),
         "mean": np.asarray(model.mean_parameters),
