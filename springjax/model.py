@@ -582,7 +582,7 @@ class SpringModel(eqx.Module):
             raise ModelError(f"{path} was trained for a template of {meta['n_vertices']} vertices, not {t.n_vertices}")
         return cls(
             # device_put, not jnp.asarray: the latter traces and compiles (or loads) a small
-            # conversion program for each array's shape, a tenth of a second per process.
+            # conversion program for each array's shape, in every process that loads a model.
             **{k: jax.device_put(arrays[k]) for k in cls._ARRAYS},
             parameter_names=tuple(meta["parameter_names"]),
             template=t,
