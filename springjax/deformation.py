@@ -36,7 +36,6 @@ round trip; it is far slower here (see ``benchmarks/poisson.py``), so it is not 
 from functools import lru_cache
 from typing import TYPE_CHECKING
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,6 +43,7 @@ import scipy.sparse as sp
 from jax.interpreters import batching, mlir
 from jaxtyping import Array, Float, Int
 
+from ._pytree import pytree_class, set_fields, static
 from ._typing import AnyArray
 from .template import Template
 
@@ -144,6 +144,8 @@ def deformation_matrices(
     y = _edge_frame(vertices[..., f[:, 0], :], vertices[..., f[:, 1], :], vertices[..., f[:, 2], :])
     s = y @ inv_x
     if check and not _is_concrete(vertices):
+        import equinox as eqx  # noqa: PLC0415 (only inside jit; generating and fitting never need it)
+
         s = eqx.error_if(s, ~jnp.isfinite(s).all(), "deformation_matrices: degenerate triangle or NaN vertices")
     return s
 
@@ -322,7 +324,8 @@ def _host_call(fn, args: tuple, core_ndims: tuple[int, ...], out_core: tuple[int
     return _host_p.bind(*args, fn=fn, core_ndims=tuple(core_ndims), out_core=tuple(out_core))
 
 
-class PoissonSolver(eqx.Module):
+@pytree_class
+class PoissonSolver:
     """Vertices from deformation matrices: y* = argmin Σ_k Σ_edges ‖S_k ê − (y_b − y_a)‖².
 
     Set up once per template (the normal matrix L = GᵀG is factored here); then
@@ -354,12 +357,12 @@ class PoissonSolver(eqx.Module):
     centroid: Float[Array, " 3"]
     laplacian: "jsparse.BCOO"
     inv_diagonal: Float[Array, " n"]
-    n_vertices: int = eqx.field(static=True)
-    n_faces: int = eqx.field(static=True)
-    method: str = eqx.field(static=True)
-    factor: _HostFactor | None = eqx.field(static=True)
-    host: _HostPoisson | None = eqx.field(static=True)
-    cg_tol: float = eqx.field(static=True)
+    n_vertices: int = static()
+    n_faces: int = static()
+    method: str = static()
+    factor: _HostFactor | None = static()
+    host: _HostPoisson | None = static()
+    cg_tol: float = static()
 
     def __init__(
         self,
@@ -390,26 +393,30 @@ class PoissonSolver(eqx.Module):
         slot = np.arange(3 * n_f) - np.repeat(np.cumsum(valence) - valence, valence)
         index = np.full((n_v, valence.max()), 3 * n_f, dtype=np.int32)
         index[owner[order], slot] = corner[order]
-        self.corner_index = jnp.asarray(index)
-        self.corner_coeff = jnp.asarray(_corner_coefficients(template))
-        self.centroid = jnp.asarray(v.mean(axis=0))
         from jax.experimental import sparse as jsparse  # noqa: PLC0415 (see the imports)
 
-        self.laplacian = jsparse.BCOO.from_scipy_sparse(lap.tocoo())
-        self.inv_diagonal = jnp.asarray(1.0 / lap.diagonal())
-        self.n_vertices = n_v
-        self.n_faces = n_f
-        self.method = method
-        self.cg_tol = cg_tol
+        factor: _HostFactor | None = None
+        host: _HostPoisson | None = None
         if method == "direct":
             backend = backend or _default_backend()
             if backend not in ("cholmod", "superlu"):
                 raise ValueError(f"backend must be 'cholmod' or 'superlu', got {backend!r}")
-            self.factor = _HostFactor(lap, backend)
-            self.host = _HostPoisson(template, self.factor)
-        else:
-            self.factor = None
-            self.host = None
+            factor = _HostFactor(lap, backend)
+            host = _HostPoisson(template, factor)
+        set_fields(
+            self,
+            corner_index=jnp.asarray(index),
+            corner_coeff=jnp.asarray(_corner_coefficients(template)),
+            centroid=jnp.asarray(v.mean(axis=0)),
+            laplacian=jsparse.BCOO.from_scipy_sparse(lap.tocoo()),
+            inv_diagonal=jnp.asarray(1.0 / lap.diagonal()),
+            n_vertices=n_v,
+            n_faces=n_f,
+            method=method,
+            factor=factor,
+            host=host,
+            cg_tol=cg_tol,
+        )
 
     @property
     def backend(self) -> str:
@@ -506,6 +513,8 @@ class PoissonSolver(eqx.Module):
             if not bool(jnp.isfinite(y).all()):
                 raise ValueError("matrices (or centroid) contain NaN or Inf values")
             return y
+        import equinox as eqx  # noqa: PLC0415 (only inside jit; generating and fitting never need it)
+
         return eqx.error_if(y, ~jnp.isfinite(y).all(), "PoissonSolver: matrices contain NaN or Inf values")
 
 

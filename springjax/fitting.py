@@ -42,8 +42,8 @@ import dataclasses
 import functools
 import os
 from collections.abc import Callable, Mapping
+from typing import Any
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -238,7 +238,7 @@ class Fitter:
         n_residual: int = 40,
         residual_scale: float | int = 1.0,
         mapping: str = "local",
-        solver: eqx.Module | None = None,
+        solver: Any = None,
         max_steps: int = 60,
         uncertainty_for: str | tuple[str, ...] | list[str] | None = None,
         programs: str | None = None,
@@ -401,7 +401,7 @@ def fit_measurements(
     n_residual: int = 40,
     residual_scale: float | int = 1.0,
     mapping: str = "local",
-    solver: eqx.Module | None = None,
+    solver: Any = None,
     max_steps: int = 60,
     uncertainty_for: str | tuple[str, ...] | list[str] | None = None,
     programs: str | None = None,

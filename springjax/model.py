@@ -19,7 +19,6 @@ import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -28,6 +27,7 @@ from jaxtyping import Array, Float
 from . import assets, mapping, validate
 from . import pose as posing
 from ._limits import release_free_memory
+from ._pytree import pytree_class, static
 from ._typing import AnyArray
 from .compile_cache import use_compile_cache
 from .dataset import ChunkedDataset, load_dataset
@@ -109,8 +109,10 @@ class _Blocks:
         self._memory = None
 
 
-class SpringModel(eqx.Module):
-    """The SPRING shape model (an equinox module: pass it through ``jit``/``vmap``/``grad``).
+@pytree_class
+class SpringModel:
+    """The SPRING shape model, a JAX pytree (its arrays are the leaves): pass it through
+    ``jit``/``vmap``/``grad`` as an argument.
 
     Attributes:
         parameter_names: the L = 23 semantic parameters, in Table I order.
@@ -142,9 +144,9 @@ class SpringModel(eqx.Module):
     pca_offset: jax.Array
     pca_std: jax.Array
     global_map: jax.Array
-    parameter_names: tuple[str, ...] = eqx.field(static=True)
-    template: Template = eqx.field(static=True)
-    info: dict = eqx.field(static=True)
+    parameter_names: tuple[str, ...] = static()
+    template: Template = static()
+    info: dict = static()
 
     # ---- use -------------------------------------------------------------------------------
 
