@@ -264,8 +264,17 @@ def test_both_posers_are_differentiable_in_the_body(skeleton, template, bodies):
 
 
 def test_the_stored_joint_regressor_is_the_one_built_from_the_rig(template):
-    """load_skeleton reads its regressor from the cache folder; it is the rig's exactly."""
+    """load_skeleton reads its regressor from the cache folder; it is the rig's, to rounding.
+
+    The weights come from a bounded least-squares solve (BVLS), whose last bits vary between
+    processes with the BLAS's threading (5e-14 seen), so the values are compared to 1e-12 and
+    the vertices each joint reads exactly."""
     built = Skeleton(template, rig_joints(template), mpfb.load_skin_weights())
     stored = skeleton_for(template)
-    assert (built.regressor != stored.regressor).nnz == 0
-    np.testing.assert_array_equal(built.template_joints, stored.template_joints)
+    b, s = built.regressor.tocsr(), stored.regressor.tocsr()
+    b.sort_indices()
+    s.sort_indices()
+    np.testing.assert_array_equal(b.indptr, s.indptr)
+    np.testing.assert_array_equal(b.indices, s.indices)
+    np.testing.assert_allclose(b.data, s.data, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(built.template_joints, stored.template_joints, rtol=0, atol=1e-12)
