@@ -1,7 +1,9 @@
 """The ``springjax`` command line: ``springjax --help`` lists the commands."""
 
+import atexit
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Annotated, NoReturn
@@ -36,6 +38,41 @@ app = typer.Typer(
     add_completion=False,
     cls=_Commands,
 )
+
+
+def main() -> NoReturn:
+    """The ``springjax`` command (the console script and ``python -m springjax``): :data:`app`,
+    then an exit that skips the interpreter's teardown.
+
+    Once a command has returned, its files are written and closed; what the interpreter would
+    still do is collect every module and free what XLA loaded (each compiled program's kernels),
+    which the operating system reclaims at once when the process ends, for a noticeable share of
+    a short command's wall time. So the process waits for its own non-daemon threads, runs the
+    ``atexit`` handlers (the same as a normal exit, in the same order), flushes its output and
+    leaves with :func:`os._exit`. An exception that is not an exit is left to propagate, so it
+    prints its traceback as usual. Tests call :data:`app` itself, not this.
+    """
+    code: object = 0
+    try:
+        app(prog_name="springjax")
+    except SystemExit as done:
+        code = done.code
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):  # sys.exit("message"): printed, and a failure
+        typer.echo(str(code), err=True)
+        code = 1
+    main_thread = threading.current_thread()
+    for thread in threading.enumerate():
+        if thread is not main_thread and not thread.daemon:
+            thread.join()
+    atexit._run_exitfuncs()  # what a normal exit runs after joining the threads
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (`springjax … | head`) or stream
+            pass
+    os._exit(code)
 
 
 @app.callback()

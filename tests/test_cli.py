@@ -54,6 +54,29 @@ def test_console_script_entry_point():
     assert res.returncode == 0 and "template" in res.stdout
 
 
+def test_the_quick_exit_keeps_what_a_normal_exit_does(tmp_path):
+    # cli.main leaves with os._exit: it must still join non-daemon threads, run atexit handlers
+    # (in that order), flush the output and pass the exit code on.
+    code = f"""
+import atexit, sys, threading, time
+from pathlib import Path
+from springjax.cli import main
+out = Path({str(tmp_path)!r})
+def late():
+    time.sleep(0.3)
+    (out / "thread").write_text("done")
+threading.Thread(target=late).start()
+atexit.register(lambda: (out / "atexit").write_text(str((out / "thread").exists())))
+sys.argv = ["springjax", *sys.argv[1:]]
+main()
+"""
+    res = subprocess.run([sys.executable, "-c", code, "--help"], capture_output=True, text=True)
+    assert res.returncode == 0 and "template" in res.stdout
+    assert (tmp_path / "thread").read_text() == "done" and (tmp_path / "atexit").read_text() == "True"
+    res = subprocess.run([sys.executable, "-c", code, "nosuch"], capture_output=True, text=True)
+    assert res.returncode == 2 and "No such command" in res.stderr
+
+
 def test_the_fit_command_loads_no_heavy_module_it_does_not_use():
     # What `springjax fit` imports before it runs a stored solve: no optimistix or lineax (only a
     # solve that is traced needs them), no trimesh, matplotlib or libigl.
