@@ -20,6 +20,14 @@ the other benchmarks time warm programs only. Each case here starts a new interp
   new to those caches, then again in a new process (the program store and the compilation
   cache hold them by then).
 
+The children run as Python runs by default, writing and reading its bytecode cache
+(``__pycache__``): ``PYTHONDONTWRITEBYTECODE`` is removed from their environment, where it is set
+(as on the CI machines), since an installed package's modules are compiled once, at install or on
+first import. With it set and no bytecode written before (an editable install), every process
+compiles springjax's source again (about 0.2 s).
+``springjax fit`` used before and ``springjax demo`` warm are each run three times; the median is
+the figure, the range is printed beside it.
+
 The figures are printed against the targets of the time-to-first-result issue: each first fit
 ≤ 2 s, ``springjax fit`` ≤ 6 s never used / ≤ 3 s used before, ``springjax demo`` warm ≤ 8 s.
 The baseline is the first call itself against the same call warm, measured in the same run.
@@ -28,6 +36,7 @@ The baseline is the first call itself against the same call warm, measured in th
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -101,10 +110,15 @@ print(json.dumps({"setup": t1 - t0, "first_register": t2 - t1, "success": bool(r
 """
 
 
+# The children's environment: Python's default bytecode caching (see the module docstring).
+_BASE_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+REPEATS = 3
+
+
 def child(code: str, env: dict | None = None) -> dict:
     """Run ``code`` in a fresh interpreter and return the JSON it prints last."""
     proc = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, **(env or {})}, check=False
+        [sys.executable, "-c", code], capture_output=True, text=True, env={**_BASE_ENV, **(env or {})}, check=False
     )
     if proc.returncode != 0:
         raise RuntimeError(f"the child process failed:\n{proc.stderr[-3000:]}")
@@ -118,13 +132,23 @@ def command(args: list[str], env: dict) -> float:
         [sys.executable, "-m", "springjax", *args],
         capture_output=True,
         text=True,
-        env={**os.environ, **env},
+        env={**_BASE_ENV, **env},
         check=False,
     )
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"springjax {' '.join(args)} failed:\n{proc.stderr[-3000:]}")
     return wall
+
+
+def repeated(args: list[str], env: dict) -> tuple[float, list[float]]:
+    """The median wall time of :data:`REPEATS` runs of a ``springjax`` command, and all of them."""
+    walls = [command(args, env) for _ in range(REPEATS)]
+    return statistics.median(walls), walls
+
+
+def spread(walls: list[float]) -> str:
+    return f"  (median of {len(walls)}: {min(walls):.2f}–{max(walls):.2f} s)"
 
 
 def verdict(value: float, target: float) -> str:
@@ -173,16 +197,16 @@ def main() -> None:
         print()
         fit_args = ["fit", "--stature", "176cm", "--chest", "98cm", "--hips", "101cm", "--out", str(tmp / "me.obj")]
         never = command(fit_args, cache)
-        before = command(fit_args, cache)
-        results["cli_fit"] = {"never_used": never, "used_before": before}
+        before, befores = repeated(fit_args, cache)
+        results["cli_fit"] = {"never_used": never, "used_before": before, "used_before_runs": befores}
         print(f"springjax fit, a set never used before   {verdict(never, 6.0)}")
-        print(f"springjax fit, a set used before         {verdict(before, 3.0)}")
+        print(f"springjax fit, a set used before         {verdict(before, 3.0)}{spread(befores)}")
         demo_args = ["demo", "--out", str(tmp / "demo")]
         cold = command(demo_args, cache)
-        warm = command(demo_args, cache)
-        results["cli_demo"] = {"first": cold, "warm": warm}
+        warm, warms = repeated(demo_args, cache)
+        results["cli_demo"] = {"first": cold, "warm": warm, "warm_runs": warms}
         print(f"springjax demo, first                    {cold:6.2f} s")
-        print(f"springjax demo, warm                     {verdict(warm, 8.0)}")
+        print(f"springjax demo, warm                     {verdict(warm, 8.0)}{spread(warms)}")
 
         # A name set, and a register, new to these caches; then each again in a new process.
         for when in ("first", "again"):
