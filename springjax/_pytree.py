@@ -1,9 +1,10 @@
 """Frozen dataclasses that are JAX pytrees: the model and the Poisson decoder pass through
 ``jit``, ``vmap`` and ``grad`` as arguments, their arrays as leaves.
 
-equinox's ``Module`` does the same, but importing equinox costs a fifth of a second, which
-every ``springjax fit`` and ``import springjax.fitting`` would pay without using anything
-else of it. :func:`pytree_class` is the part springjax needs:
+equinox's ``Module`` does the same, but importing equinox is a noticeable part of a short
+command's start-up (README, "The first fit in a new process"), which every ``springjax fit``
+and ``import springjax.fitting`` would pay without using anything else of it.
+:func:`pytree_class` is the part springjax needs:
 
 - the fields marked :func:`static` (names, the template, settings, host-side factors) are
   the tree's auxiliary data, compared by value where they are plain values (strings,
