@@ -80,12 +80,12 @@ def pytree_class(cls: T) -> T:
     statics = tuple(f.name for f in fields if f.metadata.get("static"))
     keys = tuple(jax.tree_util.GetAttrKey(n) for n in children)
 
-    def flatten_with_keys(obj):
-        kids = [(k, getattr(obj, n)) for k, n in zip(keys, children, strict=True)]
-        return kids, _Static(tuple(getattr(obj, n) for n in statics))
-
     def flatten(obj):
         return [getattr(obj, n) for n in children], _Static(tuple(getattr(obj, n) for n in statics))
+
+    def flatten_with_keys(obj):
+        leaves, aux = flatten(obj)
+        return list(zip(keys, leaves, strict=True)), aux
 
     def unflatten(aux: _Static, leaves) -> Any:
         obj: Any = object.__new__(cls)
