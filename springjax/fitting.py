@@ -701,7 +701,7 @@ def _stored_data(model: SpringModel, programs: _Programs, names: tuple, settings
         try:
             z = read_npz(path)
             # device_put, not jnp.asarray: the latter compiles a small conversion program for
-            # each new shape, 2.2 s for a fit's ~130 arrays in a fresh process.
+            # each new shape, one for each of a fit's ~130 arrays in a fresh process.
             return FitData(
                 **{f: jax.device_put(z[f]) for f in FitData._fields if f != "subs"},
                 subs={
