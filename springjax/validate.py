@@ -123,16 +123,19 @@ def _dtype_problem(dtype: np.dtype) -> str:
 def orientation_problem(vertices: np.ndarray, landmarks: dict[str, int]) -> tuple[int, str] | None:
     """The first body of ``vertices`` (N, V, 3) that is not upright in the template's frame, and
     what is wrong with it, or ``None`` (see the module docstring for the three tests)."""
-    v = np.asarray(vertices, dtype=np.float64)
-    up = v[:, landmarks["top_of_head"]] - 0.5 * (v[:, landmarks["heel_l"]] + v[:, landmarks["heel_r"]])
-    side = v[:, landmarks["trochanter_l"]] - v[:, landmarks["trochanter_r"]]
-    front = v[:, landmarks["front_waist"]] - v[:, landmarks["back_waist"]]
+    names = ("top_of_head", "heel_l", "heel_r", "trochanter_l", "trochanter_r", "front_waist", "back_waist")
+    # Only the landmarks' rows, in float64: not a copy of every body.
+    at = dict(zip(names, np.moveaxis(np.asarray(vertices)[:, [landmarks[n] for n in names]], 1, 0), strict=True))
+    v = {n: x.astype(np.float64) for n, x in at.items()}
+    up = v["top_of_head"] - 0.5 * (v["heel_l"] + v["heel_r"])
+    side = v["trochanter_l"] - v["trochanter_r"]
+    front = v["front_waist"] - v["back_waist"]
     nu, ns = np.linalg.norm(up, axis=1), np.linalg.norm(side, axis=1)
     tiny = (nu < 1e-9) | (ns < 1e-9)
     cos_up = up[:, 1] / np.maximum(nu, 1e-300)
     cos_side = side[:, 0] / np.maximum(ns, 1e-300)
     hand = np.linalg.det(np.stack([side, up, front], axis=-1))
-    for i in range(len(v)):
+    for i in range(len(up)):
         if tiny[i]:
             return i, "is collapsed (its head, heels and hips coincide)"
         if cos_up[i] < math.cos(math.radians(45)):
@@ -171,7 +174,9 @@ def bodies(vertices: object, template, *, name: str = "vertices", upright: bool 
     if isinstance(vertices, jax.core.Tracer):
         return
     v = np.asarray(vertices).reshape(-1, template.n_vertices, 3)
-    if not np.isfinite(v).all():
+    # One pass for the common case: a sum is finite only if every value is (or it overflows,
+    # which the exact test below then settles).
+    if not np.isfinite(np.sum(v)) and not np.isfinite(v).all():
         bad = int((~np.isfinite(v).all(axis=(1, 2))).sum())
         raise InputError(f"{name} contain NaN or Inf values ({bad} of {len(v)} bodies)")
     if len(v) == 0:
