@@ -171,18 +171,22 @@ def _columns(vals: jax.Array, lead: tuple[int, ...]) -> tuple[jax.Array, ...]:
     return tuple(vals[..., i] for i in range(vals.shape[-1]))
 
 
-def _in_chunks(fn, flat: jax.Array, density: jax.Array) -> jax.Array:
+def _in_chunks(fn, flat: AnyArray, density: jax.Array) -> jax.Array:
     """``fn(flat, density)`` in chunks of :data:`MEASURE_CHUNK` bodies, the last one padded
-    with copies of its last body to a power of two; on one thread per core (concrete arrays)."""
+    with copies of its last body to a power of two; on one thread per core (concrete arrays).
+
+    A NumPy ``flat`` is cut on the host, so each chunk is copied to the device by the thread
+    that measures it, not the whole batch first by the caller."""
     n = flat.shape[0]
     if n == 0 or (n <= MEASURE_CHUNK and n & (n - 1) == 0):  # one chunk, no padding: no slicing
         return fn(flat, density)
+    xp = np if isinstance(flat, np.ndarray) else jnp
 
     def run(call):
         lo, hi = call
         part, size = flat[lo:hi], 1 << (hi - lo - 1).bit_length()
         if size > hi - lo:
-            part = jnp.concatenate([part, jnp.broadcast_to(part[-1:], (size - (hi - lo), *part.shape[1:]))])
+            part = xp.concatenate([part, xp.broadcast_to(part[-1:], (size - (hi - lo), *part.shape[1:]))])
         return fn(part, density)[: hi - lo]
 
     calls = [(lo, min(lo + MEASURE_CHUNK, n)) for lo in range(0, n, MEASURE_CHUNK)]
@@ -205,7 +209,7 @@ class _StoredProgram:
         self.compiled: dict[tuple, Callable] = {}
         self._lock = threading.Lock()  # chunks run on several threads; each shape is built once
 
-    def __call__(self, flat: jax.Array, density: jax.Array) -> jax.Array:
+    def __call__(self, flat: AnyArray, density: jax.Array) -> jax.Array:
         shape = (flat.shape, flat.dtype.name, density.dtype.name)
         with self._lock:
             if shape not in self.compiled:
@@ -316,11 +320,12 @@ class Measurer:
         if not isinstance(density, jax.core.Tracer):
             validate.number(density, "density", low=100, high=5000, hint=" (kg/m³; a body is about 1000)")
         lead = tuple(np.shape(vertices)[:-2])
-        if isinstance(vertices, np.ndarray):  # reshaped on the host: one transfer, no reshape op
-            vertices = vertices.reshape(-1, t.n_vertices, 3)
-        v = jnp.asarray(vertices)
-        d = self._density(density, v.dtype)
-        flat = v if v.ndim == 3 else v.reshape(-1, t.n_vertices, 3)
+        if not isinstance(vertices, jax.Array):  # kept on the host: _in_chunks copies it chunk by chunk
+            vertices = np.asarray(vertices)
+            dtype = jax.dtypes.canonicalize_dtype(vertices.dtype)  # float32 unless x64 is on
+            vertices = vertices.reshape(-1, t.n_vertices, 3).astype(dtype, copy=False)
+        d = self._density(density, vertices.dtype)
+        flat = vertices if vertices.ndim == 3 else vertices.reshape(-1, t.n_vertices, 3)
         if isinstance(flat, jax.core.Tracer) or isinstance(d, jax.core.Tracer):
             both = self.one("both")
             vals = jax.vmap(lambda x: both(x, d))(flat) if flat.shape[0] != 1 else both(flat[0], d)[None]
