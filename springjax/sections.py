@@ -266,13 +266,29 @@ def _hull_perimeter(q, crosses, n_directions):
 
 
 def _hull_chain(q, crosses, u):
-    """The hull vertex q[i(k)] of largest q·u_k for each direction u_k (in order), no derivative in i."""
-    p = _projections(jax.lax.stop_gradient(q), crosses, u)
-    h = jnp.max(p, axis=1)
-    # The largest index attaining the maximum, found with a second max (XLA's argmax, a
-    # variadic reduction, was 6× a max here); -1 only for NaN input.
-    slot = jnp.arange(q.shape[0], dtype=jnp.int32)
-    i = jnp.maximum(jnp.max(jnp.where(p == h[:, None], slot, -1), axis=1), 0)
+    """The hull vertex q[i(k)] of largest q·u_k for each direction u_k (in order), no derivative in i.
+
+    One integer max per direction finds both the largest projection and the largest index
+    attaining it. Each projection q·u_k is rounded to an integer number of steps B/2ᵇ, where
+    B = max(|q₁| + |q₂|) bounds it and b = 30 − ⌈log₂ slots⌉ (62 − … in float64), so that
+    the key ⌊q·u_k·2ᵇ/B⌉·2^⌈log₂ slots⌉ + slot fits an int32 (int64): for 128 slots a step is
+    2⁻²³ B, about float32's own resolution at B. Points within a step of each other tie, and
+    the larger slot wins, as it does among exactly tied values in the two-pass form (the
+    largest projection, then the largest index attaining it), which took 1.5× as long.
+    """
+    qs = jax.lax.stop_gradient(q)
+    n_slots = q.shape[0]
+    bits = max(1, (n_slots - 1).bit_length())
+    wide = qs.dtype == jnp.float64
+    key_type = jnp.int64 if wide else jnp.int32
+    steps = float(2 ** ((62 if wide else 30) - bits))  # |key| < 2^31 (2^63): steps·2^bits + index
+    bound = jnp.max(jnp.where(crosses, jnp.abs(qs[:, 0]) + jnp.abs(qs[:, 1]), 0.0))
+    scale = steps / jnp.maximum(bound, jnp.finfo(qs.dtype).tiny)
+    p = (u[:, :1] * scale) * qs[:, 0] + (u[:, 1:] * scale) * qs[:, 1]  # |p| ≤ steps
+    slot = jnp.arange(n_slots, dtype=key_type)
+    key = jnp.round(p).astype(key_type) * (1 << bits) + slot
+    key = jnp.where(crosses[None, :], key, jnp.iinfo(key_type).min)
+    i = jnp.max(key, axis=1) & ((1 << bits) - 1)  # no crossing (or NaN): slot 0
     return q[i]
 
 

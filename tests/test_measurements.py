@@ -77,6 +77,27 @@ def test_first_crossings_are_the_crossing_edges_in_order():
         assert (got[len(want) :] == n - 1).all()
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_hull_walk_picks_the_largest_slot_of_largest_projection(dtype):
+    # The one-pass integer key (projection rounded, slot in the low bits) must pick what the
+    # two passes pick: the largest projection, then the largest slot attaining it. Random
+    # points (no ties), repeated points (exact ties: the larger slot wins), slots that hold no
+    # crossing, a wide row of 1,024 slots, and a row with no crossing at all (slot 0).
+    rng = np.random.default_rng(5)
+    u = np.asarray(S._directions(S.N_DIRECTIONS, dtype))
+    for n, p in ((7, 1.0), (112, 0.6), (1024, 0.3), (64, 0.0)):
+        q = (rng.normal(size=(n, 2)) * 0.2).astype(dtype)
+        q[n // 2 :: 3] = q[n // 2]  # repeated points
+        crosses = rng.random(n) < p
+        proj = np.where(crosses, u @ q.T, -np.inf)
+        want = np.zeros(len(u), int)
+        for k in range(len(u)):
+            best = np.flatnonzero(proj[k] == proj[k].max()) if crosses.any() else [0]
+            want[k] = best[-1]
+        got = np.asarray(S._hull_chain(jnp.asarray(q), jnp.asarray(crosses), jnp.asarray(u)))
+        np.testing.assert_array_equal(got, q[want], err_msg=f"{n} slots, {dtype.__name__}")
+
+
 def test_cylinder():
     r, k = 0.15, 200  # 200 segments: the polygon is 0.04 mm shorter than the circle
     th = np.linspace(0, 2 * np.pi, k, endpoint=False)
