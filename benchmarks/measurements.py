@@ -35,6 +35,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 import springjax as sj
+from springjax import compile_cache
 from springjax import measure_plan as plan
 from springjax._reference import reference_section, reference_tape
 from springjax.measurements import MEASUREMENTS, Measurer, _plan, hull_arc
@@ -188,10 +189,28 @@ def robustness(n):
 def speed(t, n):
     pop = sample_population(min(n, 256), seed=1).vertices.astype(np.float32)
     bodies = np.concatenate([pop] * (-(-n // len(pop))))[:n]
+    store = compile_cache.program_dir() if compile_cache.enabled() else None
+
+    def stored():
+        return {f: f.stat().st_mtime_ns for f in store.glob("*.jaxexport")} if store and store.is_dir() else {}
+
+    before, events = stored(), []
+
+    def listen(event, **_):
+        events.append(event)
+
+    jax.monitoring.register_event_listener(listen)
     t0 = time.perf_counter()
     measurer = Measurer(t)
-    jax.block_until_ready(measurer(bodies[0]).values())  # set-up, trace and compile, first call
+    jax.block_until_ready(measurer(bodies[0]).values())  # set-up, then the program loaded or built
     first = time.perf_counter() - t0
+    jax.monitoring.unregister_event_listener(listen)
+    # The first call differs by 10x with what the caches held (the code changed since the last
+    # run, or a cache is off): say what this one did.
+    built = store is None or bool(stored().items() - before.items())  # a new or rewritten file
+    compiled = "/jax/compilation_cache/cache_hits" not in events
+    how = "traced and exported" if built else "loaded from the program store"
+    how += ", compiled" if compiled else ", its compiled form from JAX's compilation cache"
     names = measurer.names
     one = measurer.one("both")
     d = jnp.float32(1000.0)
@@ -212,7 +231,7 @@ def speed(t, n):
     )
     print(f"  batched ({n})      {1000 * batched:8.3f} ms per body [target <= 0.3 ms: "
           f"{'met' if batched <= 0.3e-3 else 'MISSED'}]")  # fmt: skip
-    print(f"  first call (set-up and compile) {first:6.1f} s")
+    print(f"  first call of a new Measurer    {first:6.1f} s ({how})")
     print(f"  one body + gradient {1000 * single_grad:8.3f} ms")
     print(f"  batched + gradients {1000 * batched_grad:8.3f} ms per body (64 bodies, one core)")
     print(f"  reference (trimesh slices + SciPy ConvexHull + NumPy, {len(SECTIONS) + len(TAPES) + 1} of them) "
@@ -220,6 +239,8 @@ def speed(t, n):
           f"{ref / single:.0f}x")  # fmt: skip
     return {
         "first_call_s": first,
+        "first_call_program": "built" if built else "loaded",
+        "first_call_compiled": compiled,
         "single_ms": 1000 * single,
         "batched_ms": 1000 * batched,
         "single_grad_ms": 1000 * single_grad,
