@@ -284,7 +284,7 @@ def _hull_chain(q, crosses, u):
     steps = float(2 ** ((62 if wide else 30) - bits))  # |key| < 2^31 (2^63): steps·2^bits + index
     bound = jnp.max(jnp.where(crosses, jnp.abs(qs[:, 0]) + jnp.abs(qs[:, 1]), 0.0))
     scale = steps / jnp.maximum(bound, jnp.finfo(qs.dtype).tiny)
-    p = (u[:, :1] * scale) * qs[:, 0] + (u[:, 1:] * scale) * qs[:, 1]  # |p| ≤ steps
+    p = _projections(qs, crosses, u * scale)  # |p| ≤ steps where a slot holds a crossing
     slot = jnp.arange(n_slots, dtype=key_type)
     key = jnp.round(p).astype(key_type) * (1 << bits) + slot
     key = jnp.where(crosses[None, :], key, jnp.iinfo(key_type).min)

@@ -125,8 +125,8 @@ def orientation_problem(vertices: np.ndarray, landmarks: dict[str, int]) -> tupl
     what is wrong with it, or ``None`` (see the module docstring for the three tests)."""
     names = ("top_of_head", "heel_l", "heel_r", "trochanter_l", "trochanter_r", "front_waist", "back_waist")
     # Only the landmarks' rows, in float64: not a copy of every body.
-    at = dict(zip(names, np.moveaxis(np.asarray(vertices)[:, [landmarks[n] for n in names]], 1, 0), strict=True))
-    v = {n: x.astype(np.float64) for n, x in at.items()}
+    rows = np.asarray(vertices)[:, [landmarks[n] for n in names]].astype(np.float64)
+    v = dict(zip(names, np.moveaxis(rows, 1, 0), strict=True))
     up = v["top_of_head"] - 0.5 * (v["heel_l"] + v["heel_r"])
     side = v["trochanter_l"] - v["trochanter_r"]
     front = v["front_waist"] - v["back_waist"]
