@@ -274,7 +274,7 @@ def _hull_chain(q, crosses, u):
     the key ⌊q·u_k·2ᵇ/B⌉·2^⌈log₂ slots⌉ + slot fits an int32 (int64): for 128 slots a step is
     2⁻²³ B, about float32's own resolution at B. Points within a step of each other tie, and
     the larger slot wins, as it does among exactly tied values in the two-pass form (the
-    largest projection, then the largest index attaining it), which took 1.5× as long.
+    largest projection, then the largest index attaining it), which needs a second pass.
     """
     qs = jax.lax.stop_gradient(q)
     n_slots = q.shape[0]
