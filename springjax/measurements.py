@@ -17,7 +17,6 @@ warning; the others are unaffected.
 """
 
 import dataclasses
-import functools
 import threading
 import warnings
 from collections.abc import Callable, Sequence
@@ -163,14 +162,6 @@ def restricted_evaluator(
 MEASURE_CHUNK = 64
 
 
-@functools.partial(jax.jit, static_argnums=1)
-def _columns(vals: jax.Array, lead: tuple[int, ...]) -> tuple[jax.Array, ...]:
-    """The last axis of ``vals`` (N, K) as K separate arrays of shape ``lead``, in one dispatch
-    (not one reshape and one slice per name)."""
-    vals = vals.reshape(*lead, vals.shape[-1])
-    return tuple(vals[..., i] for i in range(vals.shape[-1]))
-
-
 def _in_chunks(fn, flat: AnyArray, density: jax.Array) -> jax.Array:
     """``fn(flat, density)`` in chunks of :data:`MEASURE_CHUNK` bodies, the last one padded
     with copies of its last body to a power of two; on one thread per core (concrete arrays).
@@ -285,6 +276,8 @@ class Measurer:
                 one = self.one(mode)
 
                 def batched(flat, density):
+                    if flat.shape[0] == 1:  # one body: no batch axis (lax.map would vmap over 1)
+                        return one(flat[0], density)[None]
                     # Bodies go through in small groups (lax.map) so memory stays bounded for any batch.
                     return jax.lax.map(lambda x: one(x, density), flat, batch_size=8)
 
@@ -300,7 +293,8 @@ class Measurer:
         density: float | int = DEFAULT_DENSITY,
         on_undefined: str = "warn",
     ) -> "Measurements":
-        """``{name: (…) array}`` in metres (weight in kilograms), in :attr:`names` order.
+        """``{name: (…) array}`` in metres (weight in kilograms), in :attr:`names` order: NumPy
+        arrays for concrete bodies, JAX arrays under a trace (``jit``, ``grad``, ``vmap``).
 
         Args:
             vertices: (…, V, 3) bodies in metres; any leading batch dimensions.
@@ -332,12 +326,14 @@ class Measurer:
             vals = vals.reshape(*lead, len(self.names))
             return Measurements({n: vals[..., i] for i, n in enumerate(self.names)})
         vals = _in_chunks(self.program, flat, d)
-        host = np.asarray(vals)  # one transfer, for the NaN check
+        host = np.array(vals)  # one transfer (a writable copy), for the NaN check and the result
         redo = np.flatnonzero(np.isnan(host).any(axis=1))
         if len(redo):  # a plane crossed more edges than the fast program holds
-            vals = vals.at[redo].set(_in_chunks(self._program("wide"), flat[redo], d))
-            host = np.asarray(vals)
-        out = Measurements(zip(self.names, _columns(vals, lead), strict=True))
+            host[redo] = np.asarray(_in_chunks(self._program("wide"), flat[redo], d))
+        # Concrete bodies give NumPy columns (views of that copy), as fits and registrations
+        # give NumPy results; under a trace (above) they stay JAX arrays.
+        columns = host.reshape(*lead, len(self.names))
+        out = Measurements((n, columns[..., i]) for i, n in enumerate(self.names))
         nan = np.isnan(host)
         if nan.any():
             for i in np.flatnonzero(nan.any(axis=0)):
