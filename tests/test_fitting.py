@@ -144,18 +144,19 @@ def test_looped_sections_and_tapes_equal_each_measurements_own_gradient(model):
         masked = jax.jit(lambda d, x, a, ev=ev: ev.values_and_jacobian(d, x, names, a))(data, x, active)
         v = (np.asarray(data.offset) + np.asarray(x) @ np.asarray(data.rows)).reshape(-1, 3)
         full = measure(v - [0.0, v[model.template.floor_vertices, 1].min(), 0.0], names)
+        # Their own evaluators (not looped), all in one program, and one reverse pass each.
+        index, own = restricted_evaluator(names, model.template, ev.soles)
+        rows3 = np.asarray(data.rows).reshape(len(x), -1, 3)[:, index]
+        base = np.asarray(data.offset).reshape(-1, 3)[index]
+
+        def measured(y, own=own, base=base, rows3=rows3, density=data.density):
+            return own(base + jnp.tensordot(y, rows3, axes=1), density)
+
+        value, grad = jax.jit(lambda y, f=measured: (f(y), jax.jacrev(f)(y)))(x)
         for i, name in enumerate(names):
-            index, one = restricted_evaluator([name], model.template, ev.soles)
-            rows3 = np.asarray(data.rows).reshape(len(x), -1, 3)[:, index]
-            base = np.asarray(data.offset).reshape(-1, 3)[index]
-
-            def measured(y, one=one, base=base, rows3=rows3, density=data.density):
-                return one(base + jnp.tensordot(y, rows3, axes=1), density)[0]
-
-            value, grad = jax.jit(jax.value_and_grad(measured))(x)
-            assert float(vals[i]) == pytest.approx(float(value), abs=1e-10), (mode, name)
+            assert float(vals[i]) == pytest.approx(float(value[i]), abs=1e-10), (mode, name)
             assert float(vals[i]) == pytest.approx(float(full[name]), abs=1e-9), (mode, name)
-            np.testing.assert_allclose(np.asarray(jac[i]), np.asarray(grad), atol=1e-9, err_msg=f"{mode} {name}")
+            np.testing.assert_allclose(np.asarray(jac[i]), np.asarray(grad[i]), atol=1e-9, err_msg=f"{mode} {name}")
             on = bool(active[i])
             # To round-off: XLA may fuse a taut link's fan differently in the masked program.
             assert float(masked[0][i]) == pytest.approx(float(vals[i]) if on else 0.0, rel=1e-12, abs=0), (mode, name)

@@ -223,12 +223,13 @@ def test_gradients_finite_and_match_differences(bodies):
     g = jax.jit(jax.grad(total))(v)
     assert bool(jnp.isfinite(g).all())
     direction = jnp.asarray(np.random.default_rng(0).normal(size=v.shape))
-    for name in ("chest_circumference", "forearm_length", "weight", "stature", "hip_thickness"):
-        f = jax.jit(lambda x, n=name: M.measure(x, n)[n])
-        _, tangent = jax.jit(lambda x, f=f: jax.jvp(f, (x,), (direction,)))(v)
-        eps = 1e-7
-        fd = (f(v + eps * direction) - f(v - eps * direction)) / (2 * eps)
-        assert float(tangent) == pytest.approx(float(fd), rel=1e-4, abs=1e-6), name
+    some = ("chest_circumference", "forearm_length", "weight", "stature", "hip_thickness")
+    f = jax.jit(lambda x: jnp.stack(list(M.measure(x, some).values())))
+    _, tangent = jax.jit(lambda x: jax.jvp(f, (x,), (direction,)))(v)
+    eps = 1e-7
+    fd = (f(v + eps * direction) - f(v - eps * direction)) / (2 * eps)
+    for i, name in enumerate(some):
+        assert float(tangent[i]) == pytest.approx(float(fd[i]), rel=1e-4, abs=1e-6), name
 
 
 def test_names_and_aliases():
