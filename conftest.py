@@ -52,6 +52,10 @@ def compile_cache(tmp_path_factory) -> Path:
     """The run's persistent XLA compile cache (empty at the start of the run)."""
     folder = tmp_path_factory.mktemp("jax-compile-cache")
     jax.config.update("jax_compilation_cache_dir", str(folder))
+    # Every program, as springjax.compile_cache.use_compile_cache keeps them for a user (a
+    # folder set by the environment is used as it is, so the processes tests start get this
+    # setting from JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS, set in own_cache).
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return folder
 
 
@@ -72,6 +76,7 @@ def own_cache(data_files, compile_cache, tmp_path_factory, monkeypatch) -> Itera
     _link(data_files["shared"], cache)
     monkeypatch.setenv(assets.ENV_DATA, str(data_files["data"]))
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(compile_cache))
+    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     monkeypatch.setenv(assets.ENV_CACHE, str(cache))
     yield cache
     _link(cache, data_files["shared"])

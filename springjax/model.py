@@ -354,10 +354,14 @@ class SpringModel:
         fbar = self.mean_parameters
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         report = {}
+        # One compiled program for both mappings, its basis and offset inputs rather than
+        # constants: the same program for every model on this template, so the persistent
+        # compilation cache serves the next training, in this process or another.
+        jacobian = jax.jit(jax.jacfwd(lambda f, b, c: self.measure(((f @ b) + c).reshape(-1, 3))))
         for name in ("global", "local"):
             release_free_memory()  # the first mapping's compiler temporaries, before the second's
             basis, offset = self.linear_map(name)
-            jac = jax.jacfwd(lambda f, b=basis, c=offset: self.measure(((f @ b) + c).reshape(-1, 3)))(fbar)
+            jac = jacobian(fbar, basis, offset)
             cond = float(np.linalg.cond(np.asarray(jac, dtype=np.float64)))
             err = float(jnp.abs(jac - jnp.eye(len(fbar), dtype=jac.dtype)).max())
             report[name] = {"cond": cond, "max_jacobian_error_before": err, "calibrated": cond < 1e4}
