@@ -23,8 +23,8 @@ from pathlib import Path
 # optimisation of the machine code is much of its time; at level 0 LLVM skips it (the README's
 # "Tests and benchmarks" says by how much). XLA's semantics do not depend on the level (no
 # fast math at any level), so the tests check the same results; users and benchmarks/ compile
-# at XLA's default. Set before jax starts its backend (and inherited by
-# the processes tests start); an XLA_FLAGS that names a level is left alone.
+# at XLA's default. Set before jax starts its backend (and inherited by the processes tests
+# start); an XLA_FLAGS that names a level is left alone.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
 
