@@ -68,9 +68,13 @@ class _Class:
 
 
 def _partition(
-    sizes: Sequence[tuple[int, int]], tags: Sequence[Hashable], class_cost: int = CLASS_COST
+    sizes: Sequence[tuple[int, int]], tags: Sequence[Hashable], class_cost: int | None = None
 ) -> list[list[int]]:
-    """Rows → classes: merge the pair that lowers the estimated cost most, while one does."""
+    """Rows → classes: merge the pair that lowers the estimated cost most, while one does.
+
+    ``class_cost`` is a class's fixed cost (default :data:`CLASS_COST`, read when called).
+    """
+    class_cost = CLASS_COST if class_cost is None else class_cost
     groups = [[i] for i in range(len(sizes))]
 
     def cost(g):
