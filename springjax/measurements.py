@@ -142,7 +142,9 @@ def restricted_evaluator(
 
     Returns:
         ``(index, one)``: sorted vertex indices (all of them if ``weight`` is asked), and
-        ``one(v_sub, density)`` → (len(names),) array for ``v_sub = vertices[index]``.
+        ``one(v_sub, density)`` → (len(names),) array for ``v_sub = vertices[index]``, jitted:
+        called on concrete arrays it runs as one compiled program, and under a caller's trace
+        it is inlined into the caller's.
 
     Example:
         >>> t = load_template()
@@ -152,7 +154,7 @@ def restricted_evaluator(
     """
     canon = resolve_names(list(names))
     index, sub = restricted_plan(canon, _plan(template), template.n_vertices, floor_vertices)
-    return index, evaluator(canon, sub)
+    return index, jax.jit(evaluator(canon, sub))
 
 
 # A compiled measurement program is specialised to its batch size, and each costs seconds to

@@ -20,6 +20,8 @@ shortens P by a fraction of a millimetre (``benchmarks/measurements.py`` compare
 with an exact hull). Gradients flow through the crossing points that span the hull.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -63,6 +65,18 @@ def section_extents(
         With fewer than two crossings the result is 0; with more than ``max_crossings``
         crossing edges it is NaN (see the comment in the code).
     """
+    nb = None if neighbours is None else jnp.asarray(neighbours)
+    return _section_extents(
+        vertices, jnp.asarray(edges), origin, normal, reference, nb, n_directions, max_crossings, expected_crossings
+    )
+
+
+@functools.partial(jax.jit, static_argnums=(6, 7, 8))
+def _section_extents(
+    vertices, edges, origin, normal, reference, neighbours, n_directions, max_crossings, expected_crossings
+):
+    """:func:`section_extents`, compiled as one program (called outside a trace it would run
+    op by op, compiling each operation for each new shape)."""
     crossing = _crossings(vertices, edges, origin, normal)
     n_cross = crossing[-1]
 
@@ -397,6 +411,14 @@ def hull_arc(
         >>> round(float(a), 3)  # π, less the 200-segment polygon's shortfall
         3.141
     """
+    return _hull_arc(
+        vertices, jnp.asarray(edges), start, end, bulge, tuple(offsets), n_directions, max_crossings, expected_crossings
+    )
+
+
+@functools.partial(jax.jit, static_argnums=(5, 6, 7, 8))
+def _hull_arc(vertices, edges, start, end, bulge, offsets, n_directions, max_crossings, expected_crossings):
+    """:func:`hull_arc`, compiled as one program (as :func:`_section_extents`)."""
     planes = arc_planes(vertices, edges, start, end, bulge, offsets)
     counts = planes[-1]
 
