@@ -160,8 +160,10 @@ def restricted_evaluator(
 # A compiled measurement program is specialised to its batch size, and each costs seconds to
 # compile and ~1,300 memory maps of machine code (see springjax._limits). So bodies go through
 # in chunks of MEASURE_CHUNK and a last, smaller chunk is padded to a power of two: any number
-# of bodies needs at most 7 programs per set-up.
-MEASURE_CHUNK = 64
+# of bodies needs at most 4 programs per set-up (1, 2, 4 and 8 bodies). Eight bodies side by
+# side (vmap) already measure as fast per body as larger chunks, and the chunks of a large
+# batch run on one thread per core.
+MEASURE_CHUNK = 8
 
 
 def _in_chunks(fn, flat: AnyArray, density: jax.Array) -> jax.Array:
@@ -278,10 +280,9 @@ class Measurer:
                 one = self.one(mode)
 
                 def batched(flat, density):
-                    if flat.shape[0] == 1:  # one body: no batch axis (lax.map would vmap over 1)
+                    if flat.shape[0] == 1:  # one body: no batch axis
                         return one(flat[0], density)[None]
-                    # Bodies go through in small groups (lax.map) so memory stays bounded for any batch.
-                    return jax.lax.map(lambda x: one(x, density), flat, batch_size=8)
+                    return jax.vmap(one, in_axes=(0, None))(flat, density)  # a chunk: at most MEASURE_CHUNK
 
                 return batched
 
