@@ -158,30 +158,32 @@ def restricted_evaluator(
 
 
 # A compiled measurement program is specialised to its batch size, and each costs seconds to
-# compile and ~1,300 memory maps of machine code (see springjax._limits). So bodies go through
-# in chunks of MEASURE_CHUNK and a last, smaller chunk is padded to a power of two: any number
-# of bodies needs at most 4 programs per set-up (1, 2, 4 and 8 bodies). Eight bodies side by
-# side (vmap) already measure as fast per body as larger chunks, and the chunks of a large
-# batch run on one thread per core.
+# compile and ~1,300 memory maps of machine code (see springjax._limits). So one body has its
+# program and more go through in chunks of MEASURE_CHUNK, the last one padded: two programs per
+# set-up for any number of bodies. Eight bodies side by side (vmap) measure as fast per body as
+# larger chunks, and the chunks of a large batch run on one thread per core.
 MEASURE_CHUNK = 8
 
 
 def _in_chunks(fn, flat: AnyArray, density: jax.Array) -> jax.Array:
-    """``fn(flat, density)`` in chunks of :data:`MEASURE_CHUNK` bodies, the last one padded
-    with copies of its last body to a power of two; on one thread per core (concrete arrays).
+    """``fn(flat, density)`` for one body, or in chunks of :data:`MEASURE_CHUNK` bodies, the last
+    one padded with copies of its last body; on one thread per core (concrete arrays).
 
-    A NumPy ``flat`` is cut on the host, so each chunk is copied to the device by the thread
-    that measures it, not the whole batch first by the caller."""
+    Every chunk of a batch runs the same program, so a body's measurements do not depend on the
+    batch it came in or its place there (a program of another batch size can round the last
+    bit differently: fused loops of other widths sum in another order). A NumPy ``flat`` is
+    cut on the host, so each chunk is copied to the device by the thread that measures it, not
+    the whole batch first by the caller."""
     n = flat.shape[0]
-    if n == 0 or (n <= MEASURE_CHUNK and n & (n - 1) == 0):  # one chunk, no padding: no slicing
+    if n in (0, 1, MEASURE_CHUNK):  # one call, no padding: no slicing
         return fn(flat, density)
     xp = np if isinstance(flat, np.ndarray) else jnp
 
     def run(call):
         lo, hi = call
-        part, size = flat[lo:hi], 1 << (hi - lo - 1).bit_length()
-        if size > hi - lo:
-            part = xp.concatenate([part, xp.broadcast_to(part[-1:], (size - (hi - lo), *part.shape[1:]))])
+        part = flat[lo:hi]
+        if hi - lo < MEASURE_CHUNK:
+            part = xp.concatenate([part, xp.broadcast_to(part[-1:], (MEASURE_CHUNK - (hi - lo), *part.shape[1:]))])
         return fn(part, density)[: hi - lo]
 
     calls = [(lo, min(lo + MEASURE_CHUNK, n)) for lo in range(0, n, MEASURE_CHUNK)]

@@ -369,8 +369,8 @@ def test_neck_is_cut_across_the_neck_not_through_the_shoulders(template):
 
 
 def test_any_batch_size_reuses_a_few_programs(bodies, monkeypatch):
-    """Bodies go through in chunks, the last padded to a power of two: 3 and 4 bodies share a
-    program, 10 bodies with a chunk of 4 reuse the 4-body one, and the padding changes nothing."""
+    """One body has its program; more go through in chunks, the last padded: 3, 4, 8 and 10
+    bodies with a chunk of 4 all run the 4-body program, and the padding changes nothing."""
     monkeypatch.setattr(M, "MEASURE_CHUNK", 4)
     names = ["wrist_circumference", "stature", "chest_circumference"]
     measurer = M.Measurer(M.load_template(), names)
@@ -381,11 +381,26 @@ def test_any_batch_size_reuses_a_few_programs(bodies, monkeypatch):
         got = measurer(bodies[:n])
         np.testing.assert_allclose(np.stack([got[k] for k in names], 1), one_by_one[:n], rtol=1e-6)
     assert len(fn.compiled) - before == 1  # the 4-body program (1 body was compiled above)
-    many = measurer(np.concatenate([bodies, bodies[:2]]))  # 10 = 4 + 4 + 2
+    many = measurer(np.concatenate([bodies, bodies[:2]]))  # 10 = 4 + 4 + 2 (padded to 4)
     np.testing.assert_allclose(many["stature"], np.concatenate([one_by_one[:, 1], one_by_one[:2, 1]]), rtol=1e-6)
-    assert len(fn.compiled) - before == 2  # and the 2-body one
+    assert len(fn.compiled) - before == 1
     # The one-shot form gives the same values.
     np.testing.assert_allclose(M.measure(bodies[:3], names)["stature"], one_by_one[:3, 1], rtol=1e-6)
+
+
+def test_a_body_measures_the_same_in_any_batch(bodies):
+    """Every chunk of a batch runs one program, so a body's float32 measurements are the same to
+    the bit whatever batch it comes in and wherever it is there (training streamed a chunk at a
+    time must equal training in memory)."""
+    measurer = M.Measurer(M.load_template())
+    b = np.asarray(bodies, np.float32)
+    whole = measurer(np.concatenate([b, b, b[:3]]))  # chunks of 8, 8, 8 and 3 padded to 8
+    pair, reverse = measurer(b[1:3]), measurer(b[::-1])  # padded to 8; a chunk of its own
+    for n in measurer.names:
+        w = np.asarray(whole[n])
+        np.testing.assert_array_equal(pair[n], w[1:3], err_msg=n)
+        np.testing.assert_array_equal(pair[n], w[-2:], err_msg=n)
+        np.testing.assert_array_equal(reverse[n], w[8:16][::-1], err_msg=n)
 
 
 def test_a_new_measurer_loads_its_program_from_the_store(bodies, tmp_path, monkeypatch):
