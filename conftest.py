@@ -19,14 +19,18 @@ import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
-# The suite compiles a few hundred XLA programs and runs most of them a few times, so LLVM's
-# optimisation of the machine code is much of its time; at level 0 LLVM skips it (the README's
-# "Tests and benchmarks" says by how much). XLA's semantics do not depend on the level (no
-# fast math at any level), so the tests check the same results; users and benchmarks/ compile
-# at XLA's default. Set before jax starts its backend (and inherited by the processes tests
-# start); an XLA_FLAGS that names a level is left alone.
+# The suite compiles a few hundred XLA programs and runs most of them a few times, so compiling
+# is much of its time. Two code-generation settings trade run time for compile time: LLVM's
+# optimisation of the machine code (level 0 skips it), and XLA:CPU's MLIR fusion emitters (off:
+# its older elemental emitters write each fusion's loops, compiling faster and running slower).
+# The README's "Tests and benchmarks" says by how much. Neither changes XLA's semantics (no fast
+# math either way), so the tests check the same results; users and benchmarks/ compile at XLA's
+# defaults. Set before jax starts its backend (and inherited by the processes tests start); a
+# flag XLA_FLAGS already names is left alone.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ['XLA_FLAGS']} --xla_cpu_use_fusion_emitters=false"
 
 import jax
 import pytest
