@@ -258,9 +258,14 @@ class Measurer:
     def one(self, mode: str = "both") -> Callable[[jax.Array, jax.Array], jax.Array]:
         """The one-body evaluator ``one(vertices (V, 3), density)`` → (len(names),) of the plan
         mode ``"fast"``, ``"wide"`` or ``"both"`` (fast where the fast slots hold, else wide),
-        built on first use: a process that loads its stored programs never needs it."""
+        built on first use: a process that loads its stored programs never needs it.
+
+        It is jitted with ``inline=True``: called on concrete arrays it runs as one compiled
+        program (not op by op); under a caller's ``jit``, ``vmap`` or ``grad`` it is traced into
+        the caller's program as if it were not jitted."""
+        validate.choice(mode, "mode", ("fast", "wide", "both"))
         if mode not in self._ones:
-            self._ones[mode] = evaluator(self.names, _plan(self.template).with_mode(mode))
+            self._ones[mode] = jax.jit(evaluator(self.names, _plan(self.template).with_mode(mode)), inline=True)
         return self._ones[mode]
 
     def _density(self, density, dtype) -> jax.Array:

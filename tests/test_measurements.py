@@ -211,6 +211,31 @@ def test_batched_jit_and_shapes(bodies, measured):
     assert M.measure(bodies.reshape(2, 4, -1, 3), "stature")["stature"].shape == (2, 4)
 
 
+def test_the_one_body_evaluator_is_compiled_and_checks_its_mode(bodies, measured):
+    """``Measurer.one`` called on concrete arrays runs one compiled program, and gives what a
+    call of the Measurer gives; under a caller's trace it is part of the caller's program."""
+    measurer = M.Measurer(M.load_template(), SECTIONS)
+    one = measurer.one("fast")
+    d, v = jnp.asarray(1000.0, dtype=jnp.float64), jnp.asarray(bodies[0])
+    compiles = []
+
+    def listen(event, seconds, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(seconds)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        got = one(v, d)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert len(compiles) == 1  # one program, not one per operation
+    np.testing.assert_allclose(got, [measured[n][0] for n in SECTIONS], rtol=1e-6)  # float32 bodies
+    jaxpr = jax.make_jaxpr(lambda x: one(x, d))(v)
+    assert jaxpr.eqns and not [e for e in jaxpr.eqns if e.params.get("name") == "one"]  # inlined
+    with pytest.raises(M.InputError, match="mode must be one of"):
+        measurer.one("slow")
+
+
 def test_gradients_finite_and_match_differences(bodies):
     names = list(M.MEASUREMENTS)
     v = jnp.asarray(bodies[0], dtype=jnp.float64)
