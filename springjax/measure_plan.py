@@ -34,7 +34,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from . import mesh
+from . import mesh, validate
 from .measure_table import BULGES, MEASUREMENTS, Measurement, resolve_names
 from .sections import MAX_CROSSINGS, edge_neighbours
 from .template import Template
@@ -309,9 +309,7 @@ class Plan:
 
     def with_mode(self, mode: str) -> "Plan":
         """This plan with another crossing-slot :attr:`mode`."""
-        if mode not in ("fast", "wide", "both"):
-            raise ValueError(f"mode must be 'fast', 'wide' or 'both', got {mode!r}")
-        return dataclasses.replace(self, mode=mode)
+        return dataclasses.replace(self, mode=validate.choice(mode, "mode", ("fast", "wide", "both")))
 
     def crossing_slots(self, key: tuple) -> tuple[int | None, int]:
         """(slots tried first or ``None``, the most slots) of a section or link in this mode."""

@@ -144,7 +144,7 @@ def restricted_evaluator(
         ``(index, one)``: sorted vertex indices (all of them if ``weight`` is asked), and
         ``one(v_sub, density)`` → (len(names),) array for ``v_sub = vertices[index]``, jitted:
         called on concrete arrays it runs as one compiled program, and under a caller's trace
-        it is inlined into the caller's.
+        it is a nested call in the caller's program.
 
     Example:
         >>> t = load_template()
@@ -263,7 +263,6 @@ class Measurer:
         It is jitted with ``inline=True``: called on concrete arrays it runs as one compiled
         program (not op by op); under a caller's ``jit``, ``vmap`` or ``grad`` it is traced into
         the caller's program as if it were not jitted."""
-        validate.choice(mode, "mode", ("fast", "wide", "both"))
         if mode not in self._ones:
             self._ones[mode] = jax.jit(evaluator(self.names, _plan(self.template).with_mode(mode)), inline=True)
         return self._ones[mode]
