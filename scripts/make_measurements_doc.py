@@ -18,6 +18,7 @@ from springjax._reference import reference_section, reference_tape
 from springjax.measure_plan import PLANE_OFFSET, links, planes
 from springjax.measurements import MEASUREMENTS, SEMANTIC_PARAMETERS, measure
 from springjax.render import render_views
+from springjax.sections import END_STEEPNESS
 
 KIND_COLOURS = {"circumference": "tab:red", "surface": "tab:blue", "height": "tab:green", "length": "tab:purple"}
 
@@ -116,6 +117,7 @@ def draw(t, out: Path) -> None:
 def main(out: Path = Path("docs/measurements.md"), image: Path = Path("docs/images/measurements.png")) -> None:
     t = sj.load_template()
     vals = measure(t.vertices)
+    steep = np.degrees(np.arctan(1 / END_STEEPNESS))  # how near upright skin past a tape's end is climbed
     lines = [
         "# Measurements",
         "",
@@ -129,7 +131,9 @@ def main(out: Path = Path("docs/measurements.md"), image: Path = Path("docs/imag
         "  (what a tape reads); a maximum or minimum girth takes the extreme of a sweep of parallel planes.",
         "* **surface**: a tape laid on the skin along the landmarks, bridging hollows: per link, the",
         "  convex side of the body's section in the plane through both ends that holds the bulge",
-        "  direction; a wide tape also reads planes either side, so it spans a narrow groove.",
+        "  direction, between the ends; skin that rises steeply at an end and leans a little past it",
+        f"  (within {steep:.0f}° of upright, as the neck's side at the side neck point) is climbed there. A",
+        "  wide tape also reads planes either side, so it spans a narrow groove.",
         "* **height**: vertical distance from the floor (the lowest vertex); **length**: straight.",
         f"* horizontal planes sit {1000 * PLANE_OFFSET:.1f} mm above their level (a section has no derivative",
         "  where a vertex lies on its plane).",

@@ -31,6 +31,12 @@ __all__ = ["MAX_CROSSINGS", "N_DIRECTIONS", "edge_neighbours", "hull_arc", "sect
 N_DIRECTIONS = 64  # the hull walk's directions
 PICK_DIRECTIONS = 32  # Cauchy's estimate that picks the plane of an extremum girth
 MAX_CROSSINGS = 1024  # the most crossing edges a section handles (the wide path)
+# A tape passes over a point δ past one of its ends at that end, lowered by END_STEEPNESS·δ
+# (_between_ends): skin within atan(1/4) = 14° of upright there counts; the cut at the ends made
+# continuous. Against the cut, over 40 population bodies, it moved each tape by 2.5 mm or less on
+# average, 10 mm at most (a neck base); a 45° wedge (1) moved them by up to 8 mm on average and
+# 28 mm at most, and climbed the neck behind the side neck point on the shoulder's tape.
+END_STEEPNESS = 4.0
 
 
 def section_extents(
@@ -378,10 +384,11 @@ def hull_arc(
     ``bulge`` side of the chord and between its ends, is what the tape passes over, and a tape
     pulled taut spans that section's convex side. In plane coordinates q = (⟨x − start, ĉ⟩,
     ⟨x − start, e₂⟩), e₂ = n × ĉ (the part of ``bulge`` across the chord), the crossing points
-    with 0 ≤ q₁ ≤ |c| and q₂ > 0, together with the two ends, have a convex hull whose boundary
-    is the chord plus the tape's path, so
+    with 0 ≤ q₁ ≤ |c| and q₂ > 0 (and those a little past an end that stand steeply there, at
+    that end, lowered: :func:`_between_ends`), together with the two ends, have a convex hull
+    whose boundary is the chord plus the tape's path, so
 
-        arc = P(hull{start, end, x_e : 0 ≤ q₁(x_e) ≤ |c|, q₂(x_e) > 0}) − |c|,
+        arc = P(hull{start, end, x′_e : q′₂(x_e) > 0}) − |c|,
 
     walked (see ``_hull_perimeter``) with the K directions spread over the bulge side only,
     θ_k = (k + ½)π/K from +ĉ to −ĉ: the chain runs from ``end`` over the tape to ``start``.
@@ -448,8 +455,9 @@ def _arc(vertices, edges, planes, n_directions, slots):
     for crossing, o in zip(crossings, origins, strict=True):
         # In-plane axes e₁ = ĉ, e₂ = n × ĉ; the offset planes' origins project onto ``start``.
         q, crosses, _ = _section_points(vertices, edges, crossing, o, n, e1, slots)
+        q, over = _between_ends(q, crosses, length)
         qs.append(q)
-        keep.append(crosses & (q[:, 0] >= 0) & (q[:, 0] <= length) & (q[:, 1] > 0))
+        keep.append(over)
     a = jnp.zeros((1, 2), q.dtype)
     b = jnp.stack([length, jnp.zeros((), q.dtype)])[None]
     points = jnp.concatenate([*qs, a, b])
@@ -457,3 +465,30 @@ def _arc(vertices, edges, planes, n_directions, slots):
     theta = (jnp.arange(n_directions, dtype=q.dtype) + 0.5) * (jnp.pi / n_directions)
     chain = _hull_chain(points, counted, jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1))
     return _chain_length(jnp.concatenate([b, chain, a]))
+
+
+def _between_ends(q, crosses, length):
+    """The section's points as a tape from (0, 0) to (|c|, 0) passes over them: ``(points, counted)``.
+
+    A point between the ends, 0 ≤ q₁ ≤ |c|, counts where it stands on the bulge side (q₂ > 0).
+    A point a distance δ past an end counts at that end, lowered by s·δ (s =
+    :data:`END_STEEPNESS`):
+
+        q′ = (clamp(q₁, 0, |c|), q₂ − s·δ),    δ = max(0, −q₁, q₁ − |c|),    counted where q′₂ > 0,
+
+    so skin standing within atan(1/s) of upright at an end (the neck's side at the side neck
+    point, which leans a millimetre or two past it) is climbed there, and skin that runs on
+    beyond an end is not under the tape. This is the cut at the ends (q₁ ∈ [0, |c|]) made
+    continuous: with the cut, the arc jumped as a point of a steep rise crossed an end's line,
+    by 4.8 mm on a fitted body's neck base, which stalled the fit there. With q′ a point enters
+    or leaves on the chord (q′₂ = 0) and at an end q′ = q, so the arc is continuous in the
+    points; and every q′ lies over the chord, so the hull's boundary is the chord and the arc
+    the bulge side's walk finds.
+
+    Args:
+        q: (S, 2) points in the tape's plane coordinates (q₁ along the chord from the start,
+            q₂ towards the bulge); crosses: (S,) which of them are crossings; length: |c|.
+    """
+    past = jnp.maximum(jnp.maximum(-q[:, 0], q[:, 0] - length), 0.0)
+    height = q[:, 1] - END_STEEPNESS * past
+    return jnp.stack([jnp.clip(q[:, 0], 0.0, length), height], axis=1), crosses & (height > 0)

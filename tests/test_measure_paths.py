@@ -152,6 +152,49 @@ def test_a_groove_along_the_path_is_bridged_by_the_tapes_width():
     assert wide > floor
 
 
+def _walled_strip(lean, beyond=(0.12, -0.02)):
+    """A profile in x-z extruded along y: up from (0, 0) a wall, ``lean`` behind x = 0, then a
+    bump down to (0.1, 0), then on to ``beyond``. Returns (vertices, faces, the ends, the profile)."""
+    profile = np.array([
+        [-0.05, -0.02], [-0.01, -0.005], [0.0, 0.0], [-lean, 0.01], [-lean, 0.02],
+        [0.02, 0.03], [0.05, 0.035], [0.08, 0.03], [0.1, 0.0], beyond,
+    ])  # fmt: skip
+    ys = np.linspace(-0.05, 0.05, 11)
+    n = len(profile)
+    v = np.array([[x, y, z] for y in ys for x, z in profile])
+    f = np.array([
+        face for r in range(len(ys) - 1) for i in range(n - 1)
+        for face in ([r * n + i, r * n + i + 1, (r + 1) * n + i + 1], [r * n + i, (r + 1) * n + i + 1, (r + 1) * n + i])
+    ])  # fmt: skip
+    return v, f, (5 * n + 2, 5 * n + 8), profile
+
+
+def test_a_wall_rising_at_a_tapes_end_is_climbed_on_either_side_of_the_end():
+    # Skin that rises steeply at a tape's end (the neck's side at the side neck point) can lean
+    # a little past the end. The tape climbs it either way: leaning 0.1 or 0.2 mm behind the end
+    # or in front of it reads within 1 mm of the exact hull over the wall, and the two sides
+    # meet. Counting only the points between the ends dropped the wall behind the end: 6 mm
+    # less, a jump as the wall crossed the end's line.
+    bulge = (0.0, 0.3, 1.0)  # a plane oblique to the strip's rows: no vertex but the ends on it
+    got = {}
+    for lean in (2e-4, 1e-4, -1e-4, -2e-4):
+        v, f, (i, j), profile = _walled_strip(lean)
+        got[lean] = _arc(v, f, i, j, bulge)
+        q = profile * [1.0, np.hypot(1.0, 0.3)]  # the section in the plane: z stretched by √1.09
+        exact = ConvexHull(q[2:9]).area - 0.1  # the ends and the skin between them, wall and all
+        assert got[lean] == pytest.approx(exact, abs=1e-3)
+    assert abs(got[1e-4] - got[-1e-4]) < 5e-4
+
+
+def test_skin_running_on_past_a_tapes_end_is_not_under_it():
+    # Past the end the skin rises again, at 60° to the chord (the buttocks below the back
+    # waist): the tape ends at its end and reads as it does where the skin falls away there.
+    bulge = (0.0, 0.3, 1.0)
+    v, f, (i, j), _ = _walled_strip(-1e-3, beyond=(0.11, 0.017))
+    v0, f0, _, _ = _walled_strip(-1e-3)
+    assert _arc(v, f, i, j, bulge) == pytest.approx(_arc(v0, f0, i, j, bulge), abs=1e-9)
+
+
 def test_a_tape_is_differentiable_and_matches_finite_differences():
     s = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
     v, f = np.asarray(s.vertices), np.asarray(s.faces)
