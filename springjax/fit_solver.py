@@ -67,6 +67,13 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
     default 3e-2 stops once a step would move the targets by under ~30 µm. In float32 a girth
     carries about a micrometre of rounding (a sum of 180 chain edges), so much tighter
     tolerances only buy rejected steps. ``predicted_stop=False`` gives optimistix's test alone.
+
+    It also stops when a step is accepted that lowered the loss L = ½‖r‖² by less than
+    ``ftol`` of it, L_before − L_after < ftol·L_before: a crawl. Where a target is a kink of
+    its measurement (a hull vertex, or a point past a tape's end, entering), the trust region
+    collapses and the solve goes on in many damped steps that each gain a fraction of a
+    percent; over the full tape set such tails held 2.6 more steps per person on average (of
+    14.2) for 0.003 mm of the targets' mean error. ``ftol=0`` turns the test off.
     The accuracy and step counts of these settings are measured by ``benchmarks/fitting.py``.
     """
 
@@ -77,6 +84,7 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
     search: optx.ClassicalTrustRegion = _TrustRegion()
     verbose: Callable = _quiet
     predicted_stop: bool = True
+    ftol: float = 3e-3
 
     def step(self, fn, y, args, options, state, tags):
         new_y, new_state, _ = super().step(fn, y, args, options, state, tags)
@@ -91,6 +99,13 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
             accepted = (new_state.num_steps_since_acceptance == 0) & ~state.first_step
             weak = new_state.search_state.step_size >= 10.0
             new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | (accepted & weak & small))
+        if self.ftol > 0:
+            # A crawl: the step just accepted lowered the loss by under ftol of it.
+            before = jnp.sum(state.f_info.residual**2)
+            after = jnp.sum(new_state.f_info.residual**2)
+            accepted = (new_state.num_steps_since_acceptance == 0) & ~state.first_step
+            crawl = accepted & (before - after < self.ftol * before)
+            new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | crawl)
         # The aux of the point returned (optimistix's step returns that of the previous one).
         return new_y, new_state, new_state.aux
 

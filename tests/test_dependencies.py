@@ -34,7 +34,7 @@ def test_the_solver_state_has_what_the_fit_reads():
     # FitLevenbergMarquardt's step-ahead stop and last_jacobian read optimistix's Gauss-Newton
     # state: f_info.jac, f_info.residual, y_eval, search_state.step_size, first_step,
     # num_steps_since_acceptance, terminate and aux.
-    solver = FitLevenbergMarquardt(rtol=1e-6, atol=1e-6)
+    solver = FitLevenbergMarquardt(rtol=1e-6, atol=1e-6, ftol=0.0)
     sol = optx.least_squares(_rosenbrock, solver, jnp.zeros(2), has_aux=True, options={"jac": "bwd"}, max_steps=100)
     for field in ("f_info", "y_eval", "search_state", "first_step", "num_steps_since_acceptance", "terminate", "aux"):
         assert hasattr(sol.state, field), f"optimistix's Gauss-Newton state has no {field!r} any more"

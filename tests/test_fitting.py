@@ -13,7 +13,7 @@ from springjax.errors import SolveError
 from springjax.fit_problem import Evaluators, fit_data, padded_faces, solve_fn, unexplained_std, volume_form
 from springjax.fitting import FitLevenbergMarquardt, Fitter, _batched, fit_measurements
 from springjax.mapping import design_matrix, fit_global
-from springjax.measurements import measure, restricted_evaluator
+from springjax.measurements import TAPE_MEASURES, measure, restricted_evaluator
 from springjax.population import sample_population
 
 
@@ -243,9 +243,12 @@ def test_step_ahead_stop_saves_the_confirming_step(model):
     body = sample_population(1, seed=82).vertices[0]
     names = ("stature", "chest_circumference", "natural_waist_circumference", "max_hip_circumference", "inseam")
     targets = {n: float(v) for n, v in measure(body, names).items()}
-    ahead = fit_measurements(model, targets, uncertainty_for=())
-    taken = fit_measurements(model, targets, uncertainty_for=(), solver=FitLevenbergMarquardt(predicted_stop=False))
-    tight = FitLevenbergMarquardt(rtol=1e-5, atol=1e-5, predicted_stop=False)
+    # (Without the stop on a crawl, which test_a_crawl_stops_the_fit checks.)
+    ahead = fit_measurements(model, targets, uncertainty_for=(), solver=FitLevenbergMarquardt(ftol=0.0))
+    taken = fit_measurements(
+        model, targets, uncertainty_for=(), solver=FitLevenbergMarquardt(predicted_stop=False, ftol=0.0)
+    )
+    tight = FitLevenbergMarquardt(rtol=1e-5, atol=1e-5, predicted_stop=False, ftol=0.0)
     exact = fit_measurements(model, targets, uncertainty_for=(), solver=tight, max_steps=200)
     assert bool(ahead.success) and bool(exact.success)
     assert int(ahead.steps) < int(taken.steps)
@@ -255,6 +258,26 @@ def test_step_ahead_stop_saves_the_confirming_step(model):
     again = measure(ahead.vertices, names)
     for n in names:
         assert float(again[n]) == pytest.approx(float(ahead.achieved[n]), abs=1e-6), n
+
+
+def test_a_crawl_stops_the_fit(model):
+    # Fitted to the whole tape set, this body's solve ends in damped steps that each lower the
+    # loss by a fraction of a percent. Stopping at the first such step (16 steps against 17
+    # under the test suite's XLA flags, 16 against 22 under XLA's defaults) leaves the targets'
+    # mean error within 0.003 mm of the longer solve's and the body within 0.3 mm (measured),
+    # against a per-vertex error of ~9 mm from the true body.
+    body = sample_population(1, seed=83).vertices[0]
+    targets = {n: float(v) for n, v in measure(body, TAPE_MEASURES).items()}
+    stopped = fit_measurements(model, targets, uncertainty_for=())
+    crawled = fit_measurements(model, targets, uncertainty_for=(), solver=FitLevenbergMarquardt(ftol=0.0))
+    assert bool(stopped.success) and int(stopped.steps) < int(crawled.steps)
+
+    def mean_error(fit):
+        return np.mean([abs(float(fit.residuals[n])) for n in TAPE_MEASURES if n != "weight"])
+
+    assert mean_error(stopped) == pytest.approx(mean_error(crawled), abs=1e-5)  # metres: 0.01 mm
+    gap = np.linalg.norm(np.asarray(stopped.vertices) - np.asarray(crawled.vertices), axis=-1)
+    assert gap.max() < 1e-3
 
 
 def test_unexplained_sd_is_the_sd_of_the_global_mappings_residuals():
