@@ -88,6 +88,7 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
 
     def step(self, fn, y, args, options, state, tags):
         new_y, new_state, _ = super().step(fn, y, args, options, state, tags)
+        accepted = (new_state.num_steps_since_acceptance == 0) & ~state.first_step
         if self.predicted_stop:
             # The next step, already solved for from the point just accepted. Only when the
             # damping is weak (λ = 1/step size ≤ 0.1, a tenth of the prior's curvature at
@@ -96,14 +97,12 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
             change = new_state.f_info.jac.mv(proposal)
             small = optx.max_norm(jnp.abs(proposal) / (self.atol + self.rtol * jnp.abs(new_y))) < 1
             small &= optx.max_norm(jnp.abs(change) / (self.atol + self.rtol * jnp.abs(new_state.f_info.residual))) < 1
-            accepted = (new_state.num_steps_since_acceptance == 0) & ~state.first_step
             weak = new_state.search_state.step_size >= 10.0
             new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | (accepted & weak & small))
         if self.ftol > 0:
             # A crawl: the step just accepted lowered the loss by under ftol of it.
             before = jnp.sum(state.f_info.residual**2)
             after = jnp.sum(new_state.f_info.residual**2)
-            accepted = (new_state.num_steps_since_acceptance == 0) & ~state.first_step
             crawl = accepted & (before - after < self.ftol * before)
             new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | crawl)
         # The aux of the point returned (optimistix's step returns that of the previous one).

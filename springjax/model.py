@@ -50,8 +50,8 @@ __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_mo
 # the semantic parameters changed again.
 # 6: the population's measurement ranges, the hash covers the whole file. 7: the calibrated population.
 # 8: the tapes over the shoulder are taut (measure_table.Measurement.taut), so their ranges changed.
-# 9: a tape passes over the whole pieces of skin between its ends (sections.hull_arc), so the ranges
-# of the tapes changed again.
+# 9: a tape climbs skin that rises steeply a little past its ends (sections._between_ends), so the
+# ranges of the tapes changed again.
 MODEL_FORMAT_VERSION = 9
 
 # Bodies (an even subsample of the training set) whose measurements give the model's ranges.
