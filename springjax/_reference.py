@@ -17,7 +17,7 @@ from scipy.spatial import ConvexHull, cKDTree
 
 from .measure_plan import _faces_round, _ring_normal, link_ends, link_rows, links, planes, shortest, tape_offsets
 from .measure_table import MEASUREMENTS
-from .sections import END_STEEPNESS
+from .sections import _between_ends
 from .template import Template
 
 
@@ -120,10 +120,9 @@ def _slice_arc(
         pts.append(trimesh.intersections.mesh_plane(sub, n, a + s * n).reshape(-1, 3))
     p = np.concatenate(pts) - a
     q = np.stack([p @ e1, p @ e2], axis=1)
-    # Past an end, a point counts at that end, lowered by END_STEEPNESS times how far past it is
-    # (springjax.sections._between_ends: part of the definition; the slice and hull are not).
-    past = np.maximum(np.maximum(-q[:, 0], q[:, 0] - length), 0.0)
-    q = np.stack([np.clip(q[:, 0], 0.0, length), q[:, 1] - END_STEEPNESS * past], axis=1)
+    # Past an end, a point counts at that end, lowered by how far past it is: the rule is part
+    # of the definition, shared (like the planes); the slice and hull are not.
+    q, _ = _between_ends(q, np.ones(len(q), bool), length, np)
     q = q[q[:, 1] > 1e-9]  # above round-off: a flat hull
     q = np.concatenate([q, [[0.0, 0.0], [length, 0.0]]])
     if len(q) < 3:  # a straight tape

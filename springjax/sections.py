@@ -467,7 +467,7 @@ def _arc(vertices, edges, planes, n_directions, slots):
     return _chain_length(jnp.concatenate([b, chain, a]))
 
 
-def _between_ends(q, crosses, length):
+def _between_ends(q, crosses, length, xp=jnp):
     """The section's points as a tape from (0, 0) to (|c|, 0) passes over them: ``(points, counted)``.
 
     A point between the ends, 0 ≤ q₁ ≤ |c|, counts where it stands on the bulge side (q₂ > 0).
@@ -487,8 +487,9 @@ def _between_ends(q, crosses, length):
 
     Args:
         q: (S, 2) points in the tape's plane coordinates (q₁ along the chord from the start,
-            q₂ towards the bulge); crosses: (S,) which of them are crossings; length: |c|.
+            q₂ towards the bulge); crosses: (S,) which of them are crossings; length: |c|;
+            xp: ``jax.numpy``, or ``numpy`` for :mod:`springjax._reference`, which shares the rule.
     """
-    past = jnp.maximum(jnp.maximum(-q[:, 0], q[:, 0] - length), 0.0)
+    past = xp.maximum(xp.maximum(-q[:, 0], q[:, 0] - length), 0.0)
     height = q[:, 1] - END_STEEPNESS * past
-    return jnp.stack([jnp.clip(q[:, 0], 0.0, length), height], axis=1), crosses & (height > 0)
+    return xp.stack([xp.clip(q[:, 0], 0.0, length), height], axis=1), crosses & (height > 0)
