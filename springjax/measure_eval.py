@@ -249,12 +249,7 @@ def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array],
 
 def _evaluate_one(v, m: Measurement, c: Plan, density, floor, sections: dict, arcs: dict):
     if m.kind == "weight":
-        q, f = c.volume_quads, c.volume_faces
-        a, b, cc, d = (v[q[:, i]] for i in range(4))  # four gathers: under vmap, one (Q, 4, 3) was 8x slower
-        six_v = jnp.sum(a * (jnp.cross(b, cc) + jnp.cross(cc, d)))
-        if len(f):
-            six_v = six_v + jnp.sum(v[f[:, 0]] * jnp.cross(v[f[:, 1]], v[f[:, 2]]))
-        return density * six_v / 6.0
+        return density * _six_volume(v, c.volume_quads, c.volume_faces) / 6.0
     if m.section_like:
         per, breadth, depth = sections[section_key(m)]
         return {"circumference": per, "breadth": breadth, "depth": depth}[m.kind]
@@ -270,3 +265,24 @@ def _evaluate_one(v, m: Measurement, c: Plan, density, floor, sections: dict, ar
         pts = [p * jnp.asarray([1.0, 0.0, 1.0], dtype=p.dtype) for p in pts]
     steps = [jnp.linalg.norm(pts[i + 1] - pts[i]) for i in range(len(pts) - 1)]
     return sum(steps[:-1]) + m.last_fraction * steps[-1]
+
+
+def _six_volume(v, quads: np.ndarray, faces: np.ndarray):
+    """6V = Σ_quads a·((b − d) × c) + Σ_triangles a·(b × c), outward faces.
+
+    A quad (a, b, c, d) is the triangles (a, b, c) and (a, c, d): a·(b × c) + a·(c × d) =
+    a·((b − d) × c), three products per quad. The corners are gathered from the coordinate rows
+    xᵀ (3, V), not from the (V, 3) points: under ``vmap`` XLA transposed gathered (B, Q, 3)
+    points before their sum, extra passes over the whole mesh that gathered rows do not need.
+    """
+    x = v.T
+    six_v = _triple_dot(x[:, quads[:, 0]], x[:, quads[:, 1]] - x[:, quads[:, 3]], x[:, quads[:, 2]])
+    if len(faces):
+        six_v = six_v + _triple_dot(x[:, faces[:, 0]], x[:, faces[:, 1]], x[:, faces[:, 2]])
+    return six_v
+
+
+def _triple_dot(a, b, c):
+    """Σ_i a_i·(b_i × c_i) over the columns of three (3, N) coordinate arrays."""
+    cross = jnp.stack([b[1] * c[2] - b[2] * c[1], b[2] * c[0] - b[0] * c[2], b[0] * c[1] - b[1] * c[0]])
+    return jnp.sum(a * cross)
