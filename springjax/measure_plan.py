@@ -42,6 +42,7 @@ from .template import Template
 __all__ = [
     "PLANE_OFFSET",
     "SECTION_BAND",
+    "TAUT_BLEND",
     "TAUT_TURNS",
     "Plan",
     "link_ends",
@@ -66,6 +67,10 @@ LINK_MARGIN = 0.06
 # plane on most, and 50° on the heaviest (there the bulge's own plane read 8.6% long); the fan
 # holds the bulge's own plane, so a taut link never reads longer than it did without one.
 TAUT_TURNS = (-20.0, 0.0, 20.0, 40.0, 60.0)
+# Fan arcs within this much of the least are blended (:func:`shortest`). On 40 population bodies
+# the cervicale-to-acromion fan's two least arcs were within it on 23, where the blend moved the
+# tape by 0.18 mm at most against the least arc's parabola alone; at 0.25 mm 13 were, 0.11 mm.
+TAUT_BLEND = 5e-4
 
 
 def section_key(m: Measurement) -> tuple:
@@ -127,27 +132,43 @@ def link_ends(xp, m: Measurement, link, pos: dict, normal_of: Callable, rows) ->
 
 
 def shortest(xp, arcs):
-    """A taut link's arc: the least of its fan's arcs f_k, refined by the parabola through the
-    least and its two neighbours (equal turns apart),
+    """A taut link's arc: the fan's least arc refined by parabolas, blended where two turns nearly tie.
 
-        L = f₀ − (f₊ − f₋)² / (8 (f₊ + f₋ − 2 f₀)),
+    Each inner turn j of the fan's arcs f_k (equal turns apart) has the parabola through its arc
+    and its neighbours', P_j(t) = f_j + t (f_{j+1} − f_{j−1})/2 + t² (f_{j+1} + f_{j−1} − 2 f_j)/2,
+    and its least value over the half step on either side, V_j = min_{|t| ≤ ½} P_j(t); at the
+    fan's ends V_k = f_k. The arc is
 
-    the parabola's lowest value; at the fan's ends, or on a flat triple, the least arc itself.
-    With f₀ ≤ f₋, f₊ the correction is at most (f₊ + f₋ − 2 f₀)/8, so L stays within the
-    triple's spread. A tape pulled taut over a convex stretch of skin slides to its shortest
-    path: the arc of the plane nearest to it. A NaN arc (a plane that crossed more edges than
-    its slots) gives NaN. One arc is returned as it is.
+        L = Σ_k w_k V_k / Σ_k w_k,    w_k = max(0, 1 − (f_k − min f)/δ),    δ = :data:`TAUT_BLEND`.
+
+    Where the least arc f_i is more than δ below every other, this is V_i: the vertex of the
+    parabola through the least and its two neighbours, f_i − (f_{i+1} − f_{i−1})² / (8 (f_{i+1} +
+    f_{i−1} − 2 f_i)) (the vertex lies within half a step of turn i), or at the fan's end the
+    least arc itself. Taking V_i alone jumped where the least arc moved from one turn to the next
+    (the two parabolas' vertices differ there by (f_{i+2} − f_{i−1})/8: 0.27 mm on a
+    cervicale-to-wrist tape between two population bodies), which a fit can stall on; the
+    weights hand L from one V to the other continuously while the two arcs are within δ. A tape
+    pulled taut over a convex stretch of skin slides to its shortest path: the arc of the plane
+    nearest to it. A NaN arc (a plane that crossed more edges than its slots) gives NaN. One arc
+    is returned as it is.
     """
     if len(arcs) == 1:
         return arcs[0]
     f = xp.stack(arcs)
-    i = xp.argmin(f)
-    j = xp.clip(i, 1, len(arcs) - 2)
-    lo, mid, hi = f[j - 1], f[j], f[j + 1]
-    spread = hi + lo - 2.0 * mid
-    inner = (i == j) & (spread > 0)
-    correction = (hi - lo) ** 2 / (8.0 * xp.where(inner, spread, 1.0))
-    return f[i] - xp.where(inner, correction, 0.0)
+    values = [f[:1]]
+    if len(arcs) > 2:
+        lo, mid, hi = f[:-2], f[1:-1], f[2:]
+        slope, curve = 0.5 * (hi - lo), hi + lo - 2.0 * mid
+        convex = curve > 0
+        t = xp.clip(-slope / xp.where(convex, curve, 1.0), -0.5, 0.5)
+
+        def at(t):
+            return mid + t * slope + 0.5 * curve * t * t
+
+        values.append(xp.where(convex, at(t), xp.minimum(at(-0.5), at(0.5))))
+    values.append(f[-1:])
+    weight = xp.maximum(0.0, 1.0 - (f - xp.min(f)) / TAUT_BLEND)
+    return xp.sum(weight * xp.concatenate(values)) / xp.sum(weight)
 
 
 def planes(lm: list, m: Measurement, xp) -> list[tuple]:

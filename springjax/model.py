@@ -52,7 +52,9 @@ __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_mo
 # 8: the tapes over the shoulder are taut (measure_table.Measurement.taut), so their ranges changed.
 # 9: a tape climbs skin that rises steeply a little past its ends (sections._between_ends), so the
 # ranges of the tapes changed again.
-MODEL_FORMAT_VERSION = 9
+# 10: a taut tape blends its fan's nearly tied least arcs (measure_plan.shortest), so the taut
+# tapes moved where two arcs nearly tie (the template's shoulder length by 1.8 mm, a jump's middle).
+MODEL_FORMAT_VERSION = 10
 
 # Bodies (an even subsample of the training set) whose measurements give the model's ranges.
 RANGE_BODIES = 600

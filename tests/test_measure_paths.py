@@ -89,11 +89,33 @@ def test_turning_a_bulge_keeps_it_across_the_chord_and_the_shortest_of_a_fan_is_
     fan = [(t - 0.3) ** 2 + 2.0 for t in (-2.0, -1.0, 0.0, 1.0, 2.0)]
     assert float(plan.shortest(np, fan)) == pytest.approx(2.0, abs=1e-12)
     assert float(plan.shortest(jnp, [jnp.asarray(x) for x in fan])) == pytest.approx(2.0, abs=1e-6)
-    assert plan.shortest(np, [3.0, 2.0, 1.0]) == 1.0  # the least at the fan's end: itself
+    assert plan.shortest(np, [3.0, 2.0, 1.0]) == 1.0  # the least at the fan's end of a straight fan: itself
+    assert plan.shortest(np, [1.0, 1.1, 2.0, 3.0]) == 1.0
+    assert plan.shortest(np, [2.0, 1.5]) == 1.5
     assert plan.shortest(np, [0.7]) == 0.7
     assert np.isnan(plan.shortest(np, [1.0, np.nan, 2.0]))
     g = jax.grad(lambda f: plan.shortest(jnp, list(f)))(jnp.asarray([3.0, 1.0, 2.0, 5.0]))
     assert float(jnp.sum(g)) == pytest.approx(1.0)  # a shift of every arc shifts the tape alike
+
+
+def test_the_shortest_of_a_fan_does_not_jump_where_the_least_arc_changes_turn():
+    # A taut tape's arc is what a fit's step moves: it must not jump where the least arc moves
+    # from one plane of the fan to the next. Arcs of a valley (centimetres, as on a body) moving
+    # across the fan, and random fans within millimetres of each other, perturbed by 1 µm: the
+    # least arc's own parabola alone jumped by 1.8 mm, and by 107 µm per µm on one random fan.
+    turns = np.arange(5.0)
+    valley = [
+        float(plan.shortest(np, list(0.3 + 1e-2 * np.abs(turns - x) ** 1.5 + 1e-3 * np.sin(3 * turns))))
+        for x in np.linspace(-1.5, 5.5, 7001)
+    ]
+    assert np.max(np.abs(np.diff(valley))) < 2e-4
+    rng = np.random.default_rng(7)
+    ratios = []
+    for _ in range(4000):
+        f = 0.3 + 2e-3 * rng.normal(size=5)
+        df = 1e-6 * rng.normal(size=5)
+        ratios.append(abs(plan.shortest(np, list(f + df)) - plan.shortest(np, list(f))) / np.max(np.abs(df)))
+    assert max(ratios) < 50
 
 
 def _link_tape(v, c, m, link):
