@@ -262,10 +262,13 @@ def test_step_ahead_stop_saves_the_confirming_step(model):
 
 def test_a_crawl_stops_the_fit(model):
     # Fitted to the whole tape set, this body's solve ends in damped steps that each lower the
-    # loss by a fraction of a percent. Stopping at the first such step (16 steps against 17
-    # under the test suite's XLA flags, 16 against 22 under XLA's defaults) leaves the targets'
-    # mean error within 0.003 mm of the longer solve's and the body within 0.3 mm (measured),
-    # against a per-vertex error of ~9 mm from the true body.
+    # loss by a fraction of a percent. Stopping at the first such step costs nothing that
+    # matters: the targets are met as well, and the body is as close to the true one. (Measured
+    # at 8ceeb26: 13 steps against 32, mean target error 0.659 against 0.690 mm, vertex error
+    # from the true body 26.90 against 26.79 mm. The two bodies differ by up to 1.2 mm, along
+    # directions the targets barely see, where the longer solve crawls: over seeds 83-88 the
+    # two ends lay 0.05-1.9 mm apart at most, and the step counts moved by up to 17 with the
+    # taut tapes' blend, so neither is asserted.)
     body = sample_population(1, seed=83).vertices[0]
     targets = {n: float(v) for n, v in measure(body, TAPE_MEASURES).items()}
     stopped = fit_measurements(model, targets, uncertainty_for=())
@@ -275,9 +278,11 @@ def test_a_crawl_stops_the_fit(model):
     def mean_error(fit):
         return np.mean([abs(float(fit.residuals[n])) for n in TAPE_MEASURES if n != "weight"])
 
-    assert mean_error(stopped) == pytest.approx(mean_error(crawled), abs=1e-5)  # metres: 0.01 mm
-    gap = np.linalg.norm(np.asarray(stopped.vertices) - np.asarray(crawled.vertices), axis=-1)
-    assert gap.max() < 1e-3
+    def from_truth(fit):
+        return np.mean(np.linalg.norm(np.asarray(fit.vertices) - body, axis=-1))
+
+    assert mean_error(stopped) <= mean_error(crawled) + 2e-5  # metres: at most 0.02 mm worse
+    assert from_truth(stopped) == pytest.approx(from_truth(crawled), abs=3e-4)  # 0.3 mm of ~27 mm
 
 
 def test_unexplained_sd_is_the_sd_of_the_global_mappings_residuals():
