@@ -70,7 +70,7 @@ TAUT_TURNS = (-20.0, 0.0, 20.0, 40.0, 60.0)
 # Fan arcs within this much of the least are blended (:func:`shortest`). On 40 population bodies
 # the cervicale-to-acromion fan's two least arcs were within it on 23, where the blend moved the
 # tape by 0.18 mm at most against the least arc's parabola alone; at 0.25 mm 13 were, 0.11 mm.
-TAUT_BLEND = 5e-4
+TAUT_BLEND = 5e-4  # metres
 
 
 def section_key(m: Measurement) -> tuple:
@@ -139,7 +139,9 @@ def shortest(xp, arcs):
     and its least value over the half step on either side, V_j = min_{|t| ≤ ½} P_j(t); at the
     fan's ends V_k = f_k. The arc is
 
-        L = Σ_k w_k V_k / Σ_k w_k,    w_k = max(0, 1 − (f_k − min f)/δ),    δ = :data:`TAUT_BLEND`.
+        L = Σ_k w_k V_k / Σ_k w_k,    w_k = max(0, 1 − (f_k − min f)/δ),    δ = :data:`TAUT_BLEND`,
+
+    arcs and δ in metres.
 
     Where the least arc f_i is more than δ below every other, this is V_i: the vertex of the
     parabola through the least and its two neighbours, f_i − (f_{i+1} − f_{i−1})² / (8 (f_{i+1} +
