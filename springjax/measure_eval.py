@@ -207,9 +207,23 @@ def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array],
         list(by_link), lambda k: k, c.link_verts, c.link_edges, lambda k: tape_offsets(by_link[k][0]), c
     )
 
+    # The landmarks are read in one gather: under reverse mode a gather turns into a scatter-add
+    # into zeros the size of the body, and one per landmark read (a few per measurement, a
+    # hundred in all) cost as much as the rest of the gradient. The faces round a vertex whose
+    # normal a tape's bulge follows are one gather each, not one per corner.
+    lm_names = sorted({n for m in ms for n in m.landmarks})
+    lm_index = np.asarray([c.landmark_index[n] for n in lm_names], np.int32)
+    normals = sorted({n for m in ms if m.kind == "surface" for a, b, k in links(m) if k == "normal" for n in (a, b)})
+    ring_corners = {n: np.arange(3 * len(c.ring_faces[n])).reshape(-1, 3) for n in normals}
+
     def one(v, density):
+        at = dict(zip(lm_names, v[lm_index], strict=True))
         floor = jnp.min(v[:, 1] if c.floor_index is None else v[c.floor_index, 1])
-        placed = {k: planes([v[c.landmark_index[n]] for n in m.landmarks], m, jnp) for k, m in by_section.items()}
+
+        def normal_of(n):
+            return _ring_normal(jnp, v[c.ring_faces[n].reshape(-1)], ring_corners[n])
+
+        placed = {k: planes([at[n] for n in m.landmarks], m, jnp) for k, m in by_section.items()}
         # An extremum girth: every plane of its sweep without derivatives, the extreme Cauchy
         # estimate picks one, and that plane is sectioned again with them (below). A plane that
         # overflows the slots wins, so the girth is NaN (and retried wide).
@@ -238,22 +252,22 @@ def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array],
             ends = []
             for key in k.rows:
                 m, link = by_link[key]
-                pos = {n: v[c.landmark_index[n]] for n in m.landmarks}
-                ends += link_ends(jnp, m, link, pos, lambda n: _ring_normal(jnp, v, c.ring_faces[n]), [key])
+                ends += link_ends(jnp, m, link, {n: at[n] for n in m.landmarks}, normal_of, [key])
             arc = _link_class(k, v, ends, tape_offsets(by_link[k.rows[0]][0]))
             arcs.update({key: arc[j] for j, key in enumerate(k.rows)})
-        return jnp.stack([_evaluate_one(v, m, c, density, floor, sections, arcs) for m in ms])
+        return jnp.stack([_evaluate_one(v, at, m, c, density, floor, sections, arcs) for m in ms])
 
     return one
 
 
-def _evaluate_one(v, m: Measurement, c: Plan, density, floor, sections: dict, arcs: dict):
+def _evaluate_one(v, at: dict, m: Measurement, c: Plan, density, floor, sections: dict, arcs: dict):
+    """Measurement ``m`` of the body ``v``, its landmarks' positions ``at``, from the computed sections and arcs."""
     if m.kind == "weight":
         return density * _six_volume(v, c.volume_quads, c.volume_faces) / 6.0
     if m.section_like:
         per, breadth, depth = sections[section_key(m)]
         return {"circumference": per, "breadth": breadth, "depth": depth}[m.kind]
-    pts = [v[c.landmark_index[n]] for n in m.landmarks]
+    pts = [at[n] for n in m.landmarks]
     if m.kind == "surface":
         total = sum(shortest(jnp, [arcs[k] for k in link_rows(m, link)]) for link in links(m))
         return total + (pts[-1][1] - floor if m.to_floor else 0.0)

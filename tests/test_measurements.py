@@ -12,6 +12,7 @@ from springjax import measure_plan as plan
 from springjax import measurements as M
 from springjax import sections as S
 from springjax._reference import reference_section
+from springjax.measure_eval import evaluator
 from springjax.population import WEIGHT_MAX, SamplerSettings, sample_population
 
 TOL_ANALYTIC = 5e-4  # 0.5 mm, the bound for analytic shapes
@@ -255,6 +256,28 @@ def test_gradients_finite_and_match_differences(bodies):
     fd = (f(v + eps * direction) - f(v - eps * direction)) / (2 * eps)
     for i, name in enumerate(some):
         assert float(tangent[i]) == pytest.approx(float(fd[i]), rel=1e-4, abs=1e-6), name
+
+
+def test_the_landmarks_are_read_from_the_body_in_one_gather(template):
+    # Under reverse mode each read of the body becomes a scatter-add into zeros the size of the
+    # body: the heights and lengths read their ~50 landmarks one by one as 147 slices, and
+    # their gradient cost as much as the whole set's. They take one gather, and the floor one
+    # column of the body.
+    names = [n for n, m in M.MEASUREMENTS.items() if m.kind in ("height", "length")]
+    one = evaluator(names, M._plan(template))
+    jaxpr = jax.make_jaxpr(one)(jnp.asarray(template.vertices, jnp.float32), 1000.0).jaxpr
+    body = jaxpr.invars[0]
+    reads = sorted(e.primitive.name for e in jaxpr.eqns if any(x is body for x in e.invars))
+    assert reads == ["gather", "slice", "stop_gradient"], reads
+    # The value and its gradient are what the landmarks one by one gave: a height's gradient is
+    # +1 at its landmark's y and −1 shared by the lowest vertices' (the soles' mirrored pairs tie).
+    v = jnp.asarray(template.vertices, jnp.float64)
+    i = names.index("stature")
+    g = np.asarray(jax.grad(lambda x: one(x, 1000.0)[i])(v))
+    top = template.landmarks[M.MEASUREMENTS["stature"].landmarks[0]]
+    lowest = np.flatnonzero(template.vertices[:, 1] == template.vertices[:, 1].min())
+    assert g[top, 1] == 1.0 and not g[:, [0, 2]].any()
+    assert set(np.flatnonzero(g[:, 1] < 0)) <= set(lowest) and g[:, 1].sum() == pytest.approx(0.0, abs=1e-12)
 
 
 def test_names_and_aliases():
