@@ -254,8 +254,8 @@ class Plan:
             measurement NaN (:class:`~springjax.measurements.Measurer` then takes those bodies
             again in the ``"wide"`` mode); ``"wide"``: up to
             :data:`~springjax.sections.MAX_CROSSINGS`; ``"both"``: the fast path where every
-            plane fits it, else the wide one (a ``lax.cond``: for one body at a time, as in fits
-            and under a user's ``jit``; under ``vmap`` both would run).
+            plane fits it, else the wide one (a ``lax.cond``; under ``vmap`` one decision for the
+            batch: the wide one for every body where any body needs it).
         section_neighbours: per section, :func:`~springjax.sections.edge_neighbours` of its
             candidates where only the longest piece counts.
     """
@@ -436,8 +436,9 @@ def restricted_plan(names: Sequence[str], plan: Plan, n_vertices: int, floor_ver
         floor_index=position[floor_vertices] if np.all(position[floor_vertices] >= 0) else None,
         slots=plan.slots,
         mode="both",
-        # A fit runs people side by side (vmap), where both paths run: its wide path holds 256
-        # crossings (what every plane of a plausible body needs several times over), not 1,024.
+        # A fit runs people side by side (vmap), where one person who needs the wide path takes
+        # the whole batch there: it holds 256 crossings (what every plane of a plausible body
+        # needs several times over), not 1,024.
         wide_slots=RESTRICTED_WIDE_SLOTS,
         section_neighbours=plan.section_neighbours,
     )

@@ -62,7 +62,8 @@ def section_extents(
         max_crossings: the most crossing edges handled; more give NaN.
         expected_crossings: if given, a smaller number of crossing slots tried first (the
             cost is K × slots); a section with more crossings falls back to ``max_crossings``
-            (under ``vmap`` both are computed). The result is the same either way.
+            (under ``vmap``, for the whole batch where any body's does). The result is the same
+            either way.
         neighbours: if given (:func:`edge_neighbours` of ``edges`` and the faces they come
             from), only the longest connected piece of the section counts; otherwise all of it.
 
@@ -135,12 +136,32 @@ def _crossings(vertices, edges, origin, normal):
 def _fewer_slots_first(compute, counts, slots, max_slots, n_edges):
     """``compute(slots)`` where every crossing count fits ``slots``, else ``compute(max_slots)``.
 
-    A ``lax.cond`` (under ``vmap`` both branches run); just ``compute(max_slots)`` where
-    ``slots`` is ``None`` or would not be fewer.
+    A ``lax.cond`` on :func:`_every`, so under ``vmap`` it takes one branch for the whole batch
+    (the fast one where every body's counts fit); just ``compute(max_slots)`` where ``slots``
+    is ``None`` or would not be fewer.
     """
     if slots is None or slots >= min(max_slots, n_edges):
         return compute(max_slots)
-    return jax.lax.cond(jnp.all(counts <= slots), lambda: compute(slots), lambda: compute(max_slots))
+    return jax.lax.cond(_every(counts <= slots), lambda: compute(slots), lambda: compute(max_slots))
+
+
+@jax.custom_batching.custom_vmap
+def _every(flags: jax.Array) -> jax.Array:
+    """``jnp.all(flags)``; under ``vmap``, over the whole batch too, and not batched.
+
+    A ``lax.cond`` whose predicate is batched becomes a select that runs both branches for
+    every body: the wide path's (1,024 slots per plane, 256 in fits) with the fast one's, for
+    bodies that all fit the fast one (most of the cost of batched gradients and of fits, which
+    run people side by side). Both branches give the same result wherever the fast one applies,
+    so one decision for the batch changes no value: the fast branch where every body fits it,
+    else the wide one for all.
+    """
+    return jnp.all(flags)
+
+
+@_every.def_vmap
+def _every_batched(axis_size, in_batched, flags):
+    return jnp.all(flags), False
 
 
 def _section_points(vertices, edges, crossing, origin, normal, reference, slots, neighbours=None):

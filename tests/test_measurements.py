@@ -64,6 +64,29 @@ def test_fewer_first_slots_fall_back_to_the_same_result():
     assert float(girth(v, 250)[0]) == float(full[0])  # enough slots: the first try is kept
 
 
+def test_a_batch_takes_the_fast_slots_unless_one_of_its_bodies_needs_more():
+    # Under vmap the choice of slots is one for the batch, not a select that runs both paths
+    # for every body: the fast path's result where every body fits it, the wide path's for all
+    # where one does not; either way each body's values are what it gives alone.
+    th = np.linspace(0, 2 * np.pi, 100, endpoint=False)
+    v, e = _tube(np.stack([0.1 * np.cos(th), 0.12 * np.sin(th)], 1), np.linspace(0, 1, 6))
+    up, x = jnp.array([0.0, 1.0, 0.0]), jnp.array([1.0, 0.0, 0.0])
+    origins = jnp.array([[0.0, 0.37, 0.0], [0.0, 0.5, 0.0], [0.0, 2.0, 0.0]])  # the last one misses the tube
+
+    def girth(o, first):
+        return M.section_extents(v, e, o, up, x, max_crossings=256, expected_crossings=first)[0]
+
+    alone = [float(girth(o, None)) for o in origins]
+    assert alone[2] == 0.0 and alone[0] == pytest.approx(alone[1])
+    # 200 crossings: 250 fast slots hold every body, 64 hold only the one that misses.
+    for first in (250, 64):
+        batched = jax.jit(jax.vmap(lambda o, f=first: girth(o, f)))(origins)
+        np.testing.assert_allclose(np.asarray(batched), alone, rtol=1e-12)
+    # A cond whose predicate is batched is turned into both branches and a select: the cond is
+    # still there only where the predicate is one for the batch.
+    assert "cond[" in str(jax.make_jaxpr(jax.vmap(lambda o: girth(o, 64)))(origins))
+
+
 def test_first_crossings_are_the_crossing_edges_in_order():
     # The compaction of the crossing flags (a blocked prefix count) keeps the first `slots`
     # crossing edges in order, for any count: none, a few, exactly as many as slots, more,
