@@ -31,6 +31,7 @@ from .measure_plan import (
     link_ends,
     link_rows,
     links,
+    normal_landmarks,
     planes,
     section_key,
     shortest,
@@ -207,14 +208,14 @@ def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array],
         list(by_link), lambda k: k, c.link_verts, c.link_edges, lambda k: tape_offsets(by_link[k][0]), c
     )
 
-    # The landmarks are read in one gather: under reverse mode a gather turns into a scatter-add
-    # into zeros the size of the body, and one per landmark read (a few per measurement, a
-    # hundred in all) cost as much as the rest of the gradient. The faces round a vertex whose
-    # normal a tape's bulge follows are one gather each, not one per corner.
+    # The landmarks are read in one gather: under reverse mode each read of the body turns into a
+    # scatter-add into zeros the size of the body, and reading each landmark where it was used
+    # (147 reads for the heights, lengths and tapes) made the heights' and lengths' gradient
+    # several times what it is with one. The faces round a vertex whose normal a tape's bulge
+    # follows are one gather each, not one per corner.
     lm_names = sorted({n for m in ms for n in m.landmarks})
     lm_index = np.asarray([c.landmark_index[n] for n in lm_names], np.int32)
-    normals = sorted({n for m in ms if m.kind == "surface" for a, b, k in links(m) if k == "normal" for n in (a, b)})
-    ring_corners = {n: np.arange(3 * len(c.ring_faces[n])).reshape(-1, 3) for n in normals}
+    ring_corners = {n: np.arange(3 * len(c.ring_faces[n])).reshape(-1, 3) for n in normal_landmarks(ms)}
 
     def one(v, density):
         at = dict(zip(lm_names, v[lm_index], strict=True))

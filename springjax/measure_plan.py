@@ -84,6 +84,12 @@ def links(m: Measurement) -> list[tuple[str, str, str]]:
     return [(ends[i], ends[i + 1], m.bulges[i]) for i in range(len(ends) - 1)]
 
 
+def normal_landmarks(ms: Sequence[Measurement]) -> list[str]:
+    """The landmarks of ``ms`` whose surface normal a tape link bulges along, sorted (their rings of
+    faces are read, :func:`_ring_normal`)."""
+    return sorted({n for m in ms if m.kind == "surface" for a, b, k in links(m) if k == "normal" for n in (a, b)})
+
+
 def tape_offsets(m: Measurement) -> tuple[float, ...]:
     """The offsets of a tape's planes from its path's plane: ±bridge, or just the path's."""
     return (-m.bridge, m.bridge) if m.bridge else (0.0,)
@@ -411,7 +417,7 @@ def restricted_plan(names: Sequence[str], plan: Plan, n_vertices: int, floor_ver
     floor_vertices = np.asarray(floor_vertices, dtype=np.int64)
     section_keys = [section_key(m) for m in ms if m.section_like]
     link_keys = [r for m in ms if m.kind == "surface" for k in links(m) for r in link_rows(m, k)]
-    normals = {n for m in ms if m.kind == "surface" for a, b, k in links(m) if k == "normal" for n in (a, b)}
+    normals = normal_landmarks(ms)
     if any(m.kind == "weight" for m in ms):
         index = np.arange(n_vertices)
     else:
@@ -436,9 +442,9 @@ def restricted_plan(names: Sequence[str], plan: Plan, n_vertices: int, floor_ver
         floor_index=position[floor_vertices] if np.all(position[floor_vertices] >= 0) else None,
         slots=plan.slots,
         mode="both",
-        # A fit runs people side by side (vmap), where one person who needs the wide path takes
-        # the whole batch there: it holds 256 crossings (what every plane of a plausible body
-        # needs several times over), not 1,024.
+        # A fit on an accelerator runs people side by side (vmap), where one person who needs the
+        # wide path takes the whole batch there: it holds 256 crossings (what every plane of a
+        # plausible body needs several times over), not 1,024.
         wide_slots=RESTRICTED_WIDE_SLOTS,
         section_neighbours=plan.section_neighbours,
     )

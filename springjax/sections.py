@@ -150,11 +150,10 @@ def _every(flags: jax.Array) -> jax.Array:
     """``jnp.all(flags)``; under ``vmap``, over the whole batch too, and not batched.
 
     A ``lax.cond`` whose predicate is batched becomes a select that runs both branches for
-    every body: the wide path's (1,024 slots per plane, 256 in fits) with the fast one's, for
-    bodies that all fit the fast one (most of the cost of batched gradients and of fits, which
-    run people side by side). Both branches give the same result wherever the fast one applies,
-    so one decision for the batch changes no value: the fast branch where every body fits it,
-    else the wide one for all.
+    every body: the wide path's (1,024 slots per plane) with the fast one's, for bodies that all
+    fit the fast one (most of the cost of batched gradients under a caller's ``vmap``). Both
+    branches give the same result wherever the fast one applies, so one decision for the batch
+    changes no value: the fast branch where every body fits it, else the wide one for all.
     """
     return jnp.all(flags)
 

@@ -283,9 +283,9 @@ def test_gradients_finite_and_match_differences(bodies):
 
 def test_the_landmarks_are_read_from_the_body_in_one_gather(template):
     # Under reverse mode each read of the body becomes a scatter-add into zeros the size of the
-    # body: the heights and lengths read their ~50 landmarks one by one as 147 slices, and
-    # their gradient cost as much as the whole set's. They take one gather, and the floor one
-    # column of the body.
+    # body: the heights and lengths read each landmark where they used it, one slice each, and
+    # their gradient cost several times what it does with one read. They take one gather, and
+    # the floor one column of the body.
     names = [n for n, m in M.MEASUREMENTS.items() if m.kind in ("height", "length")]
     one = evaluator(names, M._plan(template))
     jaxpr = jax.make_jaxpr(one)(jnp.asarray(template.vertices, jnp.float32), 1000.0).jaxpr
