@@ -74,6 +74,14 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
     collapses and the solve goes on in many damped steps that each gain a fraction of a
     percent; over the full tape set such tails held 2.6 more steps per person on average (of
     14.2) for 0.003 mm of the targets' mean error. ``ftol=0`` turns the test off.
+
+    With ``crawl_ahead`` it stops, too, when a step is rejected that the linearisation
+    predicted would lower L by less than ``ftol`` of it, L − ½‖r + J δ‖² < ftol·L, and
+    returns the last accepted point. The steps tried after a rejection are shorter (the trust
+    region shrinks by 4 each time), so the first of them accepted would be a crawl: at a
+    kink the solve otherwise spends several more evaluations shrinking towards it. Over 64
+    people fitted to the full tape set this took 0.56 steps per person off 11.7 and moved
+    the targets' mean error by 0.0002 mm.
     The accuracy and step counts of these settings are measured by ``benchmarks/fitting.py``.
     """
 
@@ -85,6 +93,7 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
     verbose: Callable = _quiet
     predicted_stop: bool = True
     ftol: float = 3e-3
+    crawl_ahead: bool = True
 
     def step(self, fn, y, args, options, state, tags):
         new_y, new_state, _ = super().step(fn, y, args, options, state, tags)
@@ -104,6 +113,13 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
             before = jnp.sum(state.f_info.residual**2)
             after = jnp.sum(new_state.f_info.residual**2)
             crawl = accepted & (before - after < self.ftol * before)
+            if self.crawl_ahead:
+                # Or a crawl ahead: the step just rejected was predicted to lower the loss by
+                # under ftol of it. The steps tried after it are shorter still (the trust region
+                # shrinks), so the first of them accepted would be a crawl.
+                rejected = ~accepted & ~state.first_step
+                ahead = state.f_info.jac.mv(state.y_eval - y) + state.f_info.residual
+                crawl |= rejected & (before - jnp.sum(ahead**2) < self.ftol * before)
             new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | crawl)
         # The aux of the point returned (optimistix's step returns that of the previous one).
         return new_y, new_state, new_state.aux

@@ -285,6 +285,27 @@ def test_a_crawl_stops_the_fit(model):
     assert from_truth(stopped) == pytest.approx(from_truth(crawled), abs=3e-4)  # 0.3 mm of ~27 mm
 
 
+def test_a_rejected_step_predicted_to_crawl_stops_the_solve():
+    # A least-squares problem whose minimum is a kink, as a hull vertex makes in a fit: the
+    # trust region shrinks towards it in rejected steps. Stopping at the first rejected step
+    # the linearisation predicted to gain under ftol of the loss gives the same minimum to
+    # well within ftol, in fewer steps (measured: 16 against 21, the loss 8e-6 apart).
+    rng = np.random.default_rng(229)
+    a, c, k = rng.normal(size=(3, 2)), rng.normal(size=3), rng.uniform(1, 20, size=3)
+
+    def residual(x, _):
+        return jnp.concatenate([k * jnp.abs(a @ x - c) + a @ x, 0.3 * x])
+
+    ends = {}
+    for ahead in (True, False):
+        solver = FitLevenbergMarquardt(crawl_ahead=ahead)
+        sol = optx.least_squares(residual, solver, jnp.zeros(2), max_steps=100, throw=False, options={"jac": "bwd"})
+        assert sol.result == optx.RESULTS.successful
+        ends[ahead] = (int(sol.stats["num_steps"]), float(0.5 * jnp.sum(residual(sol.value, None) ** 2)))
+    assert ends[True][0] < ends[False][0]
+    assert ends[True][1] == pytest.approx(ends[False][1], rel=1e-4)
+
+
 def test_unexplained_sd_is_the_sd_of_the_global_mappings_residuals():
     # Independent check: regress PCA-like coefficients on correlated parameters and compare
     # with the spread of the regression's actual residuals.
