@@ -281,7 +281,7 @@ class Loops:
             return rows, offset + jnp.tensordot(x, rows, axes=1)
 
         # The planes an extremum girth picks from: values only (the pick is not differentiated).
-        estimate = {}
+        walked = {}
         for loop in self.pick_loops:
             rows = [self.picks[r] for r in loop.rows]
             plane = jnp.stack([placed[f"plane/{n}"][i] for n, i in rows])
@@ -293,11 +293,11 @@ class Loops:
                 return est.at[j].set(jnp.where(counts[0] > loop.most, jnp.inf, per[0]))
 
             est = visit(loop, flags([on[n] for n, _ in rows]), pick, jnp.zeros(len(rows), x.dtype))
-            estimate.update({row: est[j] for j, row in enumerate(rows)})
+            walked.update({row: est[j] for j, row in enumerate(rows)})
         chosen, overflow = {}, {}
         for n, count in self.sweeps.items():
             sign = 1.0 if self._ms[n].extremum == "max" else -1.0
-            est = jnp.stack([estimate[(n, i)] for i in range(count)])
+            est = jnp.stack([walked[(n, i)] for i in range(count)])
             best = jnp.argmax(jnp.where(jnp.isinf(est), jnp.inf, sign * est))
             chosen[n] = (placed[f"plane/{n}"][best], jac[f"plane/{n}"][best])
             overflow[n] = jnp.isinf(est[best])

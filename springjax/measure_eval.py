@@ -40,9 +40,7 @@ from .measure_plan import (
 from .measure_table import MEASUREMENTS, Measurement
 from .sections import (
     N_DIRECTIONS,
-    PICK_DIRECTIONS,
     _arc,
-    _cauchy_perimeter,
     _crossings,
     _extents,
     _fewer_slots_first,
@@ -131,7 +129,7 @@ def _stack(rows: list[tuple]) -> tuple:
 
 
 def _section_class(k: _Class, v, placed: list[tuple], pick: bool = False):
-    """Each row's (perimeter, breadth, depth), or with ``pick`` its Cauchy estimate; and its crossings."""
+    """Each row's (perimeter, breadth, depth), or with ``pick`` its perimeter alone; and its crossings."""
     origin, normal, reference = _stack(placed)
     sub = v[k.verts]
     crossing = jax.vmap(_crossings)(sub, k.edges, origin, normal)
@@ -141,7 +139,7 @@ def _section_class(k: _Class, v, placed: list[tuple], pick: bool = False):
         if pick:
 
             def one(s, e, cr, o, n, r, nb):
-                return (_cauchy_perimeter(s, e, cr, o, n, r, PICK_DIRECTIONS, slots, nb),)
+                return (_extents(s, e, cr, o, n, r, N_DIRECTIONS, slots, nb)[0],)
 
         else:
 
@@ -225,19 +223,20 @@ def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array],
             return _ring_normal(jnp, v[c.ring_faces[n].reshape(-1)], ring_corners[n])
 
         placed = {k: planes([at[n] for n in m.landmarks], m, jnp) for k, m in by_section.items()}
-        # An extremum girth: every plane of its sweep without derivatives, the extreme Cauchy
-        # estimate picks one, and that plane is sectioned again with them (below). A plane that
-        # overflows the slots wins, so the girth is NaN (and retried wide).
+        # An extremum girth: every plane of its sweep is walked without derivatives, the extreme
+        # perimeter picks one, and that plane is sectioned again with them (below), which gives
+        # the same perimeter: the girth is the extreme of its planes' perimeters, continuous in
+        # the body. A plane that overflows the slots wins, so the girth is NaN (and retried wide).
         still_v, still = jax.lax.stop_gradient((v, placed))
-        estimate: dict[tuple, jax.Array] = {}
+        walked: dict[tuple, jax.Array] = {}
         for k in picks:
             (per,), counts = _section_class(k, still_v, [still[key][i] for key, i in k.rows], pick=True)
             for j, row in enumerate(k.rows):
-                estimate[row] = jnp.where(counts[j] > k.most, jnp.inf, per[j])
+                walked[row] = jnp.where(counts[j] > k.most, jnp.inf, per[j])
         chosen, overflow = {}, {}
         for key in sweeps:
             sign = 1.0 if by_section[key].extremum == "max" else -1.0
-            est = jnp.stack([estimate[(key, i)] for i in range(n_planes[key])])
+            est = jnp.stack([walked[(key, i)] for i in range(n_planes[key])])
             best = jnp.argmax(jnp.where(jnp.isinf(est), jnp.inf, sign * est))
             chosen[key] = tuple(x[best] for x in _stack(placed[key]))
             overflow[key] = jnp.isinf(est[best])

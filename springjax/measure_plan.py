@@ -17,8 +17,8 @@ evaluates one body by it, calling the pure geometry of :mod:`springjax.sections`
   landmarks. A ``taut`` link is read in each plane of a fan turned about its chord
   (:func:`turned`, by :data:`TAUT_TURNS`), and its arc is the fan's :func:`shortest`;
 * **circumference / breadth / depth**: :func:`~springjax.sections.section_extents` of the plane;
-  an extremum girth sections every plane of its sweep without derivatives, picks the largest (or
-  smallest) by Cauchy's estimate P ≈ (2π/K) Σ_k h(θ_k), and sections that plane again with them;
+  an extremum girth is the largest (or smallest) perimeter over the planes of its sweep: each is
+  sectioned without derivatives, and the extreme one again with them;
 * **weight**: density × V, V = Σ_f a·(b × c)/6 (the divergence theorem; outward faces); for a
   quad's two triangles (a, b, c) and (a, c, d), a·(b × c + c × d)/6, which reads each corner once.
 

@@ -29,7 +29,6 @@ import numpy as np
 __all__ = ["MAX_CROSSINGS", "N_DIRECTIONS", "edge_neighbours", "hull_arc", "section_extents"]
 
 N_DIRECTIONS = 64  # the hull walk's directions
-PICK_DIRECTIONS = 32  # Cauchy's estimate that picks the plane of an extremum girth
 MAX_CROSSINGS = 1024  # the most crossing edges a section handles (the wide path)
 # A tape passes over a point δ past one of its ends at that end, lowered by END_STEEPNESS·δ
 # (_between_ends): skin within atan(1/4) = 14° of upright there counts; the cut at the ends made
@@ -259,20 +258,6 @@ def _longest_piece(q, crosses, keep, neighbours):
     # a segment can be broken by a few faces of the neighbouring part, so then every piece counts.
     open_end = crosses & jnp.any(partner < 0, axis=1) & (label == best)
     return jnp.where(jnp.any(open_end), crosses, crosses & (label == best))
-
-
-def _cauchy_perimeter(vertices, edges, crossing, origin, normal, reference, n_directions, slots, neighbours=None):
-    """The section's perimeter by Cauchy's formula P = ∫ h(θ) dθ on K directions (rectangle rule).
-
-    One pass over the (directions × slots) projections instead of the hull walk's two: what
-    picks the plane of an extremum girth (K = 32: it errs by O(P/K²), nearly the same on
-    neighbouring planes, so the pick follows the true girth; the picked plane is then walked
-    exactly, and ``benchmarks/measurements.py`` compares the result with the exact hulls'
-    extremum over the same planes).
-    """
-    q, crosses, valid = _section_points(vertices, edges, crossing, origin, normal, reference, slots, neighbours)
-    h = jnp.max(_projections(q, crosses, _directions(n_directions, q.dtype)), axis=1)
-    return jnp.where(valid, jnp.sum(h) * (2 * jnp.pi / n_directions), 0.0)
 
 
 def _directions(n_directions, dtype):

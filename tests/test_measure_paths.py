@@ -422,3 +422,28 @@ def test_rows_merge_into_classes_only_while_that_is_cheaper():
     assert _partition([(500, 96), (500, 96)], [0, 0]) == [[0, 1]]
     assert _partition([(100, 32), (20000, 1024)], [0, 0]) == [[0], [1]]
     assert _partition([(500, 96), (500, 96)], [0, 1]) == [[0], [1]]  # other kinds never merge
+
+
+def test_an_extremum_girth_is_the_extreme_perimeter_of_its_planes(template):
+    # The girth is the largest (smallest) hull perimeter over its sweep's planes, each walked as
+    # section_extents walks it: so it is continuous in the body, where a pick by a cheaper
+    # estimate jumped to another plane's perimeter (2.2 mm on a fitted body's hip, stalling the
+    # fit there; on population body 4 of seed 1 the estimate's calf was 0.145 mm short). Population
+    # bodies and the heaviest the sampler makes.
+    from springjax.sections import section_extents  # noqa: PLC0415 (used by this test only)
+
+    c = M._plan(template)
+    heavy = SamplerSettings(weight=(WEIGHT_MAX, 0.01))
+    bodies = np.concatenate([sample_population(n, seed=1, settings=s).vertices for n, s in ((5, None), (2, heavy))])
+    names = [n for n, m in table.MEASUREMENTS.items() if m.sweep is not None]
+    got = M.measure(bodies, names)
+    for name in names:
+        m = table.MEASUREMENTS[name]
+        key = plan.section_key(m)
+        verts, edges, nbrs = c.section_verts[key], c.section_edges[key], c.section_neighbours[key]
+        for b, v in enumerate(bodies):
+            sub = jnp.asarray(v[verts], jnp.float32)
+            at = [jnp.asarray(v[template.landmarks[n]], jnp.float32) for n in m.landmarks]
+            per = [float(section_extents(sub, edges, *p, neighbours=nbrs)[0]) for p in plan.planes(at, m, jnp)]
+            best = max(per) if m.extremum == "max" else min(per)
+            assert float(got[name][b]) == pytest.approx(best, abs=2e-5), (name, b)
