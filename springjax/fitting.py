@@ -559,8 +559,10 @@ def _batched(fn: Callable, n_shared: int) -> tuple[Callable, Callable | None]:
     """``(one, many)`` of a one-person ``fn(data, *shared, *per_person)`` (``n_shared`` shared
     arguments after the data, then the per-person ones): a batch of one, and on an
     accelerator a vmapped chunk of :data:`_CHUNK` (on a CPU, ``None``: see :func:`_in_chunks`;
-    vmapped, a solve steps until its slowest person has converged, and each ``lax.cond``
-    between slot counts or target rows runs both branches)."""
+    vmapped, a solve steps until its slowest person has converged, and a step's work is
+    compute, not the dispatch of many small operations that side by side would share: a
+    vmapped chunk of 16 took longer per person than one person per call, both for the full
+    tape set and for four girths, and with the table's target rows masked or not)."""
 
     def one(data, *args):
         shared, per_person = args[:n_shared], args[n_shared:]
