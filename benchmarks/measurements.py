@@ -13,8 +13,8 @@ Run: python benchmarks/measurements.py [--n 100] [--outside 20] [--robust 1000] 
    exact geodesic between its ends, on the first 30 bodies of each set (target ≤ 1%).
 2. **Defined everywhere**: undefined measurements on ``robust`` bodies of the default model 4 sd
    (Mahalanobis) from its population's mean, in random directions (target 0).
-3. **Speed** of the full set, float32, on this machine's cores: one body; ``speed`` bodies
-   batched; with gradients (one body: ∂Σm/∂v; batched: per-body gradients); against the
+3. **Speed** of the full set, float32, on this machine's cores: one body (after 40 warm-up
+   calls); ``speed`` bodies batched; with gradients (one body: ∂Σm/∂v; batched: per-body gradients); against the
    reference (trimesh/SciPy/NumPy) measuring the same set one body at a time, in the same run.
 """
 
@@ -214,7 +214,9 @@ def speed(t, n):
     names = measurer.names
     one = measurer.one("both")
     d = jnp.float32(1000.0)
-    single = warm_time(lambda: measurer(bodies[0]), 20)
+    # A new program's first few dozen one-body calls run up to twice as long as the later ones
+    # (calls 2-11 took 4.5 ms, calls 40 on 2.5 ms, in one process): the row is the later ones.
+    single = warm_time(lambda: measurer(bodies[0]), 50, warmup=40)
     batched = warm_time(lambda: measurer(bodies), 2) / n
     grad_one = jax.jit(jax.grad(lambda v: jnp.sum(one(v, d))))
     single_grad = warm_time(lambda: grad_one(jnp.asarray(bodies[0])), 10)
