@@ -215,7 +215,7 @@ def speed(t, n):
     one = measurer.one("both")
     d = jnp.float32(1000.0)
     # A new program's first few dozen one-body calls run up to twice as long as the later ones
-    # (calls 2-11 took 4.5 ms, calls 40 on 2.5 ms, in one process): the row is the later ones.
+    # (README): the row is the later ones, what a service that measures many bodies sees.
     single = warm_time(lambda: measurer(bodies[0]), 50, warmup=40)
     batched = warm_time(lambda: measurer(bodies), 2) / n
     grad_one = jax.jit(jax.grad(lambda v: jnp.sum(one(v, d))))
