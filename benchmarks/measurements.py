@@ -14,8 +14,9 @@ Run: python benchmarks/measurements.py [--n 100] [--outside 20] [--robust 1000] 
 2. **Defined everywhere**: undefined measurements on ``robust`` bodies of the default model 4 sd
    (Mahalanobis) from its population's mean, in random directions (target 0).
 3. **Speed** of the full set, float32, on this machine's cores: one body (after 40 warm-up
-   calls); ``speed`` bodies batched; with gradients (one body: ∂Σm/∂v; batched: per-body gradients); against the
-   reference (trimesh/SciPy/NumPy) measuring the same set one body at a time, in the same run.
+   calls); ``speed`` bodies batched; with gradients (one body: ∂Σm/∂v; batched: per-body
+   gradients); against the reference (trimesh/SciPy/NumPy) measuring the same set one body at
+   a time, in the same run.
 """
 
 import argparse
