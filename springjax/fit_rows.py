@@ -286,21 +286,21 @@ class Loops:
             rows = [self.picks[r] for r in loop.rows]
             plane = jnp.stack([placed[f"plane/{n}"][i] for n, i in rows])
 
-            def pick(j, est, loop=loop, plane=plane):
+            def pick(j, perims, loop=loop, plane=plane):
                 _, v = gathered(loop, j)
                 pl = jax.lax.stop_gradient(plane[j])
                 (per,), counts = _section_class(loop.one_row(j), jax.lax.stop_gradient(v), [tuple(pl)], pick=True)
-                return est.at[j].set(jnp.where(counts[0] > loop.most, jnp.inf, per[0]))
+                return perims.at[j].set(jnp.where(counts[0] > loop.most, jnp.inf, per[0]))
 
-            est = visit(loop, flags([on[n] for n, _ in rows]), pick, jnp.zeros(len(rows), x.dtype))
-            walked.update({row: est[j] for j, row in enumerate(rows)})
+            perims = visit(loop, flags([on[n] for n, _ in rows]), pick, jnp.zeros(len(rows), x.dtype))
+            walked.update({row: perims[j] for j, row in enumerate(rows)})
         chosen, overflow = {}, {}
         for n, count in self.sweeps.items():
             sign = 1.0 if self._ms[n].extremum == "max" else -1.0
-            est = jnp.stack([walked[(n, i)] for i in range(count)])
-            best = jnp.argmax(jnp.where(jnp.isinf(est), jnp.inf, sign * est))
+            perims = jnp.stack([walked[(n, i)] for i in range(count)])
+            best = jnp.argmax(jnp.where(jnp.isinf(perims), jnp.inf, sign * perims))
             chosen[n] = (placed[f"plane/{n}"][best], jac[f"plane/{n}"][best])
-            overflow[n] = jnp.isinf(est[best])
+            overflow[n] = jnp.isinf(perims[best])
 
         def differentiated(loop: _Loop, where: list, cut, row_on):
             """Each row's value and gradient: f(v, p) by ``cut``, p and ∂p/∂x from ``where``."""

@@ -236,10 +236,10 @@ def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array],
         chosen, overflow = {}, {}
         for key in sweeps:
             sign = 1.0 if by_section[key].extremum == "max" else -1.0
-            est = jnp.stack([walked[(key, i)] for i in range(n_planes[key])])
-            best = jnp.argmax(jnp.where(jnp.isinf(est), jnp.inf, sign * est))
+            perims = jnp.stack([walked[(key, i)] for i in range(n_planes[key])])
+            best = jnp.argmax(jnp.where(jnp.isinf(perims), jnp.inf, sign * perims))
             chosen[key] = tuple(x[best] for x in _stack(placed[key]))
-            overflow[key] = jnp.isinf(est[best])
+            overflow[key] = jnp.isinf(perims[best])
         sections: dict[tuple, tuple] = {}
         for k in finals:
             rows = [chosen[key] if key in chosen else placed[key][0] for key in k.rows]

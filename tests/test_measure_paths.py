@@ -18,7 +18,7 @@ from springjax import measurements as M
 from springjax._reference import reference_section
 from springjax.measure_eval import _partition
 from springjax.population import WEIGHT_MAX, SamplerSettings, sample_population
-from springjax.sections import hull_arc
+from springjax.sections import hull_arc, section_extents
 
 
 def _arc(v, f, i, j, bulge, **kw):
@@ -430,8 +430,6 @@ def test_an_extremum_girth_is_the_extreme_perimeter_of_its_planes(template):
     # estimate jumped to another plane's perimeter (2.2 mm on a fitted body's hip, stalling the
     # fit there; on population body 4 of seed 1 the estimate's calf was 0.145 mm short). Population
     # bodies and the heaviest the sampler makes.
-    from springjax.sections import section_extents  # noqa: PLC0415 (used by this test only)
-
     c = M._plan(template)
     heavy = SamplerSettings(weight=(WEIGHT_MAX, 0.01))
     bodies = np.concatenate([sample_population(n, seed=1, settings=s).vertices for n, s in ((5, None), (2, heavy))])
