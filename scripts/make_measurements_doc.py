@@ -29,7 +29,12 @@ def _rule(m) -> str:
         extra.append("longest closed piece")
     if m.kind == "surface":
         extra.append("bulging " + "/".join(dict.fromkeys(m.bulges)))
-        if m.bridge:
+        if m.bridge and m.seat:
+            extra.append(
+                f"tape {200 * m.bridge:.0f} cm wide over the seat (behind the {m.seat[0]}, from "
+                f"{100 * m.seat[1]:.0f} cm above it), on the midline elsewhere"
+            )
+        elif m.bridge:
             extra.append(f"tape {200 * m.bridge:.0f} cm wide")
         if m.taut:
             ends = [f"{a}→{b}" for i, (a, b, _) in enumerate(links(m)) if i in m.taut]

@@ -15,7 +15,17 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, cKDTree
 
-from .measure_plan import _faces_round, _ring_normal, link_ends, link_rows, links, planes, shortest, tape_offsets
+from .measure_plan import (
+    _faces_round,
+    _ring_normal,
+    link_ends,
+    link_rows,
+    links,
+    planes,
+    shortest,
+    tape_faces,
+    tape_offsets,
+)
 from .measure_table import MEASUREMENTS
 from .sections import _between_ends
 from .template import Template
@@ -72,7 +82,8 @@ def reference_tape(vertices: np.ndarray, name: str, template: Template) -> tuple
 
     Each link's plane (the same rule as :mod:`springjax.measure_plan`: through both ends,
     holding the bulge direction, and for a taut link each plane of its fan, the arc the fan's
-    :func:`~springjax.measure_plan.shortest`) slices the parts with ``trimesh.intersections.mesh_plane`` (and
+    :func:`~springjax.measure_plan.shortest`) slices the tape's faces
+    (:func:`~springjax.measure_plan.tape_faces`) with ``trimesh.intersections.mesh_plane`` (and
     the parallel planes of the tape's width); the tape is the hull of the slice points on the
     bulge side of the chord, between its ends, less the chord.
 
@@ -81,8 +92,7 @@ def reference_tape(vertices: np.ndarray, name: str, template: Template) -> tuple
     """
     m = MEASUREMENTS[name]
     v = np.asarray(vertices, dtype=np.float64)
-    faces = template.faces[np.isin(template.face_parts, [template.part_index(p) for p in m.parts])]
-    sub = trimesh.Trimesh(v, faces, process=False)
+    sub = trimesh.Trimesh(v, template.faces[tape_faces(m, template)], process=False)
     pos = {n: v[template.landmarks[n]] for n in m.landmarks}
     total, paths = 0.0, []
 

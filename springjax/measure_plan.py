@@ -40,6 +40,7 @@ from .sections import MAX_CROSSINGS, edge_neighbours
 from .template import Template
 
 __all__ = [
+    "MIDLINE_BAND",
     "PLANE_OFFSET",
     "SECTION_BAND",
     "TAUT_BLEND",
@@ -49,6 +50,7 @@ __all__ = [
     "planes",
     "restricted_plan",
     "shortest",
+    "tape_faces",
     "turned",
 ]
 
@@ -62,6 +64,11 @@ SECTION_BAND = 0.12
 RESTRICTED_WIDE_SLOTS = 256
 # A tape link's candidates: also within this distance of the strip between its ends.
 LINK_MARGIN = 0.06
+# A tape with a seat (Measurement.seat) reads, outside its seat, the faces whose corners all lie
+# within this distance of the template's mid-sagittal plane (x = 0): the midline strip between
+# the legs, whose edges (the legs' part boundary) are 1.5-2 cm out there, so neither its middle
+# plane nor its side planes at ±1.5 cm run along them.
+MIDLINE_BAND = 0.01
 # The turns (degrees, about the chord, from the bulge's plane) of a taut link's fan of planes. On
 # the sampler's 20 extreme bodies the shortest cervicale-acromion arc lay 10-20° from the bulge's
 # plane on most, and 50° on the heaviest (there the bulge's own plane read 8.6% long); the fan
@@ -91,12 +98,44 @@ def normal_landmarks(ms: Sequence[Measurement]) -> list[str]:
 
 
 def tape_offsets(m: Measurement) -> tuple[float, ...]:
-    """The offsets of a tape's planes from its path's plane: ±bridge, or just the path's."""
+    """The offsets of a tape's planes from its path's plane: ±bridge, or just the path's. A tape
+    with a seat reads the path's plane too: outside the seat only the midline band is read, and
+    only the middle plane crosses it."""
+    if m.seat is not None:
+        return (-m.bridge, 0.0, m.bridge)
     return (-m.bridge, m.bridge) if m.bridge else (0.0,)
 
 
+def tape_faces(m: Measurement, template) -> np.ndarray:
+    """(F,) which of the template's faces the ``surface`` tape ``m`` reads: its parts' faces;
+    for a tape with a :attr:`~springjax.measure_table.Measurement.seat` ``(l, h)`` only those
+    of the seat (centre z < z(l) and y > y(l) + h, behind the landmark and above it) or of the
+    midline band (every corner |x| < :data:`MIDLINE_BAND`).
+
+    Example:
+        >>> from springjax.measure_table import MEASUREMENTS
+        >>> from springjax.template import load_template
+        >>> t = load_template()
+        >>> crotch = tape_faces(MEASUREMENTS["total_crotch_length"], t)
+        >>> back = tape_faces(MEASUREMENTS["back_waist_length"], t)
+        >>> bool(crotch.sum() < back.sum()) and not (crotch & ~back).any()  # the torso's faces, fewer
+        True
+    """
+    faces = np.asarray(template.faces)
+    sel = np.isin(template.face_parts, [template.part_index(p) for p in m.parts])
+    if m.seat is None:
+        return sel
+    corners = np.asarray(template.vertices, dtype=np.float64)[faces]
+    landmark, height = m.seat
+    at = np.asarray(template.vertices[template.landmarks[landmark]], dtype=np.float64)
+    centre = corners.mean(axis=1)
+    seat = (centre[:, 2] < at[2]) & (centre[:, 1] > at[1] + height)
+    midline = (np.abs(corners[..., 0]) < MIDLINE_BAND).all(axis=1)
+    return sel & (seat | midline)
+
+
 def link_key(m: Measurement, link: tuple[str, str, str]) -> tuple:
-    return (m.parts, *link, m.bridge, m.landmarks if link[2] == "outward" else ())
+    return (m.parts, *link, m.bridge, m.seat, m.landmarks if link[2] == "outward" else ())
 
 
 def link_rows(m: Measurement, link: tuple[str, str, str]) -> list[tuple]:
@@ -307,6 +346,7 @@ class Plan:
                 slots[key] = _capacity(most, len(edges[key]))
                 neighbours[key] = edge_neighbours(edges[key], f) if m.pieces == "largest" else None
             if m.kind == "surface":
+                f = faces[tape_faces(m, template)]
                 pos = {n: v[template.landmarks[n]] for n in m.landmarks}
                 for n in m.landmarks:
                     rings.setdefault(n, _faces_round(faces, template.landmarks[n]))

@@ -83,6 +83,16 @@ class Measurement:
             in the two planes this far either side of the path's plane, so it spans a narrow
             groove along the path (on a surface convex across the path it reads low by about
             bridge²/2R, R the radius across: 0.75 mm for 1.5 cm on a 15 cm back).
+        seat: for a bridged ``surface`` tape that passes between the legs, ``(landmark,
+            height)``: the tape is wide only over the seat, the faces whose centres lie behind
+            the landmark and at least ``height`` above it on the template, where it spans the
+            gluteal cleft; elsewhere it reads only the faces within
+            :data:`~springjax.measure_plan.MIDLINE_BAND` of the template's mid-sagittal plane,
+            in its middle plane (:func:`~springjax.measure_plan.tape_faces`), so between the
+            legs it follows the midline. Read on its whole parts, the side planes ran along the
+            legs' part boundary at the crotch, whose faces there hang below the midline and
+            come and go in the planes as the body changes: the total crotch length jumped by up
+            to 10 mm between nearly equal bodies (``tests/test_measure_paths.py``).
         taut: for ``surface``: the links (by position) a tape pulled taut slides along: over a
             rounded shoulder the tape does not stay in the plane of its ``bulges`` direction but
             slides to its shortest path, so the link is read in a fan of planes turned about
@@ -120,6 +130,7 @@ class Measurement:
     pieces: str = "all"
     bulges: tuple[str, ...] = ()
     bridge: float = 0.0
+    seat: tuple[str, float] | None = None
     taut: tuple[int, ...] = ()
     to_floor: bool = False
     closed: bool = False
@@ -158,6 +169,8 @@ class Measurement:
                 return f"unknown bulges {unknown}; known: {list(BULGES)}"
             if any(not 0 <= i < links for i in self.taut) or len(set(self.taut)) != len(self.taut):
                 return f"taut names links by position (0 to {links - 1}), each once, not {self.taut}"
+            if self.seat is not None and not self.bridge:
+                return "a seat is where a wide tape spans the cleft: it needs a bridge"
             if self.taut and (self.bridge or self.closed):
                 return "a taut link slides to its shortest path: not on a wide (bridged) or closed tape"
         return ""
@@ -345,8 +358,8 @@ _TAPE = [
        landmarks=["cervicale", "back_waist", "buttock_back"], bulges=["back", "back"], bridge=0.015,
        aliases=["neck_to_gluteal_hip", "back_length_to_buttocks"]),
     _m("total_crotch_length", "surface", TORSO,
-       "centre front waist down through the crotch and up to the centre back waist",
-       landmarks=["front_waist", "back_waist"], bulges=["down"], bridge=0.015,
+       "centre front waist down the midline through the crotch and up over the seat to the centre back waist",
+       landmarks=["front_waist", "back_waist"], bulges=["down"], bridge=0.015, seat=("crotch", 0.05),
        standard="ISO 8559-1 total crotch length", aliases=["crotch_length", "total_rise"]),
     _m("outside_leg_length", "surface", ("lower_torso", "upper_torso", "thigh_l", "calf_l"),
        "side waist over the hip (trochanter) and down the outside of the leg over the knee to the ankle "

@@ -54,7 +54,9 @@ __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_mo
 # ranges of the tapes changed again.
 # 10: a taut tape blends its fan's nearly tied least arcs (measure_plan.shortest), so the taut
 # tapes moved where two arcs nearly tie (the template's shoulder length by 1.8 mm, a jump's middle).
-MODEL_FORMAT_VERSION = 10
+# 11: the total crotch length is wide over the seat only and follows the midline between the
+# legs (measure_table.Measurement.seat), so its range changed (the template's by -1.7 cm).
+MODEL_FORMAT_VERSION = 11
 
 # Bodies (an even subsample of the training set) whose measurements give the model's ranges.
 RANGE_BODIES = 600

@@ -381,6 +381,10 @@ def test_a_bad_rule_is_refused_when_the_table_is_built():
         table.Measurement(
             "bad", "surface", "m", ("neck",), "", landmarks=("chin", "nuchale"), bulges=("up",), taut=(0,), bridge=0.01
         )
+    with pytest.raises(ValueError, match="it needs a bridge"):
+        table.Measurement(
+            "bad", "surface", "m", ("neck",), "", landmarks=("chin", "nuchale"), bulges=("up",), seat=("crotch", 0.05)
+        )
 
 
 def test_every_measurement_is_defined_on_bodies_far_outside_the_population(small_model):
@@ -445,3 +449,24 @@ def test_an_extremum_girth_is_the_extreme_perimeter_of_its_planes(template):
             per = [float(section_extents(sub, edges, *p, neighbours=nbrs)[0]) for p in plan.planes(at, m, jnp)]
             best = max(per) if m.extremum == "max" else min(per)
             assert float(got[name][b]) == pytest.approx(best, abs=2e-5), (name, b)
+
+
+def test_the_crotch_length_follows_the_midline_between_the_legs_without_jumps(template):
+    # Between the legs the torso's faces end at the legs' part boundary about 1.5 cm either side
+    # of the midline, and the faces there hang lower than the midline. Read in planes at ±1.5 cm,
+    # they came and went as the body changed: on the line between the sampler's two heaviest
+    # bodies (seed 1) the total crotch length jumped by 8.4 mm within a 1/2000 of the way. The
+    # tape is wide over the seat only and reads the midline band elsewhere: it moves by under
+    # 0.1 mm per step there now.
+    a, b = sample_population(2, seed=1, settings=SamplerSettings(weight=(WEIGHT_MAX, 0.01))).vertices
+    s = np.linspace(0.34, 0.38, 81)[:, None, None]
+    got = np.asarray(M.measure((1 - s) * a + s * b, ["total_crotch_length"])["total_crotch_length"])
+    assert np.abs(np.diff(got)).max() < 2e-4
+    # Outside the seat it reads faces of the midline band only, and over the seat the torso's.
+    m = table.MEASUREMENTS["total_crotch_length"]
+    read = plan.tape_faces(m, template)
+    corners = template.vertices[template.faces[read]]
+    crotch = template.vertices[template.landmarks["crotch"]]
+    off_midline = np.abs(corners[..., 0]).max(axis=1) >= plan.MIDLINE_BAND
+    assert off_midline.any() and (corners[off_midline].mean(axis=1)[:, 1] > crotch[1] + m.seat[1]).all()
+    assert plan.tape_offsets(m) == (-m.bridge, 0.0, m.bridge)
