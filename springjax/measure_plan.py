@@ -65,9 +65,10 @@ RESTRICTED_WIDE_SLOTS = 256
 # A tape link's candidates: also within this distance of the strip between its ends.
 LINK_MARGIN = 0.06
 # A tape with a seat (Measurement.seat) reads, outside its seat, the faces whose corners all lie
-# within this distance of the template's mid-sagittal plane (x = 0): the midline strip between
-# the legs, whose edges (the legs' part boundary) are 1.5-2 cm out there, so neither its middle
-# plane nor its side planes at ±1.5 cm run along them.
+# within this distance of the template's mid-sagittal plane (x = 0): the middle of the torso's
+# strip between the legs. The strip's edges (the legs' part boundary) lie 1.8-2.6 cm out on the
+# template, the faces next to them hanging below the midline; neither the tape's middle plane
+# nor its side planes at ±1.5 cm cut the band's edges.
 MIDLINE_BAND = 0.01
 # The turns (degrees, about the chord, from the bulge's plane) of a taut link's fan of planes. On
 # the sampler's 20 extreme bodies the shortest cervicale-acromion arc lay 10-20° from the bulge's
@@ -106,7 +107,7 @@ def tape_offsets(m: Measurement) -> tuple[float, ...]:
     return (-m.bridge, m.bridge) if m.bridge else (0.0,)
 
 
-def tape_faces(m: Measurement, template) -> np.ndarray:
+def tape_faces(m: Measurement, template: Template) -> np.ndarray:
     """(F,) which of the template's faces the ``surface`` tape ``m`` reads: its parts' faces;
     for a tape with a :attr:`~springjax.measure_table.Measurement.seat` ``(l, h)`` only those
     of the seat (centre z < z(l) and y > y(l) + h, behind the landmark and above it) or of the

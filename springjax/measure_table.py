@@ -89,10 +89,11 @@ class Measurement:
             gluteal cleft; elsewhere it reads only the faces within
             :data:`~springjax.measure_plan.MIDLINE_BAND` of the template's mid-sagittal plane,
             in its middle plane (:func:`~springjax.measure_plan.tape_faces`), so between the
-            legs it follows the midline. Read on its whole parts, the side planes ran along the
-            legs' part boundary at the crotch, whose faces there hang below the midline and
-            come and go in the planes as the body changes: the total crotch length jumped by up
-            to 10 mm between nearly equal bodies (``tests/test_measure_paths.py``).
+            legs it follows the midline. Read on its whole parts, the side planes ran a few
+            millimetres inside the legs' part boundary at the crotch, where the torso's faces
+            hang below the midline and came and went in the planes as the body changed: the
+            total crotch length jumped by up to 10 mm between nearly equal bodies
+            (``tests/test_measure_paths.py``).
         taut: for ``surface``: the links (by position) a tape pulled taut slides along: over a
             rounded shoulder the tape does not stay in the plane of its ``bulges`` direction but
             slides to its shortest path, so the link is read in a fan of planes turned about
