@@ -1,6 +1,6 @@
 """The measurement set against independent references, on every plausible body, and its speed.
 
-Run: python benchmarks/measurements.py [--n 100] [--outside 20] [--robust 1000] [--speed 1000]
+Run: python benchmarks/measurements.py [--n 100] [--outside 20] [--robust 1000] [--lines 20] [--speed 1000]
         [--out benchmarks/results/measurements.json]
 
 1. **Agreement**, on ``n`` population bodies and ``outside`` bodies beyond the training range
@@ -13,7 +13,13 @@ Run: python benchmarks/measurements.py [--n 100] [--outside 20] [--robust 1000] 
    exact geodesic between its ends, on the first 30 bodies of each set (target ≤ 1%).
 2. **Defined everywhere**: undefined measurements on ``robust`` bodies of the default model 4 sd
    (Mahalanobis) from its population's mean, in random directions (target 0).
-3. **Speed** of the full set, float32, on this machine's cores: one body (after 40 warm-up
+3. **Continuity** along ``lines`` straight lines between consecutive bodies (population bodies,
+   then the heaviest and the thinnest): each measurement at :data:`LINE_STEPS` + 1 evenly spaced
+   bodies on the line; a step over 0.5 mm that is over 4× both its neighbours' is looked at again
+   in :data:`LINE_STEPS` finer steps, and is a jump if one of those is still over half of it (a
+   steep stretch shrinks with the step; a jump does not). No target in the issue; a jump is where
+   a fit's solve stalls.
+4. **Speed** of the full set, float32, on this machine's cores: one body (after 40 warm-up
    calls); ``speed`` bodies batched; with gradients (one body: ∂Σm/∂v; batched: per-body
    gradients); against the reference (trimesh/SciPy/NumPy) measuring the same set one body at
    a time, in the same run.
@@ -187,6 +193,58 @@ def robustness(n):
     return {"bodies": n, "undefined": undefined, "names": sorted(m.undefined)}
 
 
+LINE_STEPS = 120
+
+
+def _jumps(measurer, a, b, names):
+    """{name: (s, jump in mm or kg)} for each measurement that jumps on the line from a to b."""
+
+    def along(s0, s1):
+        s = np.linspace(s0, s1, LINE_STEPS + 1)
+        got = measurer((1 - s)[:, None, None] * a + s[:, None, None] * b)
+        scale = {n: 1000.0 if MEASUREMENTS[n].unit == "m" else 1.0 for n in names}
+        return s, {n: np.diff(np.asarray(got[n], np.float64)) * scale[n] for n in names}
+
+    s, steps = along(0.0, 1.0)
+    out = {}
+    for n, d in steps.items():
+        size = np.abs(d)
+        beside = np.maximum(np.r_[size[1:], 0.0], np.r_[0.0, size[:-1]])
+        for k in np.flatnonzero((size > 0.5) & (size > 4 * beside)):
+            _, fine = along(s[k], s[k + 1])
+            if np.abs(fine[n]).max() > 0.5 * size[k]:
+                out[n] = max(out.get(n, (0.0, 0.0)), (float(s[k]), float(d[k])), key=lambda x: abs(x[1]))
+    return out
+
+
+def continuity(t, n_lines):
+    per = max(2, n_lines // 4)
+    groups = [
+        sample_population(n_lines - 2 * (per - 1) + 1, seed=5).vertices,
+        sample_population(per, seed=7, settings=EXTREMES["heaviest"]).vertices,
+        sample_population(per, seed=7, settings=EXTREMES["thinnest"]).vertices,
+    ]
+    measurer = Measurer(t)
+    names = list(MEASUREMENTS)
+    found: dict[str, list] = {}
+    lines = 0
+    for group in groups:
+        group = group.astype(np.float64)
+        for i in range(len(group) - 1):
+            for n, (s, jump) in _jumps(measurer, group[i], group[i + 1], names).items():
+                found.setdefault(n, []).append((lines, s, jump))
+            lines += 1
+    print(f"\ncontinuity: {lines} lines between bodies (population, then heaviest and thinnest), "
+          f"{LINE_STEPS} steps each")  # fmt: skip
+    for n, rows in sorted(found.items(), key=lambda kv: -len(kv[1])):
+        worst = max(rows, key=lambda r: abs(r[2]))
+        print(
+            f"  {n:<34} jumps on {len(rows):2d} lines, largest {worst[2]:+8.2f} (line {worst[0]}, s = {worst[1]:.3f})"
+        )
+    print(f"measurements that jump: {len(found)} of {len(names)} [no target]")
+    return {"lines": lines, "jumps": {n: [list(r) for r in rows] for n, rows in found.items()}}
+
+
 def speed(t, n):
     pop = sample_population(min(n, 256), seed=1).vertices.astype(np.float32)
     bodies = np.concatenate([pop] * (-(-n // len(pop))))[:n]
@@ -258,6 +316,7 @@ def main():
     ap.add_argument("--n", type=int, default=100)
     ap.add_argument("--outside", type=int, default=20)
     ap.add_argument("--robust", type=int, default=1000)
+    ap.add_argument("--lines", type=int, default=20)
     ap.add_argument("--speed", type=int, default=1000)
     ap.add_argument("--out", default="benchmarks/results/measurements.json")
     args = ap.parse_args()
@@ -271,6 +330,7 @@ def main():
         far = np.concatenate([sample_population(per, seed=7, settings=s).vertices for s in EXTREMES.values()])
         out["outside"] = agreement(far[: args.outside], t, measurer64, "outside the training range")
     out["robust"] = robustness(args.robust)
+    out["continuity"] = continuity(t, args.lines)
     out["speed"] = speed(t, args.speed)
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
