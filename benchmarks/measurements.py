@@ -198,11 +198,11 @@ LINE_STEPS = 120
 
 def _jumps(measurer, a, b, names):
     """{name: (s, jump in mm or kg)} for each measurement that jumps on the line from a to b."""
+    scale = {n: 1000.0 if MEASUREMENTS[n].unit == "m" else 1.0 for n in names}
 
     def along(s0, s1):
         s = np.linspace(s0, s1, LINE_STEPS + 1)
         got = measurer((1 - s)[:, None, None] * a + s[:, None, None] * b)
-        scale = {n: 1000.0 if MEASUREMENTS[n].unit == "m" else 1.0 for n in names}
         return s, {n: np.diff(np.asarray(got[n], np.float64)) * scale[n] for n in names}
 
     s, steps = along(0.0, 1.0)

@@ -452,8 +452,8 @@ def test_an_extremum_girth_is_the_extreme_perimeter_of_its_planes(template):
 
 
 def test_the_crotch_length_follows_the_midline_between_the_legs_without_jumps(template):
-    # Between the legs the torso's faces end at the legs' part boundary about 1.5 cm either side
-    # of the midline, and the faces there hang lower than the midline. Read in planes at ±1.5 cm,
+    # Between the legs the torso's faces end at the legs' part boundary about 2 cm either side of
+    # the midline, and the faces next to it hang lower than the midline. Read in planes at ±1.5 cm,
     # they came and went as the body changed: on the line between the sampler's two heaviest
     # bodies (seed 1) the total crotch length jumped by 8.4 mm within a 1/2000 of the way. The
     # tape is wide over the seat only and reads the midline band elsewhere: it moves by under
