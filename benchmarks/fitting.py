@@ -1,6 +1,6 @@
 """Fitting to tape measurements on held-out bodies, against a one-shot linear prediction.
 
-Run: python benchmarks/fitting.py [--n 500] [--out benchmarks/results/fitting.json]
+Run: python benchmarks/fitting.py [--n 500] [--budget 64] [--out benchmarks/results/fitting.json]
 
 Held-out bodies: sample_population(n, seed=0, start=3000) — bodies 3000.. of the default
 population stream, never seen by the default model (trained on bodies 0..2999). For each,
@@ -14,11 +14,17 @@ and for (a) also a tighter prior on fewer residual directions (K = 20, scale 0.3
 the same run: the linear one-shot
 prediction of the 23 semantic parameters from the given measurements (least squares on the
 training population), generated with the global and the local mapping.
+
+``--budget`` (the first 64 held-out bodies; 0 skips it): where the full set's batched time goes.
+The full set fitted with the solver's step limit capped at 3, 4, 5, 6 and 8 steps and without a
+cap (accuracy and time per person against the number of steps), and the 18 measures of the set
+that are not tapes along the skin, and its 12 tapes alone (steps and time per step).
 """
 
 import argparse
 import json
 import time
+import warnings
 from pathlib import Path
 
 import jax
@@ -130,11 +136,65 @@ def fit_row(model, names, unstated, truth, test, args, kwargs):
     }
 
 
+def _body_mae_ok(residuals, names):
+    """Per body: mean error of the given targets <= 1 mm and weight within 0.1 kg."""
+    err = np.stack([np.abs(np.asarray(residuals[k])) * scale(k) for k in names], axis=1)
+    is_kg = np.array([scale(k) == 1.0 for k in names])
+    ok = (err[:, ~is_kg].mean(axis=1) <= 1.0) & np.all(err[:, is_kg] <= 0.1, axis=1)
+    return ok, err[:, ~is_kg].mean(axis=1)
+
+
+def _timed_fit(model, targets, **kwargs):
+    """A batched fit without uncertainties (compiled first on two people) and its time per person."""
+    n = len(next(iter(targets.values())))
+    fit_measurements(model, {k: v[:2] for k, v in targets.items()}, uncertainty_for=(), **kwargs)
+    t0 = time.perf_counter()
+    fit = fit_measurements(model, targets, uncertainty_for=(), **kwargs)
+    jax.block_until_ready(fit.vertices)
+    return fit, 1e3 * (time.perf_counter() - t0) / n
+
+
+def budget(model, truth, n):
+    """The full set's accuracy and batched time against a cap on the solver's steps, and the cost
+    of its tapes along the skin (module docstring)."""
+    names = SETS["a_full_tape"]
+    targets = {k: np.asarray(truth[k])[:n] for k in names}
+    caps = {}
+    print(f"\nbudget: the full set on {n} held-out bodies, batched, without uncertainties")
+    for cap in (3, 4, 5, 6, 8, None):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a capped fit warns that it did not converge
+            fit, ms = _timed_fit(model, targets, **({} if cap is None else {"max_steps": cap}))
+        ok, body_mae = _body_mae_ok(fit.residuals, names)
+        row = {"ms": ms, "mean_steps": float(np.mean(np.asarray(fit.steps))), "given_mae": float(body_mae.mean()),
+               "share_body_mae_within": float(ok.mean())}  # fmt: skip
+        caps["none" if cap is None else str(cap)] = row
+        print(f"  step limit {'none' if cap is None else cap:>4}: {row['mean_steps']:5.2f} steps, {ms:6.1f} ms per "
+              f"person, per-body MAE {row['given_mae']:.3f} mm, <= 1 mm on {row['share_body_mae_within']:.0%} "
+              f"[target: 95% at <= 5 ms]")  # fmt: skip
+    parts = {
+        "not_along_the_skin": tuple(k for k in names if MEASUREMENTS[k].kind != "surface"),
+        "along_the_skin": tuple(k for k in names if MEASUREMENTS[k].kind == "surface"),
+    }
+    split = {}
+    for label, sub in parts.items():
+        fit, ms = _timed_fit(model, {k: targets[k] for k in sub})
+        steps = float(np.mean(np.asarray(fit.steps)))
+        split[label] = {"targets": len(sub), "ms": ms, "mean_steps": steps, "ms_per_step": ms / steps}
+        print(
+            f"  {label} ({len(sub)} targets): {steps:.2f} steps, {ms:.1f} ms per person, {ms / steps:.2f} ms per step"
+        )
+    full = caps["none"]
+    print(f"  the full set: {full['ms'] / full['mean_steps']:.2f} ms per step")
+    return {"bodies": n, "step_limit": caps, "split": split}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=500)
     ap.add_argument("--train", type=int, default=600, help="training bodies used to fit the linear baseline")
     ap.add_argument("--single", type=int, default=20, help="bodies fitted one at a time for the single-fit time")
+    ap.add_argument("--budget", type=int, default=64, help="bodies of the step-limit part (0: skip it)")
     ap.add_argument("--out", default="benchmarks/results/fitting.json")
     args = ap.parse_args()
     model = load_default_model()
@@ -190,6 +250,8 @@ def main():
                 f"mean steps {r['mean_steps']:.1f}"
             )
         report[label] = rows
+    if args.budget:
+        report["budget"] = budget(model, truth, min(args.budget, args.n))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1))
