@@ -17,8 +17,8 @@ training population), generated with the global and the local mapping.
 
 ``--budget`` (the first 64 held-out bodies; 0 skips it): where the full set's batched time goes.
 The full set fitted with the solver's step limit capped at 3, 4, 5, 6 and 8 steps and without a
-cap (accuracy and time per person against the number of steps), and the 18 measures of the set
-that are not tapes along the skin, and its 12 tapes alone (steps and time per step).
+cap (accuracy and time per person against the number of steps), and the set's measures that
+are not tapes along the skin, and its tapes along the skin alone (steps and time per step).
 """
 
 import argparse
@@ -103,10 +103,9 @@ def fit_row(model, names, unstated, truth, test, args, kwargs):
         singles_plain, dt_plain = singles, dt
     got = measure(fit.vertices, TAPE_MEASURES)
     per_target = mae(got, truth, names)
-    err = np.stack([np.abs(np.asarray(fit.residuals[k])) * scale(k) for k in names], axis=1)  # mm, kg
-    is_kg = np.array([scale(k) == 1.0 for k in names])
+    err, is_kg = _target_errors(fit.residuals, names)
     within = np.where(is_kg, err <= 0.1, err <= 1.0)
-    body_mae_ok = (err[:, ~is_kg].mean(axis=1) <= 1.0) & np.all(err[:, is_kg] <= 0.1, axis=1)
+    body_mae_ok, _ = _body_mae_ok(err, is_kg)
     geo_un = [k for k in unstated if scale(k) != 1.0]
     # (measures, bodies), mm
     un_err = np.array([np.abs(np.asarray(fit.predicted[k]) - np.asarray(truth[k])) * 1000 for k in geo_un])
@@ -136,12 +135,18 @@ def fit_row(model, names, unstated, truth, test, args, kwargs):
     }
 
 
-def _body_mae_ok(residuals, names):
-    """Per body: mean error of the given targets <= 1 mm and weight within 0.1 kg."""
+def _target_errors(residuals, names):
+    """(bodies, targets) absolute errors of a fit's given targets (mm; kg for weight), and which
+    targets are in kg."""
     err = np.stack([np.abs(np.asarray(residuals[k])) * scale(k) for k in names], axis=1)
-    is_kg = np.array([scale(k) == 1.0 for k in names])
-    ok = (err[:, ~is_kg].mean(axis=1) <= 1.0) & np.all(err[:, is_kg] <= 0.1, axis=1)
-    return ok, err[:, ~is_kg].mean(axis=1)
+    return err, np.array([scale(k) == 1.0 for k in names])
+
+
+def _body_mae_ok(err, is_kg):
+    """Per body: whether the mean error of the targets in mm is <= 1 mm and weight within 0.1 kg,
+    and that mean error."""
+    body_mae = err[:, ~is_kg].mean(axis=1)
+    return (body_mae <= 1.0) & np.all(err[:, is_kg] <= 0.1, axis=1), body_mae
 
 
 def _timed_fit(model, targets, **kwargs):
@@ -165,12 +170,12 @@ def budget(model, truth, n):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # a capped fit warns that it did not converge
             fit, ms = _timed_fit(model, targets, **({} if cap is None else {"max_steps": cap}))
-        ok, body_mae = _body_mae_ok(fit.residuals, names)
-        row = {"ms": ms, "mean_steps": float(np.mean(np.asarray(fit.steps))), "given_mae": float(body_mae.mean()),
+        ok, body_mae = _body_mae_ok(*_target_errors(fit.residuals, names))
+        row = {"ms": ms, "mean_steps": float(np.mean(np.asarray(fit.steps))), "body_mae_mm": float(body_mae.mean()),
                "share_body_mae_within": float(ok.mean())}  # fmt: skip
         caps["none" if cap is None else str(cap)] = row
         print(f"  step limit {'none' if cap is None else cap:>4}: {row['mean_steps']:5.2f} steps, {ms:6.1f} ms per "
-              f"person, per-body MAE {row['given_mae']:.3f} mm, <= 1 mm on {row['share_body_mae_within']:.0%} "
+              f"person, per-body MAE {row['body_mae_mm']:.3f} mm, <= 1 mm on {row['share_body_mae_within']:.0%} "
               f"[target: 95% at <= 5 ms]")  # fmt: skip
     parts = {
         "not_along_the_skin": tuple(k for k in names if MEASUREMENTS[k].kind != "surface"),
