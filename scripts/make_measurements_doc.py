@@ -27,6 +27,8 @@ def _rule(m) -> str:
     extra = []
     if m.pieces == "largest":
         extra.append("longest closed piece")
+    if m.reach is not None:
+        extra.append(f"faces within {100 * m.reach:.0f} cm of the neck's axis on the template")
     if m.kind == "surface":
         extra.append("bulging " + "/".join(dict.fromkeys(m.bulges)))
         if m.bridge and m.seat:

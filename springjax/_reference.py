@@ -22,6 +22,7 @@ from .measure_plan import (
     link_rows,
     links,
     planes,
+    section_faces,
     shortest,
     tape_faces,
     tape_offsets,
@@ -36,7 +37,7 @@ def reference_section(vertices: np.ndarray, name: str, template: Template) -> tu
     sweep, of the plane with the largest (or smallest) perimeter."""
     m = MEASUREMENTS[name]
     v = np.asarray(vertices, dtype=np.float64)
-    faces = template.faces[np.isin(template.face_parts, [template.part_index(p) for p in m.parts])]
+    faces = template.faces[section_faces(m, template)]  # the same faces (a definition, like the plane)
     sub = trimesh.Trimesh(v, faces, process=False)
     sign = 1.0 if m.extremum == "max" else -1.0
     best = (-np.inf, 0.0, 0.0)

@@ -49,6 +49,7 @@ __all__ = [
     "link_ends",
     "planes",
     "restricted_plan",
+    "section_faces",
     "shortest",
     "tape_faces",
     "turned",
@@ -83,7 +84,36 @@ TAUT_BLEND = 5e-4  # metres
 
 def section_key(m: Measurement) -> tuple:
     """Measurements with one key are one section (a girth, its breadth and depth)."""
-    return (m.parts, m.landmarks, m.plane, m.sweep, m.extremum, m.pieces)
+    return (m.parts, m.landmarks, m.plane, m.sweep, m.extremum, m.pieces, m.reach)
+
+
+def section_faces(m: Measurement, template: Template) -> np.ndarray:
+    """(F,) which of the template's faces the section ``m`` cuts: its parts' faces; with a
+    :attr:`~springjax.measure_table.Measurement.reach` r only those whose corners x all lie
+    within r of the neck's axis on the template, ‖(x − c) − ((x − c)·n̂) n̂‖ < r, with n̂ the
+    template plane's unit normal and c the middle of its front and back points.
+
+    The selection is made once, on the template, so the section stays a continuous function of
+    the body (no face comes or goes as the body changes).
+
+    Example:
+        >>> from springjax.measure_table import MEASUREMENTS
+        >>> from springjax.template import load_template
+        >>> t = load_template()
+        >>> neck = section_faces(MEASUREMENTS["neck_circumference"], t)
+        >>> bool(neck.sum() < (t.face_parts == t.part_index("neck")).sum())  # not the shoulder tops
+        True
+    """
+    sel = np.isin(template.face_parts, [template.part_index(p) for p in m.parts])
+    if m.reach is None or m.plane is None:  # a reach comes with a front-back plane (checked)
+        return sel
+    v = np.asarray(template.vertices, dtype=np.float64)
+    lm = [v[template.landmarks[n]] for n in m.landmarks]
+    front, normal, _ = planes(lm, m, np)[0]
+    n = normal / np.linalg.norm(normal)
+    rel = v - 0.5 * (front + lm[2] + m.plane[1] * (lm[3] - lm[2]))
+    near = np.linalg.norm(rel - np.outer(rel @ n, n), axis=1) < m.reach
+    return sel & near[np.asarray(template.faces)].all(axis=1)
 
 
 def links(m: Measurement) -> list[tuple[str, str, str]]:
@@ -332,10 +362,9 @@ class Plan:
         neighbours: dict[tuple, np.ndarray | None] = {}
         faces = np.asarray(template.faces)
         for m in MEASUREMENTS.values():
-            sel = np.isin(template.face_parts, [template.part_index(p) for p in m.parts])
-            f = faces[sel]
             if m.section_like and section_key(m) not in edges:
                 key = section_key(m)
+                f = faces[section_faces(m, template)]
                 e = mesh.edges(f)
                 keep = np.zeros(len(e), dtype=bool)
                 most = 0

@@ -113,6 +113,13 @@ class Measurement:
             legs' up to 8.3 cm). The neck had 5 cm too, until the population recalibrated to
             ANSUR II: on its heaviest bodies the mid-neck plane crosses neck edges farther out,
             and 5 cm lost part of the section (a 638 mm girth for a 674 mm one).
+        reach: for a ``front_back`` section, how far (m) from the neck's axis on the template its
+            faces may lie: only the faces of its parts whose corners are all within ``reach`` of
+            the line along the template plane's normal through the middle of its front and back
+            points are read. The neck part reaches over the shoulder tops (11-12 cm from the
+            axis); on bodies whose shoulders rise to the mid-neck plane the tape would otherwise
+            be read round the shoulders, where a tape round the neck does not go. ``None``: all of
+            its parts' faces.
         aliases: other names of the same quantity.
         binds: for the paper's semantic parameters, the rigid parts the parameter belongs to
             (its geodesic mask φ, paper §IV-B); ``()`` for the rest.
@@ -138,6 +145,7 @@ class Measurement:
     horizontal: bool = False
     last_fraction: float = 1.0
     band: float = 0.12
+    reach: float | None = None
     aliases: tuple[str, ...] = ()
     binds: tuple[str, ...] = ()
 
@@ -157,6 +165,8 @@ class Measurement:
             return f"a plane is 'horizontal', 'axis' or 'front_back', not {self.plane[0]!r}"
         if self.plane is not None and self.plane[0] == "front_back" and (len(self.landmarks) != 4 or self.sweep):
             return "a front-back plane takes four landmarks (two in front, two at the back), no sweep"
+        if self.reach is not None and (self.plane is None or self.plane[0] != "front_back" or self.reach <= 0):
+            return "a reach (a positive distance from the neck's axis) is for front-back planes"
         if self.kind in SECTION_KINDS and self.plane is None:
             return "a section measurement needs a plane"
         if self.sweep is not None and len(self.landmarks) < 2:
@@ -263,9 +273,10 @@ _SEMANTIC = [
        extremum="min", standard="ISO 8559-1 ankle girth (minimum leg girth)", aliases=["ankle_girth", "ankle"],
        binds=_BOTH["calf"]),
     _m("neck_circumference", "circumference", ["neck"],
-       "across the mid-neck: half-way suprasternale-chin (front) and cervicale-nuchale (back), level across "
-       "(the paper's 'check')", landmarks=["suprasternale", "chin", "cervicale", "nuchale"],
-       plane=("front_back", 0.5), standard="ISO 8559-1 neck girth (mid-neck)",
+       "across the mid-neck: half-way suprasternale-chin (front) and cervicale-nuchale (back), level across, "
+       "round the neck only, not over the shoulders (the paper's 'check')",
+       landmarks=["suprasternale", "chin", "cervicale", "nuchale"],
+       plane=("front_back", 0.5), reach=0.07, standard="ISO 8559-1 neck girth (mid-neck)",
        aliases=["check_circumference", "neck_girth", "neck", "neck_girth_tape"], binds=["neck"]),
     _m("shoulder_breadth", "length", ["upper_torso"], "acromion to acromion, straight (biacromial)",
        landmarks=["acromion_l", "acromion_r"], standard="ISO 7250-1 biacromial breadth",

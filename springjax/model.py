@@ -56,7 +56,9 @@ __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_mo
 # tapes moved where two arcs nearly tie (the template's shoulder length by 1.8 mm, a jump's middle).
 # 11: the total crotch length is wide over the seat only and follows the midline between the
 # legs (measure_table.Measurement.seat), so its range changed (the template's by -1.7 cm).
-MODEL_FORMAT_VERSION = 11
+# 12: the neck circumference reads the neck's faces within 7 cm of its axis only
+# (measure_table.Measurement.reach), so on bodies whose shoulders rise to it the parameter changed.
+MODEL_FORMAT_VERSION = 12
 
 # Bodies (an even subsample of the training set) whose measurements give the model's ranges.
 RANGE_BODIES = 600

@@ -489,9 +489,37 @@ def test_a_new_measurer_loads_its_program_from_the_store(bodies, tmp_path, monke
         np.testing.assert_array_equal(np.asarray(again[n]), np.asarray(first[n]))
 
 
+def test_the_neck_girth_is_read_round_the_neck_not_over_the_shoulders(template):
+    # Population body 3031: its shoulders rise to the mid-neck plane, and the neck part's faces
+    # over them (more than 7 cm from the neck's axis on the template) read 565 mm, more than
+    # its neck base girth (484 mm). Only the faces within the reach count.
+    v = np.asarray(sample_population(1, seed=0, start=3031).vertices[0], np.float64)
+    m = M.MEASUREMENTS["neck_circumference"]
+    got = float(M.measure(v, "neck")["neck_circumference"])
+    assert got == pytest.approx(reference_section(v, "neck_circumference", template)[0], abs=TOL_REFERENCE)
+    ((origin, normal, ref),) = plan.planes([v[template.landmarks[n]] for n in m.landmarks], m, np)
+    normal = normal / np.linalg.norm(normal)
+    whole = trimesh.Trimesh(v, template.faces[template.face_parts == template.part_index("neck")], process=False)
+    pts = trimesh.intersections.mesh_plane(whole, normal, origin).reshape(-1, 3) - origin
+    every = ConvexHull(np.stack([pts @ ref, pts @ np.cross(normal, ref)], axis=1)).area
+    assert got < every - 0.015
+    # The reach leaves the neck itself whole: the template's faces it drops are all off the tube.
+    kept = plan.section_faces(m, template)
+    assert kept.sum() < (template.face_parts == template.part_index("neck")).sum()
+    assert float(M.measure(template.vertices, "neck")["neck_circumference"]) == pytest.approx(
+        reference_section(np.asarray(template.vertices, np.float64), "neck_circumference", template)[0],
+        abs=TOL_REFERENCE,
+    )
+    with pytest.raises(ValueError, match="reach"):
+        M.Measurement(
+            "bad", "circumference", "m", ("neck",), "", landmarks=("chin",), plane=("horizontal", 0.0), reach=0.07
+        )
+
+
 def test_the_neck_girth_of_the_heaviest_bodies_is_the_whole_section(template):
     """On the population's heaviest bodies the mid-neck plane crosses neck edges far from the
-    template's plane; every one of them is a candidate, so the girth is the reference's."""
+    template's plane; every one of them within the reach is a candidate, so the girth is the
+    reference's."""
     heavy = sample_population(1, seed=7, settings=SamplerSettings(weight=(WEIGHT_MAX, 0.01))).vertices[0]
     got = float(M.Measurer(template, ["neck_circumference"])(heavy)["neck_circumference"])
     assert got == pytest.approx(reference_section(heavy, "neck_circumference", template)[0], abs=5e-4)
