@@ -109,9 +109,9 @@ def section_faces(m: Measurement, template: Template) -> np.ndarray:
         return sel
     v = np.asarray(template.vertices, dtype=np.float64)
     lm = [v[template.landmarks[n]] for n in m.landmarks]
-    front, normal, _ = planes(lm, m, np)[0]
+    (_, normal, _), *_ = planes(lm, m, np)
     n = normal / np.linalg.norm(normal)
-    rel = v - 0.5 * (front + lm[2] + m.plane[1] * (lm[3] - lm[2]))
+    rel = v - 0.5 * sum(_front_back(lm, m.plane[1]))
     near = np.linalg.norm(rel - np.outer(rel @ n, n), axis=1) < m.reach
     return sel & near[np.asarray(template.faces)].all(axis=1)
 
@@ -271,8 +271,7 @@ def planes(lm: list, m: Measurement, xp) -> list[tuple]:
             # forward, and a horizontal plane half-way up the front of the neck ran below the
             # cervicale on 89% of 300 population bodies, through the trapezius on 12% (a
             # 48-57 cm "neck"); this plane is within 4.5° of normal to the neck's axis on average.
-            front = lm[0] + fr * (lm[1] - lm[0])
-            back = lm[2] + fr * (lm[3] - lm[2])
+            front, back = _front_back(lm, fr)
             across = xp.array([1.0, 0.0, 0.0], dtype=dtype)
             out.append((front, xp.cross(back - front, across), across))
         else:
@@ -280,6 +279,11 @@ def planes(lm: list, m: Measurement, xp) -> list[tuple]:
             # e₁ across the limb, in the plane spanned by the limb axis and the vertical.
             out.append((lm[0] + fr * axis, axis, xp.cross(axis, xp.array([0.0, 0.0, 1.0], dtype=dtype))))
     return out
+
+
+def _front_back(lm, frac):
+    """The front point l₀ + frac·(l₁ − l₀) and the back point l₂ + frac·(l₃ − l₂) of a front-back plane."""
+    return lm[0] + frac * (lm[1] - lm[0]), lm[2] + frac * (lm[3] - lm[2])
 
 
 def _level(lm, frac):

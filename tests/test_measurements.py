@@ -493,23 +493,26 @@ def test_the_neck_girth_is_read_round_the_neck_not_over_the_shoulders(template):
     # Population body 3031: its shoulders rise to the mid-neck plane, and the neck part's faces
     # over them (more than 7 cm from the neck's axis on the template) read 565 mm, more than
     # its neck base girth (484 mm). Only the faces within the reach count.
-    v = np.asarray(sample_population(1, seed=0, start=3031).vertices[0], np.float64)
     m = M.MEASUREMENTS["neck_circumference"]
+    neck = template.face_parts == template.part_index("neck")
+
+    def whole_part(v):  # the hull of the plane's section of every neck face
+        ((origin, normal, ref),) = plan.planes([v[template.landmarks[n]] for n in m.landmarks], m, np)
+        normal = normal / np.linalg.norm(normal)
+        cut = trimesh.intersections.mesh_plane(trimesh.Trimesh(v, template.faces[neck], process=False), normal, origin)
+        pts = cut.reshape(-1, 3) - origin
+        return ConvexHull(np.stack([pts @ ref, pts @ np.cross(normal, ref)], axis=1)).area
+
+    v = np.asarray(sample_population(1, seed=0, start=3031).vertices[0], np.float64)
     got = float(M.measure(v, "neck")["neck_circumference"])
     assert got == pytest.approx(reference_section(v, "neck_circumference", template)[0], abs=TOL_REFERENCE)
-    ((origin, normal, ref),) = plan.planes([v[template.landmarks[n]] for n in m.landmarks], m, np)
-    normal = normal / np.linalg.norm(normal)
-    whole = trimesh.Trimesh(v, template.faces[template.face_parts == template.part_index("neck")], process=False)
-    pts = trimesh.intersections.mesh_plane(whole, normal, origin).reshape(-1, 3) - origin
-    every = ConvexHull(np.stack([pts @ ref, pts @ np.cross(normal, ref)], axis=1)).area
-    assert got < every - 0.015
-    # The reach leaves the neck itself whole: the template's faces it drops are all off the tube.
-    kept = plan.section_faces(m, template)
-    assert kept.sum() < (template.face_parts == template.part_index("neck")).sum()
-    assert float(M.measure(template.vertices, "neck")["neck_circumference"]) == pytest.approx(
-        reference_section(np.asarray(template.vertices, np.float64), "neck_circumference", template)[0],
-        abs=TOL_REFERENCE,
-    )
+    assert got < whole_part(v) - 0.015
+    # The reach leaves the neck itself whole: it drops faces, but none the template's plane cuts.
+    assert plan.section_faces(m, template).sum() < neck.sum()
+    t = np.asarray(template.vertices, np.float64)
+    on_template = float(M.measure(t, "neck")["neck_circumference"])
+    assert on_template == pytest.approx(reference_section(t, "neck_circumference", template)[0], abs=TOL_REFERENCE)
+    assert on_template == pytest.approx(whole_part(t), abs=TOL_REFERENCE)
     with pytest.raises(ValueError, match="reach"):
         M.Measurement(
             "bad", "circumference", "m", ("neck",), "", landmarks=("chin",), plane=("horizontal", 0.0), reach=0.07
