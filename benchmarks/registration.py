@@ -5,7 +5,8 @@ Run: python benchmarks/registration.py [--n 20] [--part all|rest|posed] [--skip-
      [--out benchmarks/results/registration.json]
 
 Bodies: sample_population(n, seed=0, start=4000) — never seen by the default model (trained
-on bodies 0..2999). Scan i is a point cloud for even i and a mesh for odd i (the simulator's
+on bodies 0..2399 of that stream and 600 heavier ones, springjax.population.sample_training_population).
+Scan i is a point cloud for even i and a mesh for odd i (the simulator's
 defaults: ~145k points or ~45k vertices, holes at the armpits, crotch, head top and soles,
 1 mm noise, up to 5° / 5 cm of rigid motion, 47 markers with 2 mm noise, or none).
 

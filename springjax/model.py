@@ -34,7 +34,7 @@ from .dataset import ChunkedDataset, load_dataset
 from .deformation import PoissonSolver, collapse_linear, deformation_matrices, evaluate_collapsed, solver_for
 from .errors import InputError, ModelError
 from .measurements import MEASUREMENTS, SEMANTIC_PARAMETERS, measure, resolve_names
-from .population import sample_population
+from .population import HEAVIER_SHARE, HEAVIER_WEIGHT, sample_training_population
 from .skeleton import skeleton_for
 from .store import read_versioned, write_versioned
 from .template import Template, load_template
@@ -627,24 +627,31 @@ user's first fit loads them instead of compiling them."""
 def load_default_model(
     *, n: int = 3000, seed: int = 0, on_progress: Callable[[str], None] | None = None
 ) -> SpringModel:
-    """The default model: trained once on ``sample_population(n, seed)`` and cached.
+    """The default model: trained once on ``sample_training_population(n, seed=seed)`` and cached.
 
-    The file lives in the springjax cache (``model-default-n{n}-s{seed}-v{version}.npz``);
-    later calls load it in well under a second. Building it also compiles the programs of a
-    first fit (:data:`AFTER_BUILD`). Loading it also turns on JAX's persistent
-    compilation cache (:func:`springjax.compile_cache.use_compile_cache`), so the programs a
-    first fit or measure compiles are loaded, not compiled, by the next process.
+    Its bodies are the calibrated population with a share of them heavier
+    (:func:`springjax.population.sample_training_population`): the people whose measurements
+    are fitted are broader and heavier than the survey the sampler follows, and a model that
+    has not seen such bodies fits them worse and flags more of them implausible.
+
+    The file lives in the springjax cache (``model-default-n{n}-s{seed}-h{share}w{mean}-{sd}-v{version}.npz``,
+    the heavier share and its weight variable's mean and sd in the name); later calls load it
+    in well under a second. Building it also compiles the programs of a first fit
+    (:data:`AFTER_BUILD`). Loading it also turns on JAX's persistent compilation cache
+    (:func:`springjax.compile_cache.use_compile_cache`), so the programs a first fit or
+    measure compiles are loaded, not compiled, by the next process.
     """
     use_compile_cache()
-    path = assets.cache_dir() / f"model-default-n{n}-s{seed}-v{MODEL_FORMAT_VERSION}.npz"
+    mix = f"h{round(100 * HEAVIER_SHARE)}w{HEAVIER_WEIGHT[0]:g}-{HEAVIER_WEIGHT[1]:g}"
+    path = assets.cache_dir() / f"model-default-n{n}-s{seed}-{mix}-v{MODEL_FORMAT_VERSION}.npz"
     if path.is_file():
         try:
             return SpringModel.load(path)
         except ModelError:
             pass  # damaged or stale: rebuild below
     say = on_progress or (lambda msg: None)
-    say(f"sampling the default population ({n} bodies, seed {seed})")
-    pop = sample_population(n, seed=seed)
+    say(f"sampling the default model's bodies ({n}, seed {seed}, {mix}: {HEAVIER_SHARE:.0%} heavier)")
+    pop = sample_training_population(n, seed=seed)
     model = SpringModel.train(pop, on_progress=on_progress)
     del pop
     model.save(path)

@@ -59,6 +59,10 @@ __all__ = [
     "ANSUR_II_STATURE_WEIGHT_CORRELATION",
     "CALIBRATED",
     "EDIT_GROUPS",
+    "HEAVIER",
+    "HEAVIER_SHARE",
+    "HEAVIER_START",
+    "HEAVIER_WEIGHT",
     "PHENOTYPE_NAMES",
     "BodyGenerator",
     "Population",
@@ -68,6 +72,7 @@ __all__ = [
     "load_generator",
     "phenotype_weights",
     "sample_population",
+    "sample_training_population",
 ]
 
 PHENOTYPE_NAMES: tuple[str, ...] = (
@@ -742,4 +747,50 @@ def sample_population(
         seed=int(seed),
         indices=idx,
         resampled=attempts,
+    )
+
+
+# The default model's training bodies. The calibrated sampler follows ANSUR II, a survey of
+# soldiers (13% of its bodies have a BMI of 30 or more, 3% of 35 or more); the people whose
+# tape measurements are fitted are broader and heavier, and a model trained on the calibrated
+# bodies alone cannot take their shape (README, "Who the default model is for").
+HEAVIER_SHARE = 0.2
+HEAVIER_WEIGHT = (1.4, 0.3)  # the heavier bodies' weight variable, (mean, sd), both sexes
+HEAVIER = SamplerSettings(weight=HEAVIER_WEIGHT)
+HEAVIER_START = 1_000_000  # the heavier bodies' indices in the stream: never a calibrated body's
+
+
+def sample_training_population(n: int, *, seed: int = 0) -> Population:
+    """The default model's training bodies: the calibrated population, a share of it heavier.
+
+    Rows 0 … n − m − 1 are ``sample_population(n − m, seed=seed)`` (bodies 0 … n − m − 1 of
+    the calibrated stream); the last m = round(:data:`HEAVIER_SHARE` · n) rows are bodies
+    :data:`HEAVIER_START` … of the same seed drawn with :data:`HEAVIER`, whose weight variable
+    is N(1.4, 0.3) (the calibrated sexes': N(0.95, 0.21) and N(0.99, 0.20)). The calibrated
+    stream from body n − m on is never trained on: the held-out bodies of the benchmarks
+    (``start=3000``) stay unseen. ``Population.indices`` says which body each row is.
+
+    Example:
+        >>> pop = sample_training_population(5, seed=0)
+        >>> pop.indices.tolist()
+        [0, 1, 2, 3, 1000000]
+    """
+    if not isinstance(n, int | np.integer) or n <= 0:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    m = round(HEAVIER_SHARE * n)
+    calibrated = sample_population(n - m, seed=seed)
+    if m == 0:
+        return calibrated
+    heavier = sample_population(m, seed=seed, start=HEAVIER_START, settings=HEAVIER)
+    both = (calibrated, heavier)
+    return Population(
+        vertices=np.concatenate([p.vertices for p in both]),
+        phenotypes=np.concatenate([p.phenotypes for p in both]),
+        edits=np.concatenate([p.edits for p in both]),
+        sex=np.concatenate([p.sex for p in both]),
+        age_years=np.concatenate([p.age_years for p in both]),
+        edit_names=calibrated.edit_names,
+        seed=calibrated.seed,
+        indices=np.concatenate([p.indices for p in both]),
+        resampled=np.concatenate([p.resampled for p in both]),
     )

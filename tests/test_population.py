@@ -113,6 +113,28 @@ def test_sampler_is_deterministic_and_draws_are_independent():
     assert not np.array_equal(c.vertices, a.vertices)
 
 
+def test_training_population_is_the_calibrated_stream_and_a_heavier_share():
+    # The default model's bodies: the first n - m of the calibrated stream, then m bodies of the
+    # heavier settings from HEAVIER_START on (so no calibrated body is trained on twice or held
+    # out by mistake), each row the sampler's own body.
+    pop = P.sample_training_population(10, seed=3)
+    m = round(P.HEAVIER_SHARE * 10)
+    calibrated = P.sample_population(10 - m, seed=3)
+    heavier = P.sample_population(m, seed=3, start=P.HEAVIER_START, settings=P.HEAVIER)
+    np.testing.assert_array_equal(pop.vertices, np.concatenate([calibrated.vertices, heavier.vertices]))
+    np.testing.assert_array_equal(pop.phenotypes[10 - m :], heavier.phenotypes)
+    assert pop.indices.tolist() == [*range(10 - m), *range(P.HEAVIER_START, P.HEAVIER_START + m)]
+    assert len(pop.sex) == len(pop.age_years) == len(pop.resampled) == len(pop.edits) == 10
+    # The heavier rows' weight variable is drawn round HEAVIER_WEIGHT's mean, above the
+    # calibrated sexes' (0.95, 0.99), so their mean lies above the calibrated rows'.
+    w = P.PHENOTYPE_NAMES.index("weight")
+    assert P.HEAVIER_WEIGHT[0] > max(b.weight[0] for b in P.CALIBRATED.values())
+    assert pop.phenotypes[10 - m :, w].mean() > pop.phenotypes[: 10 - m, w].mean()
+    assert P.sample_training_population(2, seed=3).indices.tolist() == [0, 1]  # round(0.4) = 0 heavier
+    with pytest.raises(ValueError, match="positive integer"):
+        P.sample_training_population(0)
+
+
 def test_population_is_plausible():
     pop = P.sample_population(40, seed=0)
     assert pop.vertices.shape == (40, 13380, 3) and pop.vertices.dtype == np.float32
