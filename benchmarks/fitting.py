@@ -1,9 +1,11 @@
 """Fitting to tape measurements on held-out bodies, against a one-shot linear prediction.
 
-Run: python benchmarks/fitting.py [--n 500] [--budget 64] [--out benchmarks/results/fitting.json]
+Run: python benchmarks/fitting.py [--n 500] [--budget 64] [--extremes 48] [--against MODEL.npz]
+        [--out benchmarks/results/fitting.json]
 
 Held-out bodies: sample_population(n, seed=0, start=3000) — bodies 3000.. of the default
-population stream, never seen by the default model (trained on bodies 0..2999). For each,
+population stream, never seen by the default model (trained on bodies 0..2399 of that stream
+and 600 heavier ones: springjax.population.sample_training_population). For each,
 three target sets: (a) the full tape-measure set, (b) stature + chest + waist + hip,
 (c) stature + weight. Reported per set: MAE of the given targets (mm; kg for weight), MAE of
 the tape measurements *not* given, per-vertex error against the true body (mm, centred),
@@ -19,6 +21,10 @@ training population), generated with the global and the local mapping.
 The full set fitted with the solver's step limit capped at 3, 4, 5, 6 and 8 steps and without a
 cap (accuracy and time per person against the number of steps), and the set's measures that
 are not tapes along the skin, and its tapes along the skin alone (steps and time per step).
+
+``--extremes`` (48; 0 skips it): the full set fitted on that many of the sampler's heaviest and
+thinnest bodies and on 200 held-out ones, by the default model and, with ``--against``, by a saved
+model in the same run (e.g. the previous default: who each model fits worst, in BMI).
 """
 
 import argparse
@@ -32,8 +38,8 @@ import numpy as np
 
 from springjax.fitting import _CHUNK, Fitter, fit_measurements
 from springjax.measurements import MEASUREMENTS, TAPE_MEASURES, measure
-from springjax.model import load_default_model
-from springjax.population import sample_population
+from springjax.model import SpringModel, load_default_model
+from springjax.population import WEIGHT_MAX, SamplerSettings, sample_population, sample_training_population
 
 SETS = {  # the quick sets first, so their figures print while the full set runs
     "b_stature_chest_waist_hip": (
@@ -194,18 +200,63 @@ def budget(model, truth, n):
     return {"bodies": n, "step_limit": caps, "split": split}
 
 
+EXTREMES = {  # the sampler's builds beyond the population: who a model trained on it fits worst
+    "heaviest": SamplerSettings(weight=(WEIGHT_MAX, 0.01)),
+    "thinnest": SamplerSettings(weight=(0.0, 0.01)),
+}
+
+
+def extremes(models: dict, n: int) -> dict:
+    """The full set fitted on ``n`` of the sampler's heaviest and ``n`` thinnest bodies (seed 31),
+    and on 200 held-out population bodies, by each model: the people a model trained on the
+    calibrated population alone fits worst. Per model and set: the given-target MAE, the share of
+    bodies within 1 mm, of bodies with every target within, the vertex error and the share
+    flagged implausible."""
+    sets = {"population": sample_population(200, seed=0, start=3000).vertices}
+    sets.update({k: sample_population(n, seed=31, settings=st).vertices for k, st in EXTREMES.items()})
+    names = list(TAPE_MEASURES)
+    out: dict = {}
+    print(f"\nthe full set on the sampler's extremes ({n} each, seed 31) and 200 held-out bodies")
+    for label, bodies in sets.items():
+        m = measure(bodies, [*names, "stature"])
+        bmi = np.asarray(m["weight"]) / np.asarray(m["stature"]) ** 2
+        print(f"  {label}: BMI median {np.median(bmi):.1f} ({bmi.min():.1f}-{bmi.max():.1f})")
+        for model_label, model in models.items():
+            fit = Fitter(model, names, uncertainty_for=())({k: np.asarray(m[k]) for k in names})
+            err = np.stack([np.abs(np.asarray(fit.achieved[k]) - np.asarray(m[k])) * scale(k) for k in names], 1)
+            body_mae = err.mean(axis=1)
+            row = {
+                "bmi_median": float(np.median(bmi)),
+                "given_mae": float(body_mae.mean()),
+                "share_body_mae_within": float(np.mean(body_mae <= 1.0)),
+                "share_all_within": float(np.mean(~np.stack([np.asarray(fit.missed[k]) for k in names], 1).any(1))),
+                "vertex_mm": vertex_error(fit.vertices, bodies),
+                "share_implausible": float(np.mean(np.asarray(fit.implausible))),
+            }
+            out.setdefault(label, {})[model_label] = row
+            print(
+                f"    {model_label:<28} given MAE {row['given_mae']:.3f} mm, "
+                f"<= 1 mm on {row['share_body_mae_within']:.1%}, "
+                f"every target within on {row['share_all_within']:.0%}, vertex {row['vertex_mm']:.2f} mm, "
+                f"implausible {row['share_implausible']:.0%}"
+            )
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=500)
     ap.add_argument("--train", type=int, default=600, help="training bodies used to fit the linear baseline")
     ap.add_argument("--single", type=int, default=20, help="bodies fitted one at a time for the single-fit time")
     ap.add_argument("--budget", type=int, default=64, help="bodies of the step-limit part (0: skip it)")
+    ap.add_argument("--extremes", type=int, default=48, help="bodies of each extreme build fitted (0: skip)")
+    ap.add_argument("--against", help="a saved model to fit the extremes with too, e.g. an earlier default")
     ap.add_argument("--out", default="benchmarks/results/fitting.json")
     args = ap.parse_args()
     model = load_default_model()
     test = sample_population(args.n, seed=0, start=3000).vertices
     truth = measure(test, TAPE_MEASURES)
-    train = sample_population(args.train, seed=0).vertices
+    train = sample_training_population(args.train, seed=0).vertices  # the default model's mix
     train_m = measure(train, TAPE_MEASURES)
     train_f = np.asarray(model.measure(train))
     report = {}
@@ -257,6 +308,11 @@ def main():
         report[label] = rows
     if args.budget:
         report["budget"] = budget(model, truth, min(args.budget, args.n))
+    if args.extremes:
+        models = {"default": model}
+        if args.against:
+            models[Path(args.against).name] = SpringModel.load(args.against)
+        report["extremes"] = extremes(models, args.extremes)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1))
