@@ -38,7 +38,7 @@ import numpy as np
 from . import assets
 from ._version import __version__
 from .errors import DatasetError
-from .population import PHENOTYPE_NAMES, Population, SamplerSettings, sample_population
+from .population import PHENOTYPE_NAMES, Population, SamplerSettings, population_fields, sample_population
 from .store import atomic_write_bytes, read_versioned, write_versioned
 
 __all__ = [
@@ -137,7 +137,7 @@ class ChunkedDataset:
     def load(self) -> Dataset:
         """The whole dataset in memory, as one :class:`Dataset`."""
         parts = list(self.chunks())
-        return Dataset(**_concatenated(parts, int(self.meta["seed"])), meta=self.meta)
+        return Dataset(**population_fields(parts, int(self.meta["seed"])), meta=self.meta)
 
 
 def load_dataset(path: str | Path, *, verify: bool = True) -> "Dataset | ChunkedDataset":
@@ -213,21 +213,6 @@ def _load_chunked(folder: Path) -> ChunkedDataset:
     if missing:
         raise DatasetError(f"{folder} lacks chunks {missing[:5]}")
     return ChunkedDataset(folder, meta, files, tuple(int(c["n"]) for c in meta["chunks"]))
-
-
-def _concatenated(parts: list, seed: int) -> dict:
-    """The fields of one :class:`Population` from chunks of it, in order."""
-    return dict(
-        vertices=np.concatenate([p.vertices for p in parts]),
-        phenotypes=np.concatenate([p.phenotypes for p in parts]),
-        edits=np.concatenate([p.edits for p in parts]),
-        sex=np.concatenate([p.sex for p in parts]),
-        age_years=np.concatenate([p.age_years for p in parts]),
-        edit_names=parts[0].edit_names,
-        seed=seed,
-        indices=np.concatenate([p.indices for p in parts]),
-        resampled=np.concatenate([p.resampled for p in parts]),
-    )
 
 
 def build_dataset(
@@ -318,7 +303,7 @@ def build_dataset(
         }
         atomic_write_bytes(partial / CHUNKED_INDEX, json.dumps(index, indent=1).encode())  # last: the build is done
         return path
-    full = Population(**_concatenated(parts, seed))
+    full = Population(**population_fields(parts, seed))
     save_dataset(path, full, settings=settings)
     shutil.rmtree(partial, ignore_errors=True)
     return path

@@ -45,6 +45,7 @@ import dataclasses
 import difflib
 import hashlib
 import itertools
+from collections.abc import Sequence
 from functools import cache
 
 import numpy as np
@@ -71,6 +72,7 @@ __all__ = [
     "body_problems",
     "load_generator",
     "phenotype_weights",
+    "population_fields",
     "sample_population",
     "sample_training_population",
 ]
@@ -782,15 +784,20 @@ def sample_training_population(n: int, *, seed: int = 0) -> Population:
     if m == 0:
         return calibrated
     heavier = sample_population(m, seed=seed, start=HEAVIER_START, settings=HEAVIER)
-    both = (calibrated, heavier)
-    return Population(
-        vertices=np.concatenate([p.vertices for p in both]),
-        phenotypes=np.concatenate([p.phenotypes for p in both]),
-        edits=np.concatenate([p.edits for p in both]),
-        sex=np.concatenate([p.sex for p in both]),
-        age_years=np.concatenate([p.age_years for p in both]),
-        edit_names=calibrated.edit_names,
-        seed=calibrated.seed,
-        indices=np.concatenate([p.indices for p in both]),
-        resampled=np.concatenate([p.resampled for p in both]),
+    return Population(**population_fields([calibrated, heavier], calibrated.seed))
+
+
+def population_fields(parts: Sequence[Population], seed: int) -> dict:
+    """The fields of one :class:`Population` made of ``parts``, their rows in order, with ``seed``
+    (chunks of a dataset, or the training population's calibrated and heavier bodies)."""
+    return dict(
+        vertices=np.concatenate([p.vertices for p in parts]),
+        phenotypes=np.concatenate([p.phenotypes for p in parts]),
+        edits=np.concatenate([p.edits for p in parts]),
+        sex=np.concatenate([p.sex for p in parts]),
+        age_years=np.concatenate([p.age_years for p in parts]),
+        edit_names=parts[0].edit_names,
+        seed=seed,
+        indices=np.concatenate([p.indices for p in parts]),
+        resampled=np.concatenate([p.resampled for p in parts]),
     )
