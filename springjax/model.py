@@ -40,7 +40,7 @@ from .store import read_versioned, write_versioned
 from .template import Template, load_template
 from .units import unit_hint
 
-__all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "load_default_model"]
+__all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "default_model_name", "load_default_model"]
 
 # 3: the upper-arm and underbust circumferences count only the section's longest closed piece
 # (measurements.Measurement.pieces), so the semantic parameters a model was trained on changed.
@@ -624,6 +624,20 @@ the default model: :mod:`springjax.fitting` adds compiling its fit programs ther
 user's first fit loads them instead of compiling them."""
 
 
+def default_model_name(n: int = 3000, seed: int = 0) -> str:
+    """The file name of the default model of ``n`` bodies and ``seed`` in the springjax cache.
+
+    It names what the model is trained on, so a model of other bodies is never read for it: the
+    bodies, the seed, the heavier share and its weight variable's mean and sd, and the format.
+
+    Example:
+        >>> default_model_name(3000, 0)  # doctest: +ELLIPSIS
+        'model-default-n3000-s0-h20w1.4-0.3-v...npz'
+    """
+    mix = f"h{round(100 * HEAVIER_SHARE)}w{HEAVIER_WEIGHT[0]:g}-{HEAVIER_WEIGHT[1]:g}"
+    return f"model-default-n{n}-s{seed}-{mix}-v{MODEL_FORMAT_VERSION}.npz"
+
+
 def load_default_model(
     *, n: int = 3000, seed: int = 0, on_progress: Callable[[str], None] | None = None
 ) -> SpringModel:
@@ -634,23 +648,21 @@ def load_default_model(
     are fitted are broader and heavier than the survey the sampler follows, and a model that
     has not seen such bodies fits them worse and flags more of them implausible.
 
-    The file lives in the springjax cache (``model-default-n{n}-s{seed}-h{share}w{mean}-{sd}-v{version}.npz``,
-    the heavier share and its weight variable's mean and sd in the name); later calls load it
-    in well under a second. Building it also compiles the programs of a first fit
+    The file lives in the springjax cache (:func:`default_model_name`); later calls load it in
+    well under a second. Building it also compiles the programs of a first fit
     (:data:`AFTER_BUILD`). Loading it also turns on JAX's persistent compilation cache
     (:func:`springjax.compile_cache.use_compile_cache`), so the programs a first fit or
     measure compiles are loaded, not compiled, by the next process.
     """
     use_compile_cache()
-    mix = f"h{round(100 * HEAVIER_SHARE)}w{HEAVIER_WEIGHT[0]:g}-{HEAVIER_WEIGHT[1]:g}"
-    path = assets.cache_dir() / f"model-default-n{n}-s{seed}-{mix}-v{MODEL_FORMAT_VERSION}.npz"
+    path = assets.cache_dir() / default_model_name(n, seed)
     if path.is_file():
         try:
             return SpringModel.load(path)
         except ModelError:
             pass  # damaged or stale: rebuild below
     say = on_progress or (lambda msg: None)
-    say(f"sampling the default model's bodies ({n}, seed {seed}, {mix}: {HEAVIER_SHARE:.0%} heavier)")
+    say(f"sampling the default model's bodies ({n}, seed {seed}, {HEAVIER_SHARE:.0%} of them heavier)")
     pop = sample_training_population(n, seed=seed)
     model = SpringModel.train(pop, on_progress=on_progress)
     del pop

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from springjax.model import MODEL_FORMAT_VERSION
+from springjax.model import default_model_name
 
 nbformat = pytest.importorskip("nbformat")
 jupytext = pytest.importorskip("jupytext")
@@ -54,4 +54,4 @@ def test_notebook_runs_top_to_bottom(path, tmp_path, monkeypatch, own_cache):
     # The kernel ran with this test's cache and built the small default model there, not the
     # 3,000-body one (it inherits the environment, so the setting reached it).
     built = sorted(p.name for p in own_cache.glob("model-default-*.npz"))
-    assert built == [f"model-default-n{SMALL_MODEL_BODIES}-s0-v{MODEL_FORMAT_VERSION}.npz"], built
+    assert built == [default_model_name(int(SMALL_MODEL_BODIES), 0)], built
