@@ -23,7 +23,7 @@ cap (accuracy and time per person against the number of steps), and the set's me
 are not tapes along the skin, and its tapes along the skin alone (steps and time per step).
 
 ``--extremes`` (48; 0 skips it): the full set fitted on that many of the sampler's heaviest and
-thinnest bodies and on 200 held-out ones, by the default model and, with ``--against``, by a saved
+thinnest bodies and on the held-out ones, by the default model and, with ``--against``, by a saved
 model in the same run (e.g. the previous default: who each model fits worst, in BMI).
 """
 
@@ -206,36 +206,38 @@ EXTREMES = {  # the sampler's builds beyond the population: who a model trained 
 }
 
 
-def extremes(models: dict, n: int) -> dict:
+def extremes(models: dict, n: int, held_out: np.ndarray, truth: dict) -> dict:
     """The full set fitted on ``n`` of the sampler's heaviest and ``n`` thinnest bodies (seed 31),
-    and on 200 held-out population bodies, by each model: the people a model trained on the
-    calibrated population alone fits worst. Per model and set: the given-target MAE, the share of
-    bodies within 1 mm, of bodies with every target within, the vertex error and the share
-    flagged implausible."""
-    sets = {"population": sample_population(200, seed=0, start=3000).vertices}
-    sets.update({k: sample_population(n, seed=31, settings=st).vertices for k, st in EXTREMES.items()})
+    and on the held-out population bodies (``held_out``, measured ``truth``), by each model: the
+    people a model trained on the calibrated population alone fits worst. Per model and set, as
+    :func:`fit_row` and :func:`budget` count them: the mean per-body MAE of the targets in mm, the
+    share of bodies within 1 mm (weight within 0.1 kg), of bodies with every target within, the
+    vertex error and the share flagged implausible."""
+    sets = {"population": (held_out, truth)}
+    for k, st in EXTREMES.items():
+        bodies = sample_population(n, seed=31, settings=st).vertices
+        sets[k] = (bodies, measure(bodies, TAPE_MEASURES))
     names = list(TAPE_MEASURES)
     out: dict = {}
-    print(f"\nthe full set on the sampler's extremes ({n} each, seed 31) and 200 held-out bodies")
-    for label, bodies in sets.items():
-        m = measure(bodies, [*names, "stature"])
+    print(f"\nthe full set on the sampler's extremes ({n} each, seed 31) and {len(held_out)} held-out bodies")
+    for label, (bodies, m) in sets.items():
         bmi = np.asarray(m["weight"]) / np.asarray(m["stature"]) ** 2
         print(f"  {label}: BMI median {np.median(bmi):.1f} ({bmi.min():.1f}-{bmi.max():.1f})")
         for model_label, model in models.items():
             fit = Fitter(model, names, uncertainty_for=())({k: np.asarray(m[k]) for k in names})
-            err = np.stack([np.abs(np.asarray(fit.achieved[k]) - np.asarray(m[k])) * scale(k) for k in names], 1)
-            body_mae = err.mean(axis=1)
+            err, is_kg = _target_errors(fit.residuals, names)
+            ok, body_mae = _body_mae_ok(err, is_kg)
             row = {
                 "bmi_median": float(np.median(bmi)),
-                "given_mae": float(body_mae.mean()),
-                "share_body_mae_within": float(np.mean(body_mae <= 1.0)),
-                "share_all_within": float(np.mean(~np.stack([np.asarray(fit.missed[k]) for k in names], 1).any(1))),
+                "body_mae_mm": float(body_mae.mean()),
+                "share_body_mae_within": float(ok.mean()),
+                "share_all_within": float(np.all(np.where(is_kg, err <= 0.1, err <= 1.0), axis=1).mean()),
                 "vertex_mm": vertex_error(fit.vertices, bodies),
                 "share_implausible": float(np.mean(np.asarray(fit.implausible))),
             }
             out.setdefault(label, {})[model_label] = row
             print(
-                f"    {model_label:<28} given MAE {row['given_mae']:.3f} mm, "
+                f"    {model_label:<28} per-body MAE {row['body_mae_mm']:.3f} mm, "
                 f"<= 1 mm on {row['share_body_mae_within']:.1%}, "
                 f"every target within on {row['share_all_within']:.0%}, vertex {row['vertex_mm']:.2f} mm, "
                 f"implausible {row['share_implausible']:.0%}"
@@ -312,7 +314,7 @@ def main():
         models = {"default": model}
         if args.against:
             models[Path(args.against).name] = SpringModel.load(args.against)
-        report["extremes"] = extremes(models, args.extremes)
+        report["extremes"] = extremes(models, args.extremes, test, truth)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1))
