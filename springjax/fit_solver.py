@@ -64,9 +64,13 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
     weak (λ ≤ 0.1), so that a short step means a small gradient and not a small trust region.
     optimistix's own test on the step taken also stops it. In a fit the target residuals are
     in units of their tolerance (1 mm) and the unknowns in prior standard deviations, so the
-    default 3e-2 stops once a step would move the targets by under ~30 µm. In float32 a girth
-    carries about a micrometre of rounding (a sum of 180 chain edges), so much tighter
-    tolerances only buy rejected steps. ``predicted_stop=False`` gives optimistix's test alone.
+    default 0.1 stops once a step would move the targets by under ~0.1 mm, a tenth of their
+    tolerance. (3e-2, ~30 µm, bought nothing for its steps: fitting the full tape set, the mean
+    steps were 9.94 against 11.04 and 10.66 against 11.32 on two sets of 96 held-out people, and
+    13.17 against 13.62 on 48 of the sampler's heaviest, with the same mean target error, share
+    within 1 mm and vertex error to 0.01 mm.) In float32 a girth carries about a micrometre of rounding (a sum of 180
+    chain edges), so much tighter tolerances only buy rejected steps. ``predicted_stop=False``
+    gives optimistix's test alone.
 
     It also stops when a step is accepted that lowered the loss L = ½‖r‖² by less than
     ``ftol`` of it, L_before − L_after < ftol·L_before: a crawl. Where a target is a kink of
@@ -85,8 +89,8 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
     The accuracy and step counts of these settings are measured by ``benchmarks/fitting.py``.
     """
 
-    rtol: float = 3e-2
-    atol: float = 3e-2
+    rtol: float = 0.1
+    atol: float = 0.1
     norm: Callable = optx.max_norm
     descent: optx.DampedNewtonDescent = optx.DampedNewtonDescent(linear_solver=lx.QR())
     search: optx.ClassicalTrustRegion = _TrustRegion()

@@ -268,11 +268,13 @@ def test_a_crawl_stops_the_fit(model):
     # from the true body 26.90 against 26.79 mm. The two bodies differ by up to 1.2 mm, along
     # directions the targets barely see, where the longer solve crawls: over seeds 83-88 the
     # two ends lay 0.05-1.9 mm apart at most, and the step counts moved by up to 17 with the
-    # taut tapes' blend, so neither is asserted.)
+    # taut tapes' blend, so neither is asserted.) At the step tolerance these were measured
+    # with, 3e-2: at the default 0.1 the tolerance test ends this solve before it crawls.
     body = sample_population(1, seed=83).vertices[0]
     targets = {n: float(v) for n, v in measure(body, TAPE_MEASURES).items()}
-    stopped = fit_measurements(model, targets, uncertainty_for=())
-    crawled = fit_measurements(model, targets, uncertainty_for=(), solver=FitLevenbergMarquardt(ftol=0.0))
+    tight = {"rtol": 3e-2, "atol": 3e-2}
+    stopped = fit_measurements(model, targets, uncertainty_for=(), solver=FitLevenbergMarquardt(**tight))
+    crawled = fit_measurements(model, targets, uncertainty_for=(), solver=FitLevenbergMarquardt(ftol=0.0, **tight))
     assert bool(stopped.success) and int(stopped.steps) < int(crawled.steps)
 
     def mean_error(fit):
@@ -289,7 +291,9 @@ def test_a_rejected_step_predicted_to_crawl_stops_the_solve():
     # A least-squares problem whose minimum is a kink, as a hull vertex makes in a fit: the
     # trust region shrinks towards it in rejected steps. Stopping at the first rejected step
     # the linearisation predicted to gain under ftol of the loss gives the same minimum to
-    # well within ftol, in fewer steps (measured: 16 against 21, the loss 8e-6 apart).
+    # well within ftol, in fewer steps (measured: 16 against 21, the loss 8e-6 apart). At the
+    # step tolerance that was measured with, 3e-2: at the default 0.1 the tolerance test stops
+    # both after 12 steps.
     rng = np.random.default_rng(229)
     a, c, k = rng.normal(size=(3, 2)), rng.normal(size=3), rng.uniform(1, 20, size=3)
 
@@ -298,7 +302,7 @@ def test_a_rejected_step_predicted_to_crawl_stops_the_solve():
 
     ends = {}
     for ahead in (True, False):
-        solver = FitLevenbergMarquardt(crawl_ahead=ahead)
+        solver = FitLevenbergMarquardt(crawl_ahead=ahead, rtol=3e-2, atol=3e-2)
         sol = optx.least_squares(residual, solver, jnp.zeros(2), max_steps=100, throw=False, options={"jac": "bwd"})
         assert sol.result == optx.RESULTS.successful
         ends[ahead] = (int(sol.stats["num_steps"]), float(0.5 * jnp.sum(residual(sol.value, None) ** 2)))
