@@ -35,11 +35,12 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from _builds import EXTREMES
 
 from springjax.fitting import _CHUNK, Fitter, fit_measurements
 from springjax.measurements import MEASUREMENTS, TAPE_MEASURES, measure
 from springjax.model import SpringModel, load_default_model
-from springjax.population import WEIGHT_MAX, SamplerSettings, sample_population, sample_training_population
+from springjax.population import sample_population, sample_training_population
 
 SETS = {  # the quick sets first, so their figures print while the full set runs
     "b_stature_chest_waist_hip": (
@@ -110,7 +111,6 @@ def fit_row(model, names, unstated, truth, test, args, kwargs):
     got = measure(fit.vertices, TAPE_MEASURES)
     per_target = mae(got, truth, names)
     err, is_kg = _target_errors(fit.residuals, names)
-    within = np.where(is_kg, err <= 0.1, err <= 1.0)
     body_mae_ok, _ = _body_mae_ok(err, is_kg)
     geo_un = [k for k in unstated if scale(k) != 1.0]
     # (measures, bodies), mm
@@ -120,7 +120,7 @@ def fit_row(model, names, unstated, truth, test, args, kwargs):
         "given_mae": float(np.mean(list(per_target.values()))),
         "given_mae_per_target": per_target,
         "share_body_mae_within": float(body_mae_ok.mean()),
-        "share_all_within": float(np.all(within, axis=1).mean()),
+        "share_all_within": float(_all_within(err, is_kg).mean()),
         "worst_target_mm": float(err[:, ~is_kg].max()),
         "unstated_mae": float(np.mean(list(mae(got, truth, unstated).values()))) if unstated else None,
         "calibration": float(np.mean(un_err) / np.mean(un_sd)) if geo_un else float("nan"),
@@ -153,6 +153,11 @@ def _body_mae_ok(err, is_kg):
     and that mean error."""
     body_mae = err[:, ~is_kg].mean(axis=1)
     return (body_mae <= 1.0) & np.all(err[:, is_kg] <= 0.1, axis=1), body_mae
+
+
+def _all_within(err, is_kg):
+    """Per body: whether every target is within its tolerance (1 mm; 0.1 kg for weight)."""
+    return np.all(np.where(is_kg, err <= 0.1, err <= 1.0), axis=1)
 
 
 def _timed_fit(model, targets, **kwargs):
@@ -200,10 +205,7 @@ def budget(model, truth, n):
     return {"bodies": n, "step_limit": caps, "split": split}
 
 
-EXTREMES = {  # the sampler's builds beyond the population: who a model trained on it fits worst
-    "heaviest": SamplerSettings(weight=(WEIGHT_MAX, 0.01)),
-    "thinnest": SamplerSettings(weight=(0.0, 0.01)),
-}
+FITTED_EXTREMES = ("heaviest", "thinnest")  # the builds a model trained on the population fits worst
 
 
 def extremes(models: dict, n: int, held_out: np.ndarray, truth: dict) -> dict:
@@ -214,8 +216,8 @@ def extremes(models: dict, n: int, held_out: np.ndarray, truth: dict) -> dict:
     share of bodies within 1 mm (weight within 0.1 kg), of bodies with every target within, the
     vertex error and the share flagged implausible."""
     sets = {"population": (held_out, truth)}
-    for k, st in EXTREMES.items():
-        bodies = sample_population(n, seed=31, settings=st).vertices
+    for k in FITTED_EXTREMES:
+        bodies = sample_population(n, seed=31, settings=EXTREMES[k]).vertices
         sets[k] = (bodies, measure(bodies, TAPE_MEASURES))
     names = list(TAPE_MEASURES)
     out: dict = {}
@@ -231,7 +233,7 @@ def extremes(models: dict, n: int, held_out: np.ndarray, truth: dict) -> dict:
                 "bmi_median": float(np.median(bmi)),
                 "body_mae_mm": float(body_mae.mean()),
                 "share_body_mae_within": float(ok.mean()),
-                "share_all_within": float(np.all(np.where(is_kg, err <= 0.1, err <= 1.0), axis=1).mean()),
+                "share_all_within": float(_all_within(err, is_kg).mean()),
                 "vertex_mm": vertex_error(fit.vertices, bodies),
                 "share_implausible": float(np.mean(np.asarray(fit.implausible))),
             }

@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import trimesh
+from _builds import EXTREMES
 from _timing import warm_time
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
@@ -46,17 +47,11 @@ from springjax import compile_cache
 from springjax import measure_plan as plan
 from springjax._reference import reference_section, reference_tape
 from springjax.measurements import MEASUREMENTS, Measurer, _plan, hull_arc
-from springjax.population import WEIGHT_MAX, SamplerSettings, sample_population
+from springjax.population import sample_population
 
 SECTIONS = [n for n, m in MEASUREMENTS.items() if m.section_like]
 TAPES = [n for n, m in MEASUREMENTS.items() if m.kind == "surface"]
 GEODESIC_BODIES = 30  # exact geodesics are slow: the first 30 bodies of each set
-EXTREMES = {
-    "heaviest": SamplerSettings(weight=(WEIGHT_MAX, 0.01)),
-    "thinnest": SamplerSettings(weight=(0.0, 0.01)),
-    "tallest": SamplerSettings(height=(1.0, 0.01)),
-    "shortest": SamplerSettings(height=(0.0, 0.01)),
-}
 
 
 def _reference_all(v, t):

@@ -68,9 +68,9 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
     tolerance. (3e-2, ~30 µm, bought nothing for its steps: fitting the full tape set, the mean
     steps were 9.94 against 11.04 and 10.66 against 11.32 on two sets of 96 held-out people, and
     13.17 against 13.62 on 48 of the sampler's heaviest, with the same mean target error, share
-    within 1 mm and vertex error to 0.01 mm.) In float32 a girth carries about a micrometre of rounding (a sum of 180
-    chain edges), so much tighter tolerances only buy rejected steps. ``predicted_stop=False``
-    gives optimistix's test alone.
+    within 1 mm and vertex error to 0.01 mm.) In float32 a girth carries about a micrometre of
+    rounding (a sum of 180 chain edges), so much tighter tolerances only buy rejected steps.
+    ``predicted_stop=False`` gives optimistix's test alone.
 
     It also stops when a step is accepted that lowered the loss L = ½‖r‖² by less than
     ``ftol`` of it, L_before − L_after < ftol·L_before: a crawl. Where a target is a kink of
