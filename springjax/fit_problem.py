@@ -70,7 +70,7 @@ class FitData(NamedTuple):
     sqrt_w: jax.Array  # ()
     density: jax.Array  # ()
     form: jax.Array  # (n_x + 1,) * 3
-    bank_rows: jax.Array  # (n_x, NB, 3): the body's rows at Loops.bank
+    bank_rows: jax.Array  # (NB, 3, n_x): the body's rows at Loops.bank, vertex-major
     bank_offset: jax.Array  # (NB, 3)
     place_rows: jax.Array  # (n_x, NP, 3): at Loops.place
     place_offset: jax.Array  # (NP, 3)
@@ -247,7 +247,7 @@ def fit_data(
         sqrt_w=jnp.asarray(np.sqrt(settings.prior_weight), dt),
         density=jnp.asarray(DEFAULT_DENSITY, dt),
         form=weight_form,
-        bank_rows=jnp.asarray(rows3[:, ev.loops.bank], dt),
+        bank_rows=jnp.asarray(np.moveaxis(rows3[:, ev.loops.bank], 0, -1), dt),
         bank_offset=jnp.asarray(offset3[ev.loops.bank], dt),
         place_rows=jnp.asarray(rows3[:, ev.loops.place], dt),
         place_offset=jnp.asarray(offset3[ev.loops.place], dt),

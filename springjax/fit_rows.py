@@ -46,6 +46,7 @@ from .measure_plan import (
     tape_offsets,
 )
 from .measure_table import MEASUREMENTS, resolve_names
+from .sections import N_DIRECTIONS, _first_crossings
 
 __all__ = ["FIT_CLASS_COST", "Loops", "looped"]
 
@@ -72,7 +73,7 @@ class _Loop:
     """One class: its rows, where each row's vertices start in the bank, and their shapes."""
 
     rows: tuple[int, ...]  # positions in the kind's row list
-    start: np.ndarray  # (G,) each row's first vertex in the bank
+    index: np.ndarray  # (G, size) each row's vertices in the bank (padded with 0)
     size: int  # the most vertices a row has
     edges: np.ndarray  # (G, E, 2), as indices into the row's vertices
     neighbours: np.ndarray | None  # (G, E, 4) or None
@@ -99,8 +100,8 @@ class Loops:
 
     Attributes:
         names: the measurements evaluated here, in the order of ``names``.
-        bank: (NB,) template vertices of every row, each row's a contiguous run (padded at the
-            end so that a class's slice of any row stays inside).
+        bank: (NB,) the template vertices any row reads, each once (sorted); a row reads its
+            vertices from the bank through its class's ``index``.
         place: (NP,) template vertices the planes and tape ends are placed from (landmarks,
             the faces round the landmarks whose tapes bulge along the normal, the floor).
     """
@@ -125,16 +126,17 @@ class Loops:
         self._fans = list(fans.values())
         self.links = [k for rows in self._fans for k in rows]  # a row per plane of each link
 
-        # The bank: each section's and each link's vertices once, one after the other.
-        runs: list[np.ndarray] = []
-        start: dict[tuple, int] = {}
+        # The bank: every vertex a row reads, once. Rows overlap (a sweep's planes, a tape's
+        # fan, the two sides' links share most of their vertices): the bank holds 5,587 of the
+        # template's vertices where the rows' runs hold 20,219, so the affine body is evaluated
+        # there once per call and each row gathers its own.
         keys = [("s", section_key(ms[n])) for n in self.sections] + [("l", k) for k in self.links]
-        for key in dict.fromkeys(keys):
-            verts = plan.section_verts[key[1]] if key[0] == "s" else plan.link_verts[key[1]]
-            start[key] = int(sum(len(r) for r in runs))
-            runs.append(np.asarray(verts, np.int32))
-        biggest = max([len(r) for r in runs], default=1)
-        self.bank = np.concatenate([*runs, np.zeros(biggest, np.int32)])
+
+        def verts_of(key):
+            return np.asarray(plan.section_verts[key[1]] if key[0] == "s" else plan.link_verts[key[1]], np.int64)
+
+        used = [verts_of(k) for k in dict.fromkeys(keys)]
+        self.bank = np.unique(np.concatenate(used)).astype(np.int32) if used else np.zeros(1, np.int32)
 
         def loops(rows: list, key_of, edges_of, tag_of) -> list[_Loop]:
             keys = [key_of(r) for r in rows]
@@ -145,11 +147,11 @@ class Loops:
                 slots = [plan.crossing_slots(k[1]) for k in ks]
                 firsts = [s[0] for s in slots if s[0] is not None]
                 nbrs = [plan.section_neighbours.get(k[1]) if k[0] == "s" else None for k in ks]
-                runs_g = [plan.section_verts[k[1]] if k[0] == "s" else plan.link_verts[k[1]] for k in ks]
+                runs_g = [np.searchsorted(self.bank, verts_of(k)).astype(np.int32) for k in ks]
                 out.append(
                     _Loop(
                         rows=tuple(g),
-                        start=np.asarray([start[k] for k in ks], np.int32),
+                        index=_pad(runs_g, 0),
                         size=max(len(r) for r in runs_g),
                         edges=_pad([edges_of(k[1]) for k in ks], 0),
                         neighbours=None if nbrs[0] is None else _pad(nbrs, -1),  # type: ignore[arg-type]
@@ -228,8 +230,9 @@ class Loops:
         """(values, Jacobian) of :attr:`names` at ``x``: (N,) and (N, n_x), zero where not
         ``active`` ((N,) booleans; ``None``: all).
 
-        ``bank_rows`` (n_x, NB, 3) and ``bank_offset`` (NB, 3) are the affine body at
-        :attr:`bank`, ``place_rows`` and ``place_offset`` at :attr:`place`.
+        ``bank_rows`` (NB, 3, n_x) and ``bank_offset`` (NB, 3) are the affine body at
+        :attr:`bank` (vertex-major: a vertex's rows are contiguous, for :func:`_pulled_back`),
+        ``place_rows`` (n_x, NP, 3) and ``place_offset`` (NP, 3) at :attr:`place`.
         """
         n_x = x.shape[0]
         if not self.names:
@@ -237,23 +240,31 @@ class Loops:
         on = {n: (True if active is None else active[i]) for i, n in enumerate(self.names)}
 
         # Each item and its Jacobian ∂p/∂x = (∂p/∂P)·rows (forward mode, one tangent per
-        # unknown), computed only where a measurement that uses it is active.
+        # unknown), the sections' planes under one ``lax.cond`` and the tapes' ends under
+        # another, each computed only where a measurement that uses it is active. (A cond per
+        # item, 53 of them for the table, cost more to run than the items it skipped.)
         p_at = place_offset + jnp.tensordot(x, place_rows, axes=1)
         placed, jac = {}, {}
-        for key, fn, used_by in self._items():
+        groups: dict[bool, list] = {}
+        for item in self._items():
+            groups.setdefault(item[0].startswith("plane/"), []).append(item)
+        for items in groups.values():
 
-            def linearised(fn=fn):
-                value = fn(p_at)
-                tangents = jax.vmap(lambda t: jax.jvp(fn, (p_at,), (t,))[1])(place_rows)
-                return value, jnp.moveaxis(tangents, 0, -1)
+            def linearised(items=items):
+                def all_of(p):
+                    return [fn(p) for _, fn, _ in items]
+
+                tangents = jax.vmap(lambda t: jax.jvp(all_of, (p_at,), (t,))[1])(place_rows)
+                return all_of(p_at), [jnp.moveaxis(t, 0, -1) for t in tangents]
 
             if active is None:
-                placed[key], jac[key] = linearised()
+                values, tangents = linearised()
             else:
-                shape = jax.eval_shape(fn, p_at)
-                zero = (jnp.zeros(shape.shape, x.dtype), jnp.zeros((*shape.shape, n_x), x.dtype))
-                used = jnp.any(jnp.stack([jnp.asarray(on[u], bool) for u in used_by]))
-                placed[key], jac[key] = jax.lax.cond(used, linearised, lambda zero=zero: zero)
+                zero = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(linearised))
+                used = jnp.any(jnp.stack([jnp.asarray(on[u], bool) for _, _, users in items for u in users]))
+                values, tangents = jax.lax.cond(used, linearised, lambda zero=zero: zero)
+            for (key, _, _), value, tangent in zip(items, values, tangents, strict=True):
+                placed[key], jac[key] = value, tangent
         if self.links:
             placed["ends"] = jnp.concatenate([placed[f"ends/{i}"] for i in range(len(self._fans))])
             jac["ends"] = jnp.concatenate([jac[f"ends/{i}"] for i in range(len(self._fans))])
@@ -274,11 +285,20 @@ class Loops:
             count = jnp.sum(row_on.astype(jnp.int32))
             return jax.lax.fori_loop(0, count, lambda i, c: body(order[i], c), init)
 
+        # The body at the bank, once: skipped where no row is active (a fit to heights alone).
+        def body_at_bank():
+            return bank_offset + bank_rows @ x
+
+        if active is None:
+            v_bank = body_at_bank()
+        else:
+            any_on = jnp.any(jnp.stack([jnp.asarray(on[n], bool) for n in self.names]))
+            v_bank = jax.lax.cond(any_on, body_at_bank, lambda: jnp.zeros_like(bank_offset))
+
         def gathered(loop: _Loop, j):
-            s = jnp.asarray(loop.start)[j]
-            rows = jax.lax.dynamic_slice_in_dim(bank_rows, s, loop.size, axis=1)
-            offset = jax.lax.dynamic_slice_in_dim(bank_offset, s, loop.size, axis=0)
-            return rows, offset + jnp.tensordot(x, rows, axes=1)
+            """Row ``j``'s vertices in the bank, and the body there."""
+            index = jnp.asarray(loop.index)[j]
+            return index, v_bank[index]
 
         # The planes an extremum girth picks from: values only (the pick is not differentiated).
         walked = {}
@@ -309,9 +329,9 @@ class Loops:
 
             def body(j, carry):
                 vals, grads = carry
-                rows, v = gathered(loop, j)
+                index, v = gathered(loop, j)
                 val, (gv, gp) = jax.value_and_grad(lambda v, q: cut(loop, j, v, q), argnums=(0, 1))(v, p[j])
-                g = jnp.tensordot(rows, gv, axes=([1, 2], [0, 1])) + jnp.tensordot(gp, dp[j], axes=([0, 1], [0, 1]))
+                g = _pulled_back(gv, bank_rows, index) + jnp.tensordot(gp, dp[j], axes=([0, 1], [0, 1]))
                 return vals.at[j].set(val), grads.at[j].set(g)
 
             g = len(loop.rows)
@@ -362,3 +382,33 @@ class Loops:
             vals = jnp.where(active, vals, 0.0)
             grads = jnp.where(active[:, None], grads, 0.0)
         return vals, grads
+
+
+SUPPORT = 2 * (N_DIRECTIONS + 8)
+"""The most vertices a row's gradient is nonzero at: a section's derivatives are those of the K
+hull vertices and 8 axis candidates its walk found (:func:`springjax.sections._extents`), a
+tape's of K points, each the crossing of an edge of two vertices."""
+
+
+def _pulled_back(gv, bank_rows, index):
+    """∂m/∂x = Σ_i (∂m/∂v_i)·S_i over the row's vertices i, S_i = ``bank_rows[index[i]]`` (3, n_x).
+
+    Only the vertices of nonzero gradient contribute, at most :data:`SUPPORT` of them (the ends
+    of the crossing edges the hull walk found); their rows are gathered and contracted instead
+    of all the row's vertices' rows (n_x × 3 values each, mostly multiplied by zero). Should a
+    row have more, all its vertices are taken.
+    """
+    nonzero = jnp.any(gv != 0, axis=1)
+    count = jnp.sum(nonzero)
+    if gv.shape[0] <= SUPPORT:
+        return jnp.einsum("sc,scx->x", gv, bank_rows[index])
+
+    def sparse():
+        at = _first_crossings(nonzero, SUPPORT)
+        weight = jnp.where((jnp.arange(SUPPORT) < count)[:, None], gv[at], 0.0)
+        return jnp.einsum("sc,scx->x", weight, bank_rows[index[at]])
+
+    def dense():
+        return jnp.einsum("sc,scx->x", gv, bank_rows[index])
+
+    return jax.lax.cond(count <= SUPPORT, sparse, dense)

@@ -146,7 +146,8 @@ def _section_class(k: _Class, v, placed: list[tuple], pick: bool = False):
             def one(s, e, cr, o, n, r, nb):
                 return _extents(s, e, cr, o, n, r, N_DIRECTIONS, slots, nb)
 
-        return jax.vmap(one)(sub, k.edges, crossing, origin, normal, reference, k.neighbours)
+        nbrs = None if k.neighbours is None else jnp.asarray(k.neighbours)
+        return jax.vmap(one)(sub, jnp.asarray(k.edges), crossing, origin, normal, reference, nbrs)
 
     out = _fewer_slots_first(at, counts, k.first, k.most, k.edges.shape[1])
     return overflow_nan(out, counts, k.most), counts
@@ -160,7 +161,10 @@ def _link_class(k: _Class, v, ends: list[tuple], offsets: tuple[float, ...]):
     counts = placed[-1]
 
     def at(slots):
-        return (jax.vmap(lambda s, e, p: _arc(s, e, p, N_DIRECTIONS, slots))(sub, k.edges, placed),)
+        def one(s, e, a, b, g, p):
+            return _arc(s, e, a, b, g, offsets, p, N_DIRECTIONS, slots)
+
+        return (jax.vmap(one)(sub, jnp.asarray(k.edges), start, end, bulge, placed),)
 
     out = _fewer_slots_first(at, counts, k.first, k.most, k.edges.shape[1])
     return overflow_nan(out, jnp.max(counts, axis=1), k.most)[0]

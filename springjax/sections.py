@@ -17,7 +17,9 @@ the perimeter is the length of that closed chain,
 
 with K = 64: a hull vertex whose exterior angle is under 5.6° can be stepped over, which
 shortens P by a fraction of a millimetre (``benchmarks/measurements.py`` compares every girth
-with an exact hull). Gradients flow through the crossing points that span the hull.
+with an exact hull). Gradients flow through the crossing points that span the hull: a custom
+JVP differentiates P as a function of the few crossing edges the walk found (their ends'
+positions and the plane), so a reverse pass reads those edges' vertices, not every candidate.
 """
 
 import functools
@@ -57,7 +59,7 @@ def section_extents(
         origin: (3,) a point of the plane; normal: (3,) its normal (any length).
         reference: (3,) direction of the in-plane axis e₁ (breadth is measured along e₁, depth
             along e₂ = n × e₁); projected onto the plane and normalised.
-        n_directions: K, the directions that find the hull's vertices (see ``_hull_perimeter``).
+        n_directions: K, the directions that find the hull's vertices (see ``_chain_extents``).
         max_crossings: the most crossing edges handled; more give NaN.
         expected_crossings: if given, a smaller number of crossing slots tried first (the
             cost is K × slots); a section with more crossings falls back to ``max_crossings``
@@ -104,14 +106,89 @@ def overflow_nan(values, counts, max_crossings):
 
 
 def _extents(vertices, edges, crossing, origin, normal, reference, n_directions, slots, neighbours=None):
-    """(perimeter, breadth, depth) of the section in ``slots`` crossing slots (no overflow test)."""
-    q, crosses, valid = _section_points(vertices, edges, crossing, origin, normal, reference, slots, neighbours)
-    perimeter = jnp.where(valid, _hull_perimeter(q, crosses, n_directions), 0.0)
-    # Breadth and depth: the support function in the 4 axis directions. Mirrored points
-    # tie there; the derivative of the max is then their average (what a central
-    # difference measures), which autodiff of the max gives.
-    u_axes = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], dtype=q.dtype)
-    axes = jnp.where(valid, jnp.max(_projections(q, crosses, u_axes), axis=1), 0.0)
+    """(perimeter, breadth, depth) of the section in ``slots`` crossing slots (no overflow test).
+
+    The values come from walking the crossing points' hull; the derivatives (a custom JVP,
+    :func:`_extents_tangent`) from :func:`_chain_extents` of the crossing edges the walk found
+    (:func:`_section_chain`), which reads only those edges' ends: a reverse pass then touches
+    2·(K + 8) vertices instead of every candidate edge, crossing slot and vertex."""
+    nb = None if neighbours is None else jnp.asarray(neighbours)
+    return _walked_extents(vertices, jnp.asarray(edges), crossing, origin, normal, reference, nb, n_directions, slots)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(7, 8))
+def _walked_extents(vertices, edges, crossing, origin, normal, reference, neighbours, n_directions, slots):
+    q, crosses, valid, _ = _section_points(vertices, edges, crossing, origin, normal, reference, slots, neighbours)
+    chain = _hull_chain(q, crosses, _directions(n_directions, q.dtype))
+    perimeter = jnp.where(valid, _chain_length(jnp.concatenate([chain, chain[:1]])), 0.0)
+    axes = jnp.where(valid, jnp.max(_projections(q, crosses, jnp.asarray(_AXES, q.dtype)), axis=1), 0.0)
+    return perimeter, axes[0] + axes[2], axes[1] + axes[3]
+
+
+@_walked_extents.defjvp
+def _extents_tangent(n_directions, slots, primals, tangents):
+    """The JVP of :func:`_walked_extents`: that of :func:`_chain_extents` on the edges
+    :func:`_section_chain` picks (the same values, and the exact derivative wherever the hull's
+    vertex set is locally fixed). ``crossing``'s tangents are not read: the chain recomputes the
+    crossings from the body and the plane."""
+    vertices, edges, crossing, origin, normal, reference, neighbours = primals
+    dv, _, _, d_origin, d_normal, d_reference, _ = tangents
+    index, valid = _section_chain(vertices, edges, crossing, origin, normal, reference, n_directions, slots, neighbours)
+    ends = jnp.asarray(edges)[index]
+
+    def chain(v, o, n, r):
+        return _chain_extents(v[ends[:, 0]], v[ends[:, 1]], o, n, r, valid, n_directions)
+
+    return jax.jvp(chain, (vertices, origin, normal, reference), (dv, d_origin, d_normal, d_reference))
+
+
+# The support function's 4 axis directions in the plane: +e₁, +e₂, −e₁, −e₂.
+_AXES = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))
+
+
+def _section_chain(vertices, edges, crossing, origin, normal, reference, n_directions, slots, neighbours=None):
+    """Which crossing edges a section's measures read: ``(index, valid)``.
+
+    ``index`` (K + 8,) holds candidate edges: the hull vertex of each of the K directions, in
+    order (:func:`_hull_index`), then for each axis direction of :data:`_AXES` the two crossings
+    of largest projection (mirrored points tie there, and the derivative of the support
+    function is then their average, what a central difference measures). ``valid``: at least
+    two crossings. No derivative: the measures are :func:`_chain_extents` of these edges, whose
+    derivative is the exact one wherever the hull's vertex set is locally fixed.
+    """
+    v, cr, o, nrm, ref = jax.lax.stop_gradient((vertices, crossing, origin, normal, reference))
+    q, crosses, valid, keep = _section_points(v, edges, cr, o, nrm, ref, slots, neighbours)
+    i = _hull_index(q, crosses, _directions(n_directions, q.dtype))
+    p = _projections(q, crosses, jnp.asarray(_AXES, q.dtype))  # (4, S)
+    first = jnp.argmax(p, axis=1).astype(jnp.int32)
+    taken = jnp.arange(p.shape[1], dtype=jnp.int32) == first[:, None]
+    second = jnp.argmax(jnp.where(taken, -jnp.inf, p), axis=1).astype(jnp.int32)
+    return keep[jnp.concatenate([i, jnp.stack([first, second], axis=1).reshape(-1)])], valid
+
+
+def _chain_extents(a, b, origin, normal, reference, valid, n_directions=N_DIRECTIONS):
+    """(perimeter, breadth, depth) of a section from the crossing edges (a, b) that
+    :func:`_section_chain` picked: the first K its hull's vertices in order, the last 8 the
+    axis directions' candidates.
+
+    The perimeter is the length of the closed chain of hull vertices,
+    P = Σ_k ‖x_{i(k+1)} − x_{i(k)}‖ (repeats add 0). A hull vertex whose exterior angle α is
+    under the step 2π/K can be stepped over; the chord then replaces two edges of lengths a, b,
+    shorter by about ab·α²/(2(a + b)): 0.02 mm for 1-cm edges at K = 64. Breadth and depth
+    are the support function h(u) = max ⟨x − p₀, u⟩ in the axis directions, h(e₁) + h(−e₁) and
+    h(e₂) + h(−e₂). (Cauchy's formula P = ∫ h(θ) dθ with the same K samples errs by O(P/K²)
+    and needed four times the directions for the same accuracy.) With the edges fixed this is
+    smooth in the body and the plane: its derivative is the section's wherever the hull's
+    vertex set is locally fixed, and a fit can evaluate it cheaply near the body the edges
+    were picked on (:mod:`springjax.fit_rows`).
+    """
+    n, e1, e2 = _plane_frame(normal, reference)
+    da, db = (a - origin) @ n, (b - origin) @ n
+    q = _plane_coordinates(a, b, da, db, da != db, origin, e1, e2)
+    chain = q[:n_directions]
+    perimeter = jnp.where(valid, _chain_length(jnp.concatenate([chain, chain[:1]])), 0.0)
+    pairs = q[n_directions:].reshape(4, 2, 2)
+    axes = jnp.where(valid, jnp.max(jnp.sum(pairs * jnp.asarray(_AXES, q.dtype)[:, None, :], axis=-1), axis=1), 0.0)
     return perimeter, axes[0] + axes[2], axes[1] + axes[3]
 
 
@@ -165,17 +242,14 @@ def _every_batched(axis_size, in_batched, flags):
 def _section_points(vertices, edges, crossing, origin, normal, reference, slots, neighbours=None):
     """In-plane points of the ``crossing`` (:func:`_crossings`) of the candidate ``edges``.
 
-    Returns ``(q, crosses, valid)``: (slots, 2) coordinates along e₁, e₂ (``slots`` of the
-    crossing edges: more crossings lose points), which slots hold a crossing that counts
-    (with ``neighbours``, those of the longest piece: :func:`_longest_piece`), and whether
-    there are at least two.
+    Returns ``(q, crosses, valid, keep)``: (slots, 2) coordinates along e₁, e₂ (``slots`` of
+    the crossing edges: more crossings lose points), which slots hold a crossing that counts
+    (with ``neighbours``, those of the longest piece: :func:`_longest_piece`), whether there
+    are at least two, and (slots,) each slot's candidate edge.
     """
     da, db, crosses, n_cross = crossing
     n_edges = len(edges)
-    n = normal / jnp.linalg.norm(normal)
-    e1 = reference - jnp.dot(reference, n) * n
-    e1 = e1 / jnp.linalg.norm(e1)
-    e2 = jnp.cross(n, e1)
+    _, e1, e2 = _plane_frame(normal, reference)
     keep = jnp.arange(n_edges, dtype=jnp.int32)
     if n_edges > slots:
         # Only crossing edges matter, ~40-170 of the 400-12,000 candidates (measured over 400
@@ -184,15 +258,29 @@ def _section_points(vertices, edges, crossing, origin, normal, reference, slots,
         da, db = da[keep], db[keep]
         crosses = jnp.arange(slots) < n_cross  # slot s holds the (s+1)-th crossing edge
     ends = jnp.asarray(edges)[keep]
-    a, b = vertices[ends[:, 0]], vertices[ends[:, 1]]
-    denom = jnp.where(crosses, da - db, 1.0)
-    t = jnp.where(crosses, da / denom, 0.5)
-    p = a + t[:, None] * (b - a) - origin
-    q = jnp.stack([p @ e1, p @ e2], axis=1)
+    q = _plane_coordinates(vertices[ends[:, 0]], vertices[ends[:, 1]], da, db, crosses, origin, e1, e2)
     if neighbours is not None:
         crosses = _longest_piece(q, crosses, keep, neighbours)
         n_cross = jnp.sum(crosses)
-    return q, crosses, n_cross >= 2
+    return q, crosses, n_cross >= 2, keep
+
+
+def _plane_frame(normal, reference):
+    """The plane's unit normal n and in-plane axes e₁ (``reference`` projected), e₂ = n × e₁."""
+    n = normal / jnp.linalg.norm(normal)
+    e1 = reference - jnp.dot(reference, n) * n
+    e1 = e1 / jnp.linalg.norm(e1)
+    return n, e1, jnp.cross(n, e1)
+
+
+def _plane_coordinates(a, b, da, db, crosses, origin, e1, e2):
+    """(N, 2) in-plane coordinates of the crossings x = a + t (b − a), t = d_a / (d_a − d_b),
+    of edges (a, b) whose ends lie d_a, d_b from the plane (the edge's midpoint where not
+    ``crosses``)."""
+    denom = jnp.where(crosses, da - db, 1.0)
+    t = jnp.where(crosses, da / denom, 0.5)
+    p = a + t[:, None] * (b - a) - origin
+    return jnp.stack([p @ e1, p @ e2], axis=1)
 
 
 def _first_crossings(crosses: jax.Array, slots: int, block: int = 24) -> jax.Array:
@@ -273,25 +361,8 @@ def _projections(q, crosses, u):
     return jnp.where(crosses[None, :], u[:, :1] * q[:, 0] + u[:, 1:] * q[:, 1], -jnp.inf)
 
 
-def _hull_perimeter(q, crosses, n_directions):
-    """Perimeter of the convex hull of the crossing points ``q[crosses]``, by walking its vertices.
-
-    The point of largest q·u_k, for K directions u_k around the circle (at half steps), is a
-    hull vertex, and as u_k turns these vertices follow the hull in order. The perimeter is the
-    length of that closed chain, Σ_k ‖q[i_{k+1}] − q[i_k]‖ (repeats add 0). A hull vertex whose
-    exterior angle α is under the step 2π/K can be stepped over; the chord then replaces two
-    edges of lengths a, b, shorter by about ab·α²/(2(a + b)): 0.02 mm for 1-cm edges at K = 64.
-    The indices carry no derivative: the gradient is that of the chain's edge lengths, the
-    exact derivative of the hull perimeter wherever the hull's vertex set is locally fixed.
-    (Cauchy's formula P = ∫ h(θ) dθ with the same K samples errs by O(P/K²) and needed four
-    times the directions for the same accuracy.)
-    """
-    chain = _hull_chain(q, crosses, _directions(n_directions, q.dtype))
-    return _chain_length(jnp.concatenate([chain, chain[:1]]))
-
-
-def _hull_chain(q, crosses, u):
-    """The hull vertex q[i(k)] of largest q·u_k for each direction u_k (in order), no derivative in i.
+def _hull_index(q, crosses, u):
+    """The slot i(k) of the hull vertex q[i(k)] of largest q·u_k for each direction u_k (in order).
 
     One integer max per direction finds both the largest projection and the largest index
     attaining it. Each projection q·u_k is rounded to an integer number of steps B/2ᵇ, where
@@ -300,6 +371,7 @@ def _hull_chain(q, crosses, u):
     2⁻²³ B, about float32's own resolution at B. Points within a step of each other tie, and
     the larger slot wins, as it does among exactly tied values in the two-pass form (the
     largest projection, then the largest index attaining it), which needs a second pass.
+    As u_k turns, the vertices follow the hull in order. No crossing (or NaN): slot 0.
     """
     qs = jax.lax.stop_gradient(q)
     n_slots = q.shape[0]
@@ -313,8 +385,12 @@ def _hull_chain(q, crosses, u):
     slot = jnp.arange(n_slots, dtype=key_type)
     key = jnp.round(p).astype(key_type) * (1 << bits) + slot
     key = jnp.where(crosses[None, :], key, jnp.iinfo(key_type).min)
-    i = jnp.max(key, axis=1) & ((1 << bits) - 1)  # no crossing (or NaN): slot 0
-    return q[i]
+    return (jnp.max(key, axis=1) & ((1 << bits) - 1)).astype(jnp.int32)
+
+
+def _hull_chain(q, crosses, u):
+    """The hull vertex q[i(k)] of largest q·u_k for each direction u_k (:func:`_hull_index`)."""
+    return q[_hull_index(q, crosses, u)]
 
 
 def _chain_length(chain):
@@ -395,7 +471,7 @@ def hull_arc(
 
         arc = P(hull{start, end, x′_e : q′₂(x_e) > 0}) − |c|,
 
-    walked (see ``_hull_perimeter``) with the K directions spread over the bulge side only,
+    walked (see ``_chain_extents``) with the K directions spread over the bulge side only,
     θ_k = (k + ½)π/K from +ĉ to −ĉ: the chain runs from ``end`` over the tape to ``start``.
 
     ``offsets`` adds parallel planes at start + s·n (their points projected into the middle
@@ -435,7 +511,7 @@ def _hull_arc(vertices, edges, start, end, bulge, offsets, n_directions, max_cro
     counts = planes[-1]
 
     def arc(slots):
-        return _arc(vertices, edges, planes, n_directions, slots)
+        return _arc(vertices, edges, start, end, bulge, offsets, planes, n_directions, slots)
 
     out = _fewer_slots_first(arc, counts, expected_crossings, max_crossings, len(edges))
     return overflow_nan((out,), jnp.max(counts), max_crossings)[0]
@@ -451,25 +527,105 @@ def arc_planes(vertices, edges, start, end, bulge, offsets=(0.0,)):
     return chord, n, origins, crossings, jnp.stack([c[-1] for c in crossings])
 
 
-def _arc(vertices, edges, planes, n_directions, slots):
-    """The arc of :func:`hull_arc` in ``slots`` crossing slots per plane (no overflow test)."""
+def _arc(vertices, edges, start, end, bulge, offsets, planes, n_directions, slots):
+    """The arc of :func:`hull_arc` in ``slots`` crossing slots per plane (no overflow test).
+
+    The value by walking the hull; the derivatives (a custom JVP, :func:`_arc_tangent`) from
+    :func:`_chain_arc` of the points :func:`_arc_chain` picks, as :func:`_extents`."""
+    return _walked_arc(vertices, jnp.asarray(edges), start, end, bulge, planes, offsets, n_directions, slots)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7, 8))
+def _walked_arc(vertices, edges, start, end, bulge, planes, offsets, n_directions, slots):
     chord, n, origins, crossings, _ = planes
     length = jnp.linalg.norm(chord)
     e1 = chord / length
-    qs, keep = [], []
+    qs, counted = [], []
     for crossing, o in zip(crossings, origins, strict=True):
         # In-plane axes e₁ = ĉ, e₂ = n × ĉ; the offset planes' origins project onto ``start``.
-        q, crosses, _ = _section_points(vertices, edges, crossing, o, n, e1, slots)
+        q, crosses, _, _ = _section_points(vertices, edges, crossing, o, n, e1, slots)
         q, over = _between_ends(q, crosses, length)
         qs.append(q)
-        keep.append(over)
+        counted.append(over)
     a = jnp.zeros((1, 2), q.dtype)
     b = jnp.stack([length, jnp.zeros((), q.dtype)])[None]
-    points = jnp.concatenate([*qs, a, b])
-    counted = jnp.concatenate([*keep, jnp.ones(2, bool)])
     theta = (jnp.arange(n_directions, dtype=q.dtype) + 0.5) * (jnp.pi / n_directions)
-    chain = _hull_chain(points, counted, jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1))
+    u = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1)
+    chain = _hull_chain(jnp.concatenate([*qs, a, b]), jnp.concatenate([*counted, jnp.ones(2, bool)]), u)
     return _chain_length(jnp.concatenate([b, chain, a]))
+
+
+@_walked_arc.defjvp
+def _arc_tangent(offsets, n_directions, slots, primals, tangents):
+    """The JVP of :func:`_walked_arc`: that of :func:`_chain_arc` on the points :func:`_arc_chain`
+    picks (``planes``' tangents are not read: the chain recomputes them from the ends)."""
+    vertices, edges, start, end, bulge, planes = primals
+    dv, _, d_start, d_end, d_bulge, _ = tangents
+    index, offset, kind = _arc_chain(vertices, edges, planes, offsets, n_directions, slots)
+    ends = jnp.asarray(edges)[index]
+
+    def chain(v, s, e, g):
+        return _chain_arc(v[ends[:, 0]], v[ends[:, 1]], offset, kind, s, e, g)
+
+    return jax.jvp(chain, (vertices, start, end, bulge), (dv, d_start, d_end, d_bulge))
+
+
+def _arc_chain(vertices, edges, planes, offsets, n_directions, slots):
+    """Which points a tape's arc runs over: ``(index, offset, kind)``, each (K,).
+
+    For each of the K directions of the bulge side (θ_k = (k + ½)π/K, in order), the hull
+    vertex of largest projection among the planes' crossings (as :func:`_between_ends` places
+    them) and the tape's two ends: ``kind`` 0 for a crossing of candidate edge ``index`` in the
+    plane at ``offset`` (metres along n), 1 for the start, 2 for the end. No derivative (as
+    :func:`_section_chain`).
+    """
+    chord, n, origins, crossings, _ = jax.lax.stop_gradient(planes)
+    vertices = jax.lax.stop_gradient(vertices)
+    length = jnp.linalg.norm(chord)
+    e1 = chord / length
+    qs, counted, keeps = [], [], []
+    for crossing, o in zip(crossings, origins, strict=True):
+        # In-plane axes e₁ = ĉ, e₂ = n × ĉ; the offset planes' origins project onto ``start``.
+        q, crosses, _, keep = _section_points(vertices, edges, crossing, o, n, e1, slots)
+        q, over = _between_ends(q, crosses, length)
+        qs.append(q)
+        counted.append(over)
+        keeps.append(keep)
+    ends = jnp.stack([jnp.zeros((), q.dtype), jnp.zeros((), q.dtype), length, jnp.zeros((), q.dtype)]).reshape(2, 2)
+    points = jnp.concatenate([*qs, ends])
+    theta = (jnp.arange(n_directions, dtype=q.dtype) + 0.5) * (jnp.pi / n_directions)
+    u = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1)
+    i = _hull_index(points, jnp.concatenate([*counted, jnp.ones(2, bool)]), u)
+    per_plane = q.shape[0]  # the crossing slots, or every candidate edge where fewer
+    n_points = len(origins) * per_plane
+    plane = jnp.minimum(i // per_plane, len(origins) - 1)
+    index = jnp.stack(keeps)[plane, i % per_plane]
+    kind = jnp.where(i < n_points, 0, i - n_points + 1)
+    return index, jnp.asarray(offsets, q.dtype)[plane], kind
+
+
+def _chain_arc(a, b, offset, kind, start, end, bulge):
+    """A tape's arc from the points :func:`_arc_chain` picked, smooth in the body and the ends.
+
+    Crossing k is that of edge (a_k, b_k) with the plane through start + offset_k·n (n ∝ c ×
+    ``bulge``, c = end − start), in that plane's coordinates and placed as :func:`_between_ends`
+    places it; the ends are (0, 0) and (|c|, 0). The arc is the length of the chain from the
+    end over the points to the start. With the points fixed its derivative is the arc's
+    wherever the hull's vertex set is locally fixed (see :func:`_chain_extents`).
+    """
+    chord = end - start
+    n = jnp.cross(chord, bulge)
+    n = n / jnp.linalg.norm(n)
+    length = jnp.linalg.norm(chord)
+    origin = start + offset[:, None] * n
+    n, e1, e2 = _plane_frame(n, chord / length)
+    da, db = jnp.sum((a - origin) * n, axis=1), jnp.sum((b - origin) * n, axis=1)
+    q, _ = _between_ends(_plane_coordinates(a, b, da, db, da != db, origin, e1, e2), da != db, length)
+    zero = jnp.zeros((), q.dtype)
+    at_end = jnp.stack([jnp.where(kind == 2, length, zero), zero * q[:, 1]], axis=1)
+    q = jnp.where((kind == 0)[:, None], q, at_end)
+    head = jnp.stack([length, zero])[None]
+    return _chain_length(jnp.concatenate([head, q, jnp.zeros((1, 2), q.dtype)]))
 
 
 def _between_ends(q, crosses, length, xp=jnp):

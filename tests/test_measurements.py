@@ -272,13 +272,30 @@ def test_gradients_finite_and_match_differences(bodies):
     g = jax.jit(jax.grad(total))(v)
     assert bool(jnp.isfinite(g).all())
     direction = jnp.asarray(np.random.default_rng(0).normal(size=v.shape))
-    some = ("chest_circumference", "forearm_length", "weight", "stature", "hip_thickness")
+    # A girth, an extremum girth, a breadth, tapes along the skin: their derivatives are a custom
+    # JVP through the hull walk's chain. (Not a tape of parallel planes either side of the
+    # midline, such as back_waist_length: on a mirror-symmetric body the two planes' sections
+    # coincide, so the hull's points tie between them, a kink where a central difference
+    # averages the two sides' derivatives.)
+    some = (
+        "chest_circumference",
+        "hip_circumference",
+        "hip_thickness",
+        "across_back_width",
+        "neck_base_circumference",
+        "forearm_length",
+        "weight",
+        "stature",
+    )
     f = jax.jit(lambda x: jnp.stack(list(M.measure(x, some).values())))
     _, tangent = jax.jit(lambda x: jax.jvp(f, (x,), (direction,)))(v)
     eps = 1e-7
     fd = (f(v + eps * direction) - f(v - eps * direction)) / (2 * eps)
     for i, name in enumerate(some):
         assert float(tangent[i]) == pytest.approx(float(fd[i]), rel=1e-4, abs=1e-6), name
+    # Reverse mode transposes the same JVP: ⟨∇Σm, d⟩ equals Σ_m ∂m/∂v·d.
+    _, all_tangents = jax.jit(lambda x: jax.jvp(total, (x,), (direction,)))(v)
+    assert float(jnp.vdot(g, direction)) == pytest.approx(float(all_tangents), rel=1e-9)
 
 
 def test_the_landmarks_are_read_from_the_body_in_one_gather(template):
