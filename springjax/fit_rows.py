@@ -70,7 +70,7 @@ def looped(name: str) -> bool:
 
 @dataclasses.dataclass(frozen=True)
 class _Loop:
-    """One class: its rows, where each row's vertices start in the bank, and their shapes."""
+    """One class: its rows, the bank vertices each row reads, and their shapes."""
 
     rows: tuple[int, ...]  # positions in the kind's row list
     index: np.ndarray  # (G, size) each row's vertices in the bank (padded with 0)
