@@ -537,22 +537,38 @@ def _arc(vertices, edges, start, end, bulge, offsets, planes, n_directions, slot
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7, 8))
 def _walked_arc(vertices, edges, start, end, bulge, planes, offsets, n_directions, slots):
+    points, counted, _ = _arc_points(vertices, edges, planes, slots)
+    chain = _hull_chain(points, counted, _bulge_directions(n_directions, points.dtype))
+    return _chain_length(jnp.concatenate([points[-1:], chain, points[-2:-1]]))
+
+
+def _arc_points(vertices, edges, planes, slots):
+    """A tape's points in its plane's coordinates: ``(points, counted, keeps)``.
+
+    ``points`` (P·S + 2, 2): each plane's crossings as :func:`_between_ends` places them, then
+    the start (0, 0) and the end (|c|, 0); ``counted`` which of them count; ``keeps`` each
+    plane's (S,) candidate edge per slot.
+    """
     chord, n, origins, crossings, _ = planes
     length = jnp.linalg.norm(chord)
     e1 = chord / length
-    qs, counted = [], []
+    qs, counted, keeps = [], [], []
     for crossing, o in zip(crossings, origins, strict=True):
         # In-plane axes e₁ = ĉ, e₂ = n × ĉ; the offset planes' origins project onto ``start``.
-        q, crosses, _, _ = _section_points(vertices, edges, crossing, o, n, e1, slots)
+        q, crosses, _, keep = _section_points(vertices, edges, crossing, o, n, e1, slots)
         q, over = _between_ends(q, crosses, length)
         qs.append(q)
         counted.append(over)
-    a = jnp.zeros((1, 2), q.dtype)
-    b = jnp.stack([length, jnp.zeros((), q.dtype)])[None]
-    theta = (jnp.arange(n_directions, dtype=q.dtype) + 0.5) * (jnp.pi / n_directions)
-    u = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1)
-    chain = _hull_chain(jnp.concatenate([*qs, a, b]), jnp.concatenate([*counted, jnp.ones(2, bool)]), u)
-    return _chain_length(jnp.concatenate([b, chain, a]))
+        keeps.append(keep)
+    zero = jnp.zeros((), q.dtype)
+    ends = jnp.stack([zero, zero, length, zero]).reshape(2, 2)
+    return jnp.concatenate([*qs, ends]), jnp.concatenate([*counted, jnp.ones(2, bool)]), keeps
+
+
+def _bulge_directions(n_directions, dtype):
+    """K unit directions over the bulge side, θ_k = (k + ½)π/K, from +ĉ to −ĉ."""
+    theta = (jnp.arange(n_directions, dtype=dtype) + 0.5) * (jnp.pi / n_directions)
+    return jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1)
 
 
 @_walked_arc.defjvp
@@ -579,29 +595,16 @@ def _arc_chain(vertices, edges, planes, offsets, n_directions, slots):
     plane at ``offset`` (metres along n), 1 for the start, 2 for the end. No derivative (as
     :func:`_section_chain`).
     """
-    chord, n, origins, crossings, _ = jax.lax.stop_gradient(planes)
-    vertices = jax.lax.stop_gradient(vertices)
-    length = jnp.linalg.norm(chord)
-    e1 = chord / length
-    qs, counted, keeps = [], [], []
-    for crossing, o in zip(crossings, origins, strict=True):
-        # In-plane axes e₁ = ĉ, e₂ = n × ĉ; the offset planes' origins project onto ``start``.
-        q, crosses, _, keep = _section_points(vertices, edges, crossing, o, n, e1, slots)
-        q, over = _between_ends(q, crosses, length)
-        qs.append(q)
-        counted.append(over)
-        keeps.append(keep)
-    ends = jnp.stack([jnp.zeros((), q.dtype), jnp.zeros((), q.dtype), length, jnp.zeros((), q.dtype)]).reshape(2, 2)
-    points = jnp.concatenate([*qs, ends])
-    theta = (jnp.arange(n_directions, dtype=q.dtype) + 0.5) * (jnp.pi / n_directions)
-    u = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=1)
-    i = _hull_index(points, jnp.concatenate([*counted, jnp.ones(2, bool)]), u)
-    per_plane = q.shape[0]  # the crossing slots, or every candidate edge where fewer
+    planes, vertices = jax.lax.stop_gradient((planes, vertices))
+    points, counted, keeps = _arc_points(vertices, edges, planes, slots)
+    i = _hull_index(points, counted, _bulge_directions(n_directions, points.dtype))
+    origins = planes[2]
+    per_plane = keeps[0].shape[0]  # the crossing slots, or every candidate edge where fewer
     n_points = len(origins) * per_plane
     plane = jnp.minimum(i // per_plane, len(origins) - 1)
     index = jnp.stack(keeps)[plane, i % per_plane]
     kind = jnp.where(i < n_points, 0, i - n_points + 1)
-    return index, jnp.asarray(offsets, q.dtype)[plane], kind
+    return index, jnp.asarray(offsets, points.dtype)[plane], kind
 
 
 def _chain_arc(a, b, offset, kind, start, end, bulge):
