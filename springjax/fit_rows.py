@@ -46,7 +46,7 @@ from .measure_plan import (
     tape_offsets,
 )
 from .measure_table import MEASUREMENTS, resolve_names
-from .sections import N_DIRECTIONS, _first_crossings
+from .sections import N_DIRECTIONS, _every, _first_crossings
 
 __all__ = ["FIT_CLASS_COST", "Loops", "looped"]
 
@@ -396,7 +396,9 @@ def _pulled_back(gv, bank_rows, index):
     Only the vertices of nonzero gradient contribute, at most :data:`SUPPORT` of them (the ends
     of the crossing edges the hull walk found); their rows are gathered and contracted instead
     of all the row's vertices' rows (n_x × 3 values each, mostly multiplied by zero). Should a
-    row have more, all its vertices are taken.
+    row have more, all its vertices are taken. Under ``vmap`` that is one decision for the
+    batch (:func:`~springjax.sections._every`): a batched predicate would turn the ``lax.cond``
+    into a select that runs the dense product for every body.
     """
     nonzero = jnp.any(gv != 0, axis=1)
     count = jnp.sum(nonzero)
@@ -411,4 +413,4 @@ def _pulled_back(gv, bank_rows, index):
     def dense():
         return jnp.einsum("sc,scx->x", gv, bank_rows[index])
 
-    return jax.lax.cond(count <= SUPPORT, sparse, dense)
+    return jax.lax.cond(_every(count <= SUPPORT), sparse, dense)

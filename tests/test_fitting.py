@@ -11,6 +11,7 @@ import pytest
 from springjax import compile_cache
 from springjax.errors import SolveError
 from springjax.fit_problem import Evaluators, fit_data, padded_faces, solve_fn, unexplained_std, volume_form
+from springjax.fit_rows import SUPPORT, _pulled_back
 from springjax.fitting import FitLevenbergMarquardt, Fitter, _batched, fit_measurements
 from springjax.mapping import design_matrix, fit_global
 from springjax.measurements import TAPE_MEASURES, measure, restricted_evaluator
@@ -350,3 +351,23 @@ def test_a_fitter_fits_its_own_targets_only(model):
     # The same model and settings share one set of compiled programs.
     assert Fitter(model, ["waist", "stature"], uncertainty_for=()).programs is not None
     assert Fitter(model, ["stature", "waist"], uncertainty_for=()).programs is fitter.programs
+
+
+def test_pulled_back_gradient_is_the_dense_product_and_one_decision_per_batch():
+    # A row's gradient is pulled back through its nonzero vertices only, with the dense
+    # product as the fallback. Under vmap the choice must stay one lax.cond for the batch (a
+    # batched predicate would run the dense product for every body), and give the dense
+    # product's value for each body either way: all sparse, and with one body past SUPPORT.
+    rng = np.random.default_rng(11)
+    n_vert, n_bank, n_x = SUPPORT + 60, 400, 7
+    bank_rows = jnp.asarray(rng.normal(size=(n_bank, 3, n_x)))
+    index = jnp.asarray(rng.choice(n_bank, n_vert, replace=False).astype(np.int32))
+    gv = np.zeros((3, n_vert, 3))
+    for b, count in enumerate((5, SUPPORT, SUPPORT + 30)):
+        gv[b, rng.choice(n_vert, count, replace=False)] = rng.normal(size=(count, 3))
+    dense = np.einsum("bsc,scx->bx", gv, np.asarray(bank_rows)[np.asarray(index)])
+    for batch in (gv[:2], gv):
+        pulled = jax.vmap(_pulled_back, in_axes=(0, None, None))
+        got = jax.jit(pulled)(jnp.asarray(batch), bank_rows, index)
+        np.testing.assert_allclose(np.asarray(got), dense[: len(batch)], rtol=1e-12, atol=1e-12)
+        assert "cond[" in str(jax.make_jaxpr(pulled)(jnp.asarray(batch), bank_rows, index))
