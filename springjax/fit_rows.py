@@ -400,17 +400,18 @@ def _pulled_back(gv, bank_rows, index):
     batch (:func:`~springjax.sections._every`): a batched predicate would turn the ``lax.cond``
     into a select that runs the dense product for every body.
     """
+
+    def dense():
+        return jnp.einsum("sc,scx->x", gv, bank_rows[index])
+
+    if gv.shape[0] <= SUPPORT:
+        return dense()
     nonzero = jnp.any(gv != 0, axis=1)
     count = jnp.sum(nonzero)
-    if gv.shape[0] <= SUPPORT:
-        return jnp.einsum("sc,scx->x", gv, bank_rows[index])
 
     def sparse():
         at = _first_crossings(nonzero, SUPPORT)
         weight = jnp.where((jnp.arange(SUPPORT) < count)[:, None], gv[at], 0.0)
         return jnp.einsum("sc,scx->x", weight, bank_rows[index[at]])
-
-    def dense():
-        return jnp.einsum("sc,scx->x", gv, bank_rows[index])
 
     return jax.lax.cond(_every(count <= SUPPORT), sparse, dense)
