@@ -283,22 +283,47 @@ def _plane_coordinates(a, b, da, db, crosses, origin, e1, e2):
     return jnp.stack([p @ e1, p @ e2], axis=1)
 
 
-def _first_crossings(crosses: jax.Array, slots: int, block: int = 24) -> jax.Array:
+def _first_crossings(crosses: jax.Array, slots: int) -> jax.Array:
     """The indices of the first ``slots`` crossing edges, in order (the last edge's where fewer cross).
 
-    Each crossing edge's rank among the crossing edges goes to that slot. The ranks are a
-    prefix count by blocks, two small triangular matrix products: XLA's cumulative sum on a
-    CPU is a reduce-window, and ``lax.top_k`` of the crossing flags a partial sort per
-    plane, both slower. Counts are integers below 2²⁴, so exact in float32 at full precision.
+    The flags are packed into 32-bit words w_b (edges 32b … 32b + 31), whose crossings c_b =
+    popcount(w_b) have the exclusive prefix count C_b = Σ_{b' < b} c_b' (one small triangular
+    matrix product; counts below 2²⁴ are exact in float32). Slot s holds the (s + 1)-th
+    crossing edge, which lies in the word b(s) = max{b : c_b > 0, C_b ≤ s} as its
+    r = s − C_b(s)-th set bit (from 0):
+
+        index(s) = 32·b(s) + max{p < 32 : popcount(w_b(s) ∧ (2ᵖ − 1)) ≤ r},
+
+    b(s) a running maximum over the slots of each non-empty word's index placed at slot C_b (a
+    scatter of one value per word, ⌈log₂ slots⌉ shifted maxima), and the bit position a binary
+    search of five masked popcounts. The scatter of one value per crossing edge this replaces
+    touched every candidate edge (E of them, 32 times as many as words), the most expensive
+    step of a section on a CPU.
     """
     n = crosses.shape[0]
-    x = jnp.pad(crosses.astype(jnp.float32), (0, -n % block)).reshape(-1, block)
-    full = jax.lax.Precision.HIGHEST
-    within = jnp.matmul(x, jnp.triu(jnp.ones((block, block), jnp.float32)), precision=full)
-    before = jnp.matmul(within[:, -1], jnp.triu(jnp.ones((len(x), len(x)), jnp.float32), 1), precision=full)
-    rank = (within + before[:, None]).reshape(-1)[:n].astype(jnp.int32) - 1
-    index = jnp.arange(n, dtype=jnp.int32)
-    return jnp.full((slots,), n - 1, jnp.int32).at[jnp.where(crosses, rank, slots)].set(index, mode="drop")
+    n_words = -(-n // 32)
+    bits = jnp.pad(crosses, (0, 32 * n_words - n)).reshape(n_words, 32).astype(jnp.uint32)
+    word = jnp.sum(bits << np.arange(32, dtype=np.uint32), axis=1, dtype=jnp.uint32)
+    count = jax.lax.population_count(word).astype(jnp.float32)
+    before = jnp.matmul(
+        count, np.triu(np.ones((n_words, n_words), np.float32), 1), precision=jax.lax.Precision.HIGHEST
+    ).astype(jnp.int32)
+    start = jnp.full((slots,), -1, jnp.int32)
+    start = start.at[jnp.where(count > 0, before, slots)].set(jnp.arange(n_words, dtype=jnp.int32), mode="drop")
+    shift = 1
+    while shift < slots:
+        start = jnp.maximum(start, jnp.pad(start[:-shift], (shift, 0), constant_values=-1))
+        shift *= 2
+    b = jnp.maximum(start, 0)
+    rank = (jnp.arange(slots, dtype=jnp.int32) - before[b]).astype(jnp.uint32)
+    w = word[b]
+    pos = jnp.zeros((slots,), jnp.uint32)
+    for step in (16, 8, 4, 2, 1):
+        trial = pos + step
+        pos = jnp.where(jax.lax.population_count(w & ((jnp.uint32(1) << trial) - 1)) <= rank, trial, pos)
+    total = jnp.sum(count).astype(jnp.int32)
+    filled = (start >= 0) & (jnp.arange(slots, dtype=jnp.int32) < total)
+    return jnp.where(filled, jnp.minimum(32 * b + pos.astype(jnp.int32), n - 1), n - 1)
 
 
 def _longest_piece(q, crosses, keep, neighbours):

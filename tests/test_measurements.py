@@ -88,11 +88,14 @@ def test_a_batch_takes_the_fast_slots_unless_one_of_its_bodies_needs_more():
 
 
 def test_first_crossings_are_the_crossing_edges_in_order():
-    # The compaction of the crossing flags (a blocked prefix count) keeps the first `slots`
-    # crossing edges in order, for any count: none, a few, exactly as many as slots, more,
-    # and across block boundaries (candidate counts not a multiple of the block).
+    # The compaction of the crossing flags (32-bit words, their prefix count and a bit search
+    # within a word) keeps the first `slots` crossing edges in order, for any count: none, a
+    # few, exactly as many as slots, more; across word boundaries (candidate counts not a
+    # multiple of 32, and exactly one), full words, and more slots than candidates.
     rng = np.random.default_rng(3)
-    for n, slots, p in ((1000, 64, 0.0), (1000, 64, 0.03), (97, 16, 0.5), (2021, 192, 0.2), (48, 48, 1.0)):
+    cases = ((1000, 64, 0.0), (1000, 64, 0.03), (97, 16, 0.5), (2021, 192, 0.2), (48, 48, 1.0))
+    cases += ((64, 40, 0.9), (32, 32, 1.0), (33, 1, 1.0), (5, 12, 0.6), (6934, 272, 0.04))
+    for n, slots, p in cases:
         crosses = rng.random(n) < p
         got = np.asarray(S._first_crossings(jnp.asarray(crosses), slots))
         want = np.flatnonzero(crosses)[:slots]
