@@ -296,9 +296,8 @@ def _first_crossings(crosses: jax.Array, slots: int) -> jax.Array:
 
     b(s) a running maximum over the slots of each non-empty word's index placed at slot C_b (a
     scatter of one value per word, ⌈log₂ slots⌉ shifted maxima), and the bit position a binary
-    search of five masked popcounts. The scatter of one value per crossing edge this replaces
-    touched every candidate edge (E of them, 32 times as many as words), the most expensive
-    step of a section on a CPU.
+    search of five masked popcounts. A scatter of each crossing edge to its rank would write
+    one value per candidate edge, 32 times as many as there are words.
     """
     n = crosses.shape[0]
     n_words = -(-n // 32)
