@@ -320,9 +320,10 @@ def _first_crossings(crosses: jax.Array, slots: int) -> jax.Array:
     for step in (16, 8, 4, 2, 1):
         trial = pos + step
         pos = jnp.where(jax.lax.population_count(w & ((jnp.uint32(1) << trial) - 1)) <= rank, trial, pos)
-    total = jnp.sum(count).astype(jnp.int32)
-    filled = (start >= 0) & (jnp.arange(slots, dtype=jnp.int32) < total)
-    return jnp.where(filled, jnp.minimum(32 * b + pos.astype(jnp.int32), n - 1), n - 1)
+    # A slot s below the number of crossings holds one (its word starts at or before s); the
+    # slots past them (no word, or a rank past their word's bits) take the last edge.
+    filled = jnp.arange(slots, dtype=jnp.int32) < jnp.sum(count).astype(jnp.int32)
+    return jnp.where(filled, 32 * b + pos.astype(jnp.int32), n - 1)
 
 
 def _longest_piece(q, crosses, keep, neighbours):
