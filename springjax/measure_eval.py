@@ -259,29 +259,9 @@ def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array],
                 ends += link_ends(jnp, m, link, {n: at[n] for n in m.landmarks}, normal_of, [key])
             arc = _link_class(k, v, ends, tape_offsets(by_link[k.rows[0]][0]))
             arcs.update({key: arc[j] for j, key in enumerate(k.rows)})
-        # A section or arc that overflowed its slots is NaN. It enters the measurements as 0 and
-        # makes those that read it NaN at the end (a select): a NaN inside their arithmetic (a
-        # taut fan's blend weights) would make the reverse pass NaN for every measurement that
-        # shares a vertex with it, through the partials that multiply a zero cotangent (0 × NaN).
-        cut = {key: jnp.isnan(x[0]) for key, x in sections.items()}
-        laid = {key: jnp.isnan(a) for key, a in arcs.items()}
-        sections = {key: tuple(jnp.where(cut[key], 0.0, y) for y in x) for key, x in sections.items()}
-        arcs = {key: jnp.where(laid[key], 0.0, a) for key, a in arcs.items()}
-        out = []
-        for m in ms:
-            value = _evaluate_one(v, at, m, c, density, floor, sections, arcs)
-            broken = [cut[section_key(m)]] if m.section_like else []
-            if m.kind == "surface":
-                broken += [laid[k] for link in links(m) for k in link_rows(m, link)]
-            out.append(jnp.where(_any(broken), jnp.nan, value) if broken else value)
-        return jnp.stack(out)
+        return jnp.stack([_evaluate_one(v, at, m, c, density, floor, sections, arcs) for m in ms])
 
     return one
-
-
-def _any(flags: list) -> jax.Array:
-    """Whether any of ``flags`` (scalar booleans) is set."""
-    return flags[0] if len(flags) == 1 else jnp.any(jnp.stack(flags))
 
 
 def _evaluate_one(v, at: dict, m: Measurement, c: Plan, density, floor, sections: dict, arcs: dict):
