@@ -273,7 +273,7 @@ def _evaluate_one(v, at: dict, m: Measurement, c: Plan, density, floor, sections
         return {"circumference": per, "breadth": breadth, "depth": depth}[m.kind]
     pts = [at[n] for n in m.landmarks]
     if m.kind == "surface":
-        total = sum(shortest(jnp, [arcs[k] for k in link_rows(m, link)]) for link in links(m))
+        total = sum(_taut(*[arcs[k] for k in link_rows(m, link)]) for link in links(m))
         return total + (pts[-1][1] - floor if m.to_floor else 0.0)
     if m.kind == "height":
         if m.plane is not None:
@@ -283,6 +283,28 @@ def _evaluate_one(v, at: dict, m: Measurement, c: Plan, density, floor, sections
         pts = [p * jnp.asarray([1.0, 0.0, 1.0], dtype=p.dtype) for p in pts]
     steps = [jnp.linalg.norm(pts[i + 1] - pts[i]) for i in range(len(pts) - 1)]
     return sum(steps[:-1]) + m.last_fraction * steps[-1]
+
+
+@jax.custom_jvp
+def _taut(*arcs):
+    """A link's arc from its fan's arcs: :func:`~springjax.measure_plan.shortest`, whose
+    derivative is zero where an arc is NaN (its plane crossed more edges than its slots).
+
+    The blend's weights are read from the arcs, so a NaN arc makes its partials NaN, and a
+    reverse pass multiplies them by the cotangent even where that is zero (0 × NaN): every
+    measurement's gradient that shares a vertex with the fan turned NaN, not only this
+    measurement's. Its value stays NaN; its derivative is the blend's at the arcs with the NaN
+    ones set to 0, masked to zero.
+    """
+    return shortest(jnp, list(arcs))
+
+
+@_taut.defjvp
+def _taut_tangent(primals, tangents):
+    undefined = jnp.any(jnp.isnan(jnp.stack(primals)))
+    finite = [jnp.where(jnp.isnan(a), 0.0, a) for a in primals]
+    _, tangent = jax.jvp(lambda *a: shortest(jnp, list(a)), tuple(finite), tuple(tangents))
+    return shortest(jnp, list(primals)), jnp.where(undefined, 0.0, tangent)
 
 
 def _six_volume(v, quads: np.ndarray, faces: np.ndarray):

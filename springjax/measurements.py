@@ -262,7 +262,10 @@ class Measurer:
 
         It is jitted with ``inline=True``: called on concrete arrays it runs as one compiled
         program (not op by op); under a caller's ``jit``, ``vmap`` or ``grad`` it is traced into
-        the caller's program as if it were not jitted."""
+        the caller's program as if it were not jitted.
+
+        A measurement it cannot take is NaN; the other measurements' values and gradients are
+        unaffected."""
         if mode not in self._ones:
             self._ones[mode] = jax.jit(evaluator(self.names, _plan(self.template).with_mode(mode)), inline=True)
         return self._ones[mode]

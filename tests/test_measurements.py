@@ -301,6 +301,26 @@ def test_gradients_finite_and_match_differences(bodies):
     assert float(jnp.vdot(g, direction)) == pytest.approx(float(all_tangents), rel=1e-9)
 
 
+def test_an_overflowed_section_leaves_the_other_gradients_finite(template):
+    # The fast evaluator on a crumpled body (2 cm of noise) whose chest plane and tape planes cross
+    # more edges than their fast slots: those measurements are NaN. The others' gradients are the
+    # wide evaluator's, not NaN: an overflowed arc inside a taut fan's blend once made the reverse
+    # pass NaN at 27 coordinates for every measurement (a zero cotangent times NaN partials).
+    names = ["cervicale_to_wrist_length", "chest_circumference", "hip_circumference", "stature"]
+    measurer = M.Measurer(template, names)
+    fast, wide = measurer.one("fast"), measurer.one("wide")
+    t = np.asarray(template.vertices, np.float64)
+    crumpled = jnp.asarray(t + np.random.default_rng(0).normal(size=t.shape) * 0.02)
+    got, want = np.asarray(fast(crumpled, 1000.0)), np.asarray(wide(crumpled, 1000.0))
+    assert np.isnan(got[:2]).all() and not np.isnan(want).any()
+    np.testing.assert_array_equal(got[2:], want[2:])
+    jac_fast = np.asarray(jax.jit(jax.jacrev(fast))(crumpled, 1000.0))
+    jac_wide = np.asarray(jax.jit(jax.jacrev(wide))(crumpled, 1000.0))
+    np.testing.assert_allclose(jac_fast[2:], jac_wide[2:], rtol=1e-12, atol=1e-15)  # two programs' rounding
+    assert np.abs(jac_fast[2]).sum() > 0
+    assert np.isfinite(jac_fast[:2]).all()  # the undefined ones' too (their NaN parts add 0)
+
+
 def test_the_landmarks_are_read_from_the_body_in_one_gather(template):
     # Under reverse mode each read of the body becomes a scatter-add into zeros the size of the
     # body: the heights and lengths read each landmark where they used it, one slice each, and
