@@ -638,6 +638,15 @@ def default_model_name(n: int = 3000, seed: int = 0) -> str:
     return f"model-default-n{n}-s{seed}-{mix}-v{MODEL_FORMAT_VERSION}.npz"
 
 
+def _build_default(n: int, seed: int, on_progress: Callable[[str], None] | None = None) -> SpringModel:
+    """The default model's training, in float32 whatever the caller's ``jax_enable_x64``: the
+    cached file is then the same to the bit whichever process builds it first (a float64
+    process, such as ``benchmarks/measurements.py``, trained a model whose local mapping differed
+    by up to 0.02 from a float32 process's, and fits on it by a body or two in 200)."""
+    with jax.enable_x64(False):
+        return SpringModel.train(sample_training_population(n, seed=seed), on_progress=on_progress)
+
+
 def load_default_model(
     *, n: int = 3000, seed: int = 0, on_progress: Callable[[str], None] | None = None
 ) -> SpringModel:
@@ -663,9 +672,7 @@ def load_default_model(
             pass  # damaged or stale: rebuild below
     say = on_progress or (lambda msg: None)
     say(f"sampling the default model's bodies ({n}, seed {seed}, {HEAVIER_SHARE:.0%} of them heavier)")
-    pop = sample_training_population(n, seed=seed)
-    model = SpringModel.train(pop, on_progress=on_progress)
-    del pop
+    model = _build_default(n, seed, on_progress)
     model.save(path)
     for hook in AFTER_BUILD:
         hook(model, say)

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from springjax import mapping
+from springjax import model as model_module
 from springjax.model import ModelError, SpringModel
-from springjax.population import sample_population
+from springjax.population import sample_population, sample_training_population
 
 
 @pytest.fixture(scope="module")
@@ -119,3 +120,20 @@ def test_uncalibrated_is_the_plain_least_squares_model(pop, model):
     np.testing.assert_allclose(raw.pca_basis, model.pca_basis, atol=1e-6)  # calibration leaves PCA alone
     v_raw, v_cal = raw.generate(raw.mean_parameters), model.generate(model.mean_parameters)
     np.testing.assert_allclose(v_raw, v_cal, atol=1e-4)  # same body at the mean, where J is taken
+
+
+def test_the_default_model_trains_in_float32_whatever_the_callers_precision(tmp_path):
+    # The default model is built once, by whichever process first needs it, and cached. Built
+    # in a float64 process (the suite's, or benchmarks/measurements.py) it was another model,
+    # whose local mapping differed from a float32 process's by up to 0.02. Now both build the
+    # same file, to the bit.
+    assert jax.config.jax_enable_x64  # the suite runs in float64
+    built = model_module._build_default(20, 0)
+    with jax.enable_x64(False):
+        plain = SpringModel.train(sample_training_population(20, seed=0))
+    a = np.load(built.save(tmp_path / "built.npz"))
+    b = np.load(plain.save(tmp_path / "plain.npz"))
+    assert sorted(a.files) == sorted(b.files)
+    for name in a.files:
+        if name != "meta":  # its training times differ
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
