@@ -293,8 +293,9 @@ def _taut(*arcs):
     The blend's weights are read from the arcs, so a NaN arc makes its partials NaN, and a
     reverse pass multiplies them by the cotangent even where that is zero (0 × NaN): every
     measurement's gradient that shares a vertex with the fan turned NaN, not only this
-    measurement's. Its value stays NaN; its derivative is the blend's at the arcs with the NaN
-    ones set to 0, masked to zero.
+    measurement's. Where every arc is defined value and derivative are the blend's; where one
+    is NaN the value is NaN and the derivative zero, taken at the arcs with the NaN ones set to 0
+    so that no partial is NaN.
     """
     return shortest(jnp, list(arcs))
 
@@ -303,8 +304,9 @@ def _taut(*arcs):
 def _taut_tangent(primals, tangents):
     undefined = jnp.any(jnp.isnan(jnp.stack(primals)))
     finite = [jnp.where(jnp.isnan(a), 0.0, a) for a in primals]
-    _, tangent = jax.jvp(lambda *a: shortest(jnp, list(a)), tuple(finite), tuple(tangents))
-    return shortest(jnp, list(primals)), jnp.where(undefined, 0.0, tangent)
+    value, tangent = jax.jvp(lambda *a: shortest(jnp, list(a)), tuple(finite), tuple(tangents))
+    # Where every arc is defined, ``finite`` is ``primals``: one blend gives the value too.
+    return jnp.where(undefined, jnp.nan, value), jnp.where(undefined, 0.0, tangent)
 
 
 def _six_volume(v, quads: np.ndarray, faces: np.ndarray):
