@@ -380,9 +380,8 @@ def _directions(n_directions, dtype):
 
 
 def _projections(q, crosses, u):
-    # (K, E): directions × crossing points, reduced along the minor axis, which XLA vectorises
-    # (the (E, K) column reduction took 1.7× as long). Elementwise, not u @ q.T, so it fuses
-    # into the max and no (K, E) array is stored.
+    # (D, S): a few directions (the support function's axes) × crossing slots, -inf where a
+    # slot holds none. Elementwise, not u @ q.T, so it fuses into the max over the slots.
     return jnp.where(crosses[None, :], u[:, :1] * q[:, 0] + u[:, 1:] * q[:, 1], -jnp.inf)
 
 
@@ -406,11 +405,17 @@ def _hull_index(q, crosses, u):
     steps = float(2 ** ((62 if wide else 30) - bits))  # |key| < 2^31 (2^63): steps·2^bits + index
     bound = jnp.max(jnp.where(crosses, jnp.abs(qs[:, 0]) + jnp.abs(qs[:, 1]), 0.0))
     scale = steps / jnp.maximum(bound, jnp.finfo(qs.dtype).tiny)
-    p = _projections(qs, crosses, u * scale)  # |p| ≤ steps where a slot holds a crossing
-    slot = jnp.arange(n_slots, dtype=key_type)
-    key = jnp.round(p).astype(key_type) * (1 << bits) + slot
-    key = jnp.where(crosses[None, :], key, jnp.iinfo(key_type).min)
-    return (jnp.max(key, axis=1) & ((1 << bits) - 1)).astype(jnp.int32)
+    # An empty slot's point is the origin (its projection 0) and its key the least integer, so
+    # it never wins; no (slots, K) select is needed.
+    q0 = jnp.where(crosses[:, None], qs, 0.0)
+    base = jnp.where(crosses, jnp.arange(n_slots, dtype=key_type), jnp.iinfo(key_type).min)
+    us = u * scale
+    # (slots, K), reduced over the slots, the directions along the vector lanes: XLA's CPU
+    # backend runs this faster than the (K, slots) keys reduced along their rows (the same keys,
+    # so the same indices).
+    p = q0[:, :1] * us[:, 0] + q0[:, 1:] * us[:, 1]  # |p| ≤ steps where a slot holds a crossing
+    key = jnp.round(p).astype(key_type) * (1 << bits) + base[:, None]
+    return (jnp.max(key, axis=0) & ((1 << bits) - 1)).astype(jnp.int32)
 
 
 def _hull_chain(q, crosses, u):
