@@ -206,8 +206,16 @@ class _StoredProgram:
         self.compiled: dict[tuple, Callable] = {}
         self._lock = threading.Lock()  # chunks run on several threads; each shape is built once
 
+    @staticmethod
+    def _shape(flat: AnyArray, density: jax.Array) -> tuple:
+        return (flat.shape, flat.dtype.name, density.dtype.name)
+
+    def ready(self, flat: AnyArray, density: jax.Array) -> bool:
+        """Whether the program for this input shape is built (a call runs it, builds nothing)."""
+        return self._shape(flat, density) in self.compiled
+
     def __call__(self, flat: AnyArray, density: jax.Array) -> jax.Array:
-        shape = (flat.shape, flat.dtype.name, density.dtype.name)
+        shape = self._shape(flat, density)
         with self._lock:
             if shape not in self.compiled:
                 key = "measure-" + content_hash(
@@ -322,7 +330,8 @@ class Measurer:
         """
         validate.choice(on_undefined, "on_undefined", ("warn", "raise", "ignore"))
         t = self.template
-        validate.bodies(vertices, t)
+        given = vertices
+        validate.bodies(vertices, t, values=False)
         if not isinstance(density, jax.core.Tracer):
             validate.number(density, "density", low=100, high=5000, hint=" (kg/m³; a body is about 1000)")
         lead = tuple(np.shape(vertices)[:-2])
@@ -333,11 +342,21 @@ class Measurer:
         d = self._density(density, vertices.dtype)
         flat = vertices if vertices.ndim == 3 else vertices.reshape(-1, t.n_vertices, 3)
         if isinstance(flat, jax.core.Tracer) or isinstance(d, jax.core.Tracer):
+            if not isinstance(flat, jax.core.Tracer):
+                validate.body_values(given, t)
             both = self.one("both")
             vals = jax.vmap(lambda x: both(x, d))(flat) if flat.shape[0] != 1 else both(flat[0], d)[None]
             vals = vals.reshape(*lead, len(self.names))
             return Measurements({n: vals[..., i] for i, n in enumerate(self.names)})
+        # One call's program is dispatched before its bodies' values are checked, so the check
+        # runs while the program does; a batch (whose chunks' threads wait for their programs)
+        # and a first call (which builds the program) are checked first.
+        early = flat.shape[0] > MEASURE_CHUNK or not self.program.ready(flat, d)
+        if early:
+            validate.body_values(given, t)
         vals = _in_chunks(self.program, flat, d)
+        if not early:
+            validate.body_values(given, t)
         host = np.array(vals)  # one transfer (a writable copy), for the NaN check and the result
         redo = np.flatnonzero(np.isnan(host).any(axis=1))
         if len(redo):  # a plane crossed more edges than the fast program holds

@@ -30,7 +30,7 @@ import numpy as np
 from .errors import InputError
 from .units import body_height_hint
 
-__all__ = ["bodies", "choice", "name_list", "number", "orientation_problem"]
+__all__ = ["bodies", "body_values", "choice", "name_list", "number", "orientation_problem"]
 
 Z_UP_FIX = "a Z-up body becomes Y-up with v[..., [0, 2, 1]] * [1, 1, -1]"
 
@@ -154,11 +154,13 @@ def orientation_problem(vertices: np.ndarray, landmarks: dict[str, int]) -> tupl
     return None
 
 
-def bodies(vertices: object, template, *, name: str = "vertices", upright: bool = True) -> None:
+def bodies(vertices: object, template, *, name: str = "vertices", upright: bool = True, values: bool = True) -> None:
     """Check bodies ``vertices`` (…, V, 3) in correspondence with ``template``, in metres.
 
-    Shape and dtype always; where the values are concrete, also finiteness, the unit (a height
-    of 0.3–3 m) and, with ``upright``, the orientation (module docstring).
+    Shape and dtype always; where the values are concrete and ``values`` is true, also what
+    :func:`body_values` checks. A caller that dispatches a program on the bodies can check the
+    shape first and their values while the program runs (``values=False``, then
+    :func:`body_values` before it reads the result).
 
     Raises:
         InputError: naming ``name``, what is wrong and the fix.
@@ -171,8 +173,18 @@ def bodies(vertices: object, template, *, name: str = "vertices", upright: bool 
     problem = _dtype_problem(np.dtype(dtype))
     if problem:
         raise InputError(f"{name} are {problem}")
-    if isinstance(vertices, jax.core.Tracer):
-        return
+    if values and not isinstance(vertices, jax.core.Tracer):
+        body_values(vertices, template, name=name, upright=upright)
+
+
+def body_values(vertices: object, template, *, name: str = "vertices", upright: bool = True) -> None:
+    """Check concrete bodies ``vertices`` (…, V, 3) of the template's shape (:func:`bodies`
+    checked it): finite, in metres (a height of 0.3–3 m) and, with ``upright``, upright in the
+    template's frame (module docstring).
+
+    Raises:
+        InputError: naming ``name``, what is wrong and the fix.
+    """
     v = np.asarray(vertices).reshape(-1, template.n_vertices, 3)
     # One pass for the common case: a sum is finite only if every value is (or it overflows,
     # which the exact test below then settles).

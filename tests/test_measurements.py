@@ -373,6 +373,15 @@ def test_bad_inputs(template):
         M.measure(v * 0.1)
     with pytest.raises(ValueError, match="density must be a finite number"):
         M.measure(v, "weight", density=1.0)
+    # Once its program is built, a call checks the body while the program runs: the same errors.
+    measurer = M.Measurer(template, ["stature"])
+    want = measurer(v)["stature"]
+    for body, message in [(bad, "NaN"), (v * 1000, "millimetres"), (v[:, [0, 2, 1]], "stands along"),
+                          (v * [-1, 1, 1], "mirrored")]:  # fmt: skip
+        assert len(measurer.program.compiled) == 1  # one body's program, built by the first call
+        with pytest.raises(ValueError, match=message):
+            measurer(body)
+    assert measurer(v)["stature"] == want
 
 
 def _faces_of(v_rings, k):
