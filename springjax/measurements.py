@@ -341,21 +341,21 @@ class Measurer:
             vertices = vertices.reshape(-1, t.n_vertices, 3).astype(dtype, copy=False)
         d = self._density(density, vertices.dtype)
         flat = vertices if vertices.ndim == 3 else vertices.reshape(-1, t.n_vertices, 3)
-        if isinstance(flat, jax.core.Tracer) or isinstance(d, jax.core.Tracer):
-            if not isinstance(flat, jax.core.Tracer):
-                validate.body_values(given, t)
+        traced = isinstance(flat, jax.core.Tracer) or isinstance(d, jax.core.Tracer)
+        # One call's program is dispatched before its bodies' values are checked, so the check
+        # runs while the program does. Concrete bodies with a traced density, a batch of several
+        # chunks (whose threads wait for their programs) and a call that builds its program are
+        # checked first; traced bodies have no values to check.
+        late = not traced and flat.shape[0] <= MEASURE_CHUNK and self.program.ready(flat, d)
+        if not late and not isinstance(flat, jax.core.Tracer):
+            validate.body_values(given, t)
+        if traced:
             both = self.one("both")
             vals = jax.vmap(lambda x: both(x, d))(flat) if flat.shape[0] != 1 else both(flat[0], d)[None]
             vals = vals.reshape(*lead, len(self.names))
             return Measurements({n: vals[..., i] for i, n in enumerate(self.names)})
-        # One call's program is dispatched before its bodies' values are checked, so the check
-        # runs while the program does; a batch (whose chunks' threads wait for their programs)
-        # and a first call (which builds the program) are checked first.
-        early = flat.shape[0] > MEASURE_CHUNK or not self.program.ready(flat, d)
-        if early:
-            validate.body_values(given, t)
         vals = _in_chunks(self.program, flat, d)
-        if not early:
+        if late:
             validate.body_values(given, t)
         host = np.array(vals)  # one transfer (a writable copy), for the NaN check and the result
         redo = np.flatnonzero(np.isnan(host).any(axis=1))
