@@ -280,13 +280,22 @@ class Measurer:
 
     def _density(self, density, dtype) -> jax.Array:
         """``density`` as a ``dtype`` scalar, the last one kept: a fresh device scalar per call is
-        a transfer and a dispatch that repeated calls with one density do not need."""
+        a transfer and a dispatch that repeated calls with one density do not need.
+
+        Under a caller's ``jit`` even a number becomes a tracer of that trace, which is not
+        kept: a later trace that closed over it would build a program expecting it as an
+        argument its calls never pass (the second call of a ``jax.jit(f)`` traced after a
+        ``jax.jit(jax.grad(f))`` failed with "Execution supplied 1 arguments but compiled
+        program expected 2")."""
         if isinstance(density, jax.core.Tracer):
             return jnp.asarray(density, dtype=dtype)
         key = (float(density), np.dtype(dtype).name)
         last: tuple = getattr(self, "_last_density", (None, None))  # one read: other threads call too
         if last[0] != key:
-            last = (key, jnp.asarray(density, dtype=dtype))
+            made = jnp.asarray(density, dtype=dtype)
+            if isinstance(made, jax.core.Tracer):  # inside a caller's trace: this trace's alone
+                return made
+            last = (key, made)
             self._last_density = last
         return last[1]
 

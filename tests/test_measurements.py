@@ -238,6 +238,25 @@ def test_batched_jit_and_shapes(bodies, measured):
     assert M.measure(bodies.reshape(2, 4, -1, 3), "stature")["stature"].shape == (2, 4)
 
 
+def test_a_measurer_first_called_under_a_trace_keeps_nothing_of_it(template):
+    # A Measurer first called inside a caller's jit once kept that trace's tracer for the
+    # density (a number there becomes one): a jit(f) traced after jit(grad(f)) closed over it,
+    # and its second call failed ("Execution supplied 1 arguments but compiled program
+    # expected 2"). Called with a number as users call it, under jit, grad and again.
+    measurer = M.Measurer(template, ["weight", "stature"])
+    v = jnp.asarray(template.vertices, dtype=jnp.float64)
+
+    def f(x):
+        m = measurer(x)
+        return m["weight"] + m["stature"]
+
+    g = jax.jit(jax.grad(f))(v)
+    first, second = jax.jit(f)(v), jax.jit(f)(v)
+    assert float(first) == float(second) == pytest.approx(sum(measurer(template.vertices).values()), rel=1e-12)
+    assert bool(jnp.isfinite(g).all()) and float(jnp.abs(g).sum()) > 0
+    assert not isinstance(getattr(measurer, "_last_density", (None, None))[1], jax.core.Tracer)
+
+
 def test_the_one_body_evaluator_is_compiled_and_checks_its_mode(bodies, measured):
     """``Measurer.one`` called on concrete arrays runs one compiled program, and gives what a
     call of the Measurer gives; under a caller's trace it is part of the caller's program."""
