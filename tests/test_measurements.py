@@ -285,20 +285,28 @@ def test_the_one_body_evaluator_is_compiled_and_checks_its_mode(bodies, measured
 def test_gradients_finite_and_match_differences(bodies):
     names = list(M.MEASUREMENTS)
     v = jnp.asarray(bodies[0], dtype=jnp.float64)
-
-    def total(x):
-        m = M.measure(x, names)
-        return sum(m[n] for n in names)
-
-    # Jitted: one compiled gradient, not the op-by-op trace of every measurement.
-    g = jax.jit(jax.grad(total))(v)
-    assert bool(jnp.isfinite(g).all())
     direction = jnp.asarray(np.random.default_rng(0).normal(size=v.shape))
+
+    def every(x):
+        m = M.measure(x, names)
+        return jnp.stack([m[n] for n in names])
+
+    # One compiled program, not the op-by-op trace of every measurement: forward mode gives
+    # each measurement's directional derivative ∂m/∂v·d, reverse mode (the transpose of the
+    # same linearisation, as jax.grad takes it) the gradient ∇Σm.
+    @jax.jit
+    def derivatives(x, d):
+        _, linear = jax.linearize(every, x)
+        (g,) = jax.linear_transpose(linear, x)(jnp.ones(len(names), x.dtype))
+        return linear(d), g
+
+    tangents, g = derivatives(v, direction)
+    assert bool(jnp.isfinite(g).all()) and bool(jnp.isfinite(tangents).all())
     # A girth, an extremum girth, a breadth, tapes along the skin: their derivatives are a custom
     # JVP through the hull walk's chain. (Not a tape of parallel planes either side of the
     # midline, such as back_waist_length: on a mirror-symmetric body the two planes' sections
     # coincide, so the hull's points tie between them, a kink where a central difference
-    # averages the two sides' derivatives.)
+    # averages the two sides' derivatives.) The differences are of measure's own program.
     some = (
         "chest_circumference",
         "hip_circumference",
@@ -309,15 +317,13 @@ def test_gradients_finite_and_match_differences(bodies):
         "weight",
         "stature",
     )
-    f = jax.jit(lambda x: jnp.stack(list(M.measure(x, some).values())))
-    _, tangent = jax.jit(lambda x: jax.jvp(f, (x,), (direction,)))(v)
     eps = 1e-7
-    fd = (f(v + eps * direction) - f(v - eps * direction)) / (2 * eps)
-    for i, name in enumerate(some):
-        assert float(tangent[i]) == pytest.approx(float(fd[i]), rel=1e-4, abs=1e-6), name
+    plus, minus = (M.measure(v + s * eps * direction, some, on_undefined="raise") for s in (1, -1))
+    for name in some:
+        fd = (float(plus[name]) - float(minus[name])) / (2 * eps)
+        assert float(tangents[names.index(name)]) == pytest.approx(fd, rel=1e-4, abs=1e-6), name
     # Reverse mode transposes the same JVP: ⟨∇Σm, d⟩ equals Σ_m ∂m/∂v·d.
-    _, all_tangents = jax.jit(lambda x: jax.jvp(total, (x,), (direction,)))(v)
-    assert float(jnp.vdot(g, direction)) == pytest.approx(float(all_tangents), rel=1e-9)
+    assert float(jnp.vdot(g, direction)) == pytest.approx(float(tangents.sum()), rel=1e-9)
 
 
 def test_an_overflowed_section_leaves_the_other_gradients_finite(template):
