@@ -33,7 +33,7 @@ from .compile_cache import use_compile_cache
 from .dataset import ChunkedDataset, load_dataset
 from .deformation import PoissonSolver, collapse_linear, deformation_matrices, evaluate_collapsed, solver_for
 from .errors import InputError, ModelError
-from .measurements import MEASUREMENTS, SEMANTIC_PARAMETERS, measure, resolve_names
+from .measurements import DEFAULT_DENSITY, MEASUREMENTS, SEMANTIC_PARAMETERS, Measurer, measure, resolve_names
 from .population import HEAVIER_SHARE, HEAVIER_WEIGHT, sample_training_population
 from .skeleton import skeleton_for
 from .store import read_versioned, write_versioned
@@ -364,12 +364,33 @@ class SpringModel:
         report = {}
         # One compiled program for both mappings, its basis and offset inputs rather than
         # constants: the same program for every model on this template, so the persistent
-        # compilation cache serves the next training, in this process or another.
-        jacobian = jax.jit(jax.jacfwd(lambda f, b, c: self.measure(((f @ b) + c).reshape(-1, 3))))
+        # compilation cache serves the next training, in this process or another. It measures
+        # with the fast crossing slots alone, as an untraced measure does, and with the wide
+        # ones only where a fast section overflowed (its value NaN): half the program of a
+        # traced measure, whose every section class holds a fast and a wide branch, and the
+        # same J to rounding, since that takes the fast branch wherever it holds (the calibrated
+        # local basis of a 50-body float32 model moved by 1.8e-7, its ulps).
+        measurer = Measurer(self.template, self.parameter_names)
+        programs: dict[str, Callable] = {}
+
+        def jacobian(mode: str, f, b, c) -> tuple[jax.Array, jax.Array]:
+            """(J, the measurements) at f, with ``mode``'s crossing slots."""
+            if mode not in programs:
+                one = measurer.one(mode)
+
+                def measured(f, b, c):
+                    m = one(((f @ b) + c).reshape(-1, 3), jnp.asarray(DEFAULT_DENSITY, dtype=c.dtype))
+                    return m, m
+
+                programs[mode] = jax.jit(jax.jacfwd(measured, has_aux=True))
+            return programs[mode](f, b, c)
+
         for name in ("global", "local"):
             release_free_memory()  # the first mapping's compiler temporaries, before the second's
             basis, offset = self.linear_map(name)
-            jac = jacobian(fbar, basis, offset)
+            jac, values = jacobian("fast", fbar, basis, offset)
+            if bool(jnp.isnan(values).any()):
+                jac, _ = jacobian("wide", fbar, basis, offset)
             cond = float(np.linalg.cond(np.asarray(jac, dtype=np.float64)))
             err = float(jnp.abs(jac - jnp.eye(len(fbar), dtype=jac.dtype)).max())
             report[name] = {"cond": cond, "max_jacobian_error_before": err, "calibrated": cond < 1e4}
