@@ -123,4 +123,4 @@ class SetupCache:
 # run single and batched (16 of them aborted the process), a measurement set-up about 1,300 per
 # batch size it has run, a weight form (P+1)³ floats and the measurement indices of a template
 # a few MB of index arrays.
-SETUPS = SetupCache({"fit": 4, "fit_data": 4, "fit_eval": 2, "measure": 8, "indices": 4})
+SETUPS = SetupCache({"fit": 4, "fit_solve": 4, "fit_data": 4, "fit_eval": 2, "measure": 8, "indices": 4})

@@ -314,15 +314,7 @@ class Fitter:
             model,
             (table, spread, settings.structure(), masked, mode),
             # The store key hashes the template and springjax's source: only when building.
-            lambda: _Programs(
-                model,
-                table,
-                spread,
-                settings,
-                masked,
-                _program_key(model, table, spread, settings, mode) if stored else None,
-                mode,
-            ),
+            lambda: _Programs(model, table, spread, settings, masked, stored, mode),
         )
 
     def __call__(self, targets: Mapping[str, object], *, throw: bool = False) -> "FitResult":
@@ -580,19 +572,29 @@ class _Programs:
     :meth:`Settings.structure`), each built on first use: ``solve("one")`` and
     ``spread("one")`` for a batch of one, ``"many"`` for a chunk (``None`` on a CPU).
 
-    With a ``key`` they go through the program store (:func:`compile_cache.exported`): a fresh
+    ``stored``: they go through the program store (:func:`compile_cache.exported`): a fresh
     process loads them instead of tracing them, and builds the :class:`Evaluators` only if
-    one is missing there."""
+    one is missing there.
+
+    A masked solve (over the whole table, whose rows include every spread set) is the same
+    program whatever the spread set: it is kept once per structure (``SETUPS`` kind
+    ``fit_solve``) and stored under a key without the spread set, so a fit with other
+    ``uncertainty_for`` neither traces nor compiles it again."""
 
     def __init__(
-        self, model, table: tuple, spread: tuple, settings: Settings, masked: bool, key: str | None, mode: str = "fast"
+        self, model, table: tuple, spread: tuple, settings: Settings, masked: bool, stored: bool, mode: str = "fast"
     ):
         self.model, self.table, self.spread_names, self.settings = model, table, spread, settings
-        self.masked, self.key, self.max_steps, self.mode = masked, key, settings.max_steps, mode
+        self.masked, self.max_steps, self.mode = masked, settings.max_steps, mode
+        self.keys = {
+            "solve": _program_key(model, table, () if masked else spread, settings, mode) if stored else None,
+            "spread": _program_key(model, table, spread, settings, mode) if stored else None,
+        }
+        self.key = self.keys["spread"]  # the key of the fit data stored beside the programs
         self.built: dict = {}
 
     def evaluators(self) -> Evaluators:
-        names = tuple(dict.fromkeys((*self.table, *self.spread_names)))
+        names = tuple(dict.fromkeys((*self.table, *self.spread_names)))  # the table alone when masked
         # Per dtype: JAX keeps the device copy of a NumPy constant a trace has captured, so the
         # evaluators' int64 indices, captured by a float64 fit, would come back int64 in a
         # float32 one and fail strict promotion there.
@@ -613,9 +615,21 @@ class _Programs:
                 one, many = _batched(fn, 2 if what == "solve" else 0)
                 return one if kind == "one" else many
 
-            key = None if self.key is None else f"{self.key}-{what}-{kind}"
-            self.built[what, kind] = compile_cache.exported(key, build, *args).lower(*args).compile()
+            key = self._store_key(what, kind)
+
+            def compiled():
+                return compile_cache.exported(key, build, *args).lower(*args).compile()
+
+            if what == "solve" and self.masked:
+                structure = (self.table, self.settings.structure(), self.mode, kind)
+                self.built[what, kind] = SETUPS.get("fit_solve", self.model, structure, compiled)
+            else:
+                self.built[what, kind] = compiled()
         return self.built[what, kind]
+
+    def _store_key(self, what: str, kind: str) -> str | None:
+        """The program store's key of ``what`` for a batch ``kind`` (``None``: not stored)."""
+        return None if self.keys[what] is None else f"{self.keys[what]}-{what}-{kind}"
 
     def prepare(self, data: FitData, n_people: int, spread: bool) -> None:
         """Compile (or load) the programs a fit of ``n_people`` needs, side by side on the CPU's
@@ -632,7 +646,8 @@ class _Programs:
                 x, r = jax.ShapeDtypeStruct((b, n_x), dt), jax.ShapeDtypeStruct((b, n_x, n_x), dt)
                 todo.append(("spread", kind, (data, x, r)))
         todo = [t for t in todo if t[:2] not in self.built]
-        if self.key is None or not all(compile_cache.is_stored(f"{self.key}-{w}-{k}") for w, k, _ in todo):
+        keys = [self._store_key(w, k) for w, k, _ in todo]
+        if not all(key is not None and compile_cache.is_stored(key) for key in keys):
             # Something is traced: in this thread, under its configuration (jax.enable_x64 and
             # the like are thread-local), one program after the other.
             for t in todo:

@@ -224,6 +224,7 @@ def test_shared_programs_serve_every_target_set(model):
     # prediction program, kept in the program store. (The rest of this suite fits with
     # per_target_set programs, see conftest.) Two target sets share the programs and the
     # data (weight's cubic form included), and give the fits their own programs give.
+    # Another spread set has a prediction program of its own and the same solve.
     kw = dict(n_residual=5, uncertainty_for=("inseam",))
     first = Fitter(model, ["weight"], programs="shared", **kw)
     second = Fitter(model, ["stature", "weight"], programs="shared", **kw)
@@ -235,7 +236,14 @@ def test_shared_programs_serve_every_target_set(model):
     np.testing.assert_allclose(fit.vertices, alone.vertices, atol=1e-7)
     assert float(fit.uncertainty["inseam"]) == pytest.approx(float(alone.uncertainty["inseam"]), rel=1e-5)
     for what in ("solve", "spread"):  # kept for the next process
-        assert (compile_cache.program_dir() / f"{second.programs.key}-{what}-one.jaxexport").is_file()
+        assert (compile_cache.program_dir() / f"{second.programs._store_key(what, 'one')}.jaxexport").is_file()
+    other = Fitter(model, ["stature", "weight"], programs="shared", n_residual=5, uncertainty_for=("chest",))
+    again = other(targets)
+    assert other.programs is not second.programs
+    assert other.programs.built["solve", "one"] is second.programs.built["solve", "one"]
+    assert other.programs._store_key("solve", "one") == second.programs._store_key("solve", "one")
+    np.testing.assert_array_equal(again.vertices, fit.vertices)
+    assert float(again.uncertainty["chest"]) > 0
 
 
 def test_step_ahead_stop_saves_the_confirming_step(model):
