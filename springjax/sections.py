@@ -294,10 +294,10 @@ def _first_crossings(crosses: jax.Array, slots: int) -> jax.Array:
 
         index(s) = 32·b(s) + max{p < 32 : popcount(w_b(s) ∧ (2ᵖ − 1)) ≤ r},
 
-    b(s) a maximum over the words (slots × words comparisons, where a scatter of each word's
-    index to slot C_b and ⌈log₂ slots⌉ shifted running maxima took a kernel each), and the
-    bit position a binary search of five masked popcounts. A scatter of each crossing edge to
-    its rank would write one value per candidate edge, 32 times as many as there are words.
+    b(s) a running maximum over the slots of each non-empty word's index placed at slot C_b (a
+    scatter of one value per word, ⌈log₂ slots⌉ shifted maxima), and the bit position a binary
+    search of five masked popcounts. A scatter of each crossing edge to its rank would write
+    one value per candidate edge, 32 times as many as there are words.
     """
     n = crosses.shape[0]
     n_words = -(-n // 32)
@@ -307,10 +307,14 @@ def _first_crossings(crosses: jax.Array, slots: int) -> jax.Array:
     before = jnp.matmul(
         count, np.triu(np.ones((n_words, n_words), np.float32), 1), precision=jax.lax.Precision.HIGHEST
     ).astype(jnp.int32)
-    slot = jnp.arange(slots, dtype=jnp.int32)
-    holds = (count > 0)[None, :] & (before[None, :] <= slot[:, None])
-    b = jnp.max(jnp.where(holds, jnp.arange(n_words, dtype=jnp.int32)[None, :], 0), axis=1)
-    rank = (slot - before[b]).astype(jnp.uint32)
+    start = jnp.full((slots,), -1, jnp.int32)
+    start = start.at[jnp.where(count > 0, before, slots)].set(jnp.arange(n_words, dtype=jnp.int32), mode="drop")
+    shift = 1
+    while shift < slots:
+        start = jnp.maximum(start, jnp.pad(start[:-shift], (shift, 0), constant_values=-1))
+        shift *= 2
+    b = jnp.maximum(start, 0)
+    rank = (jnp.arange(slots, dtype=jnp.int32) - before[b]).astype(jnp.uint32)
     w = word[b]
     pos = jnp.zeros((slots,), jnp.uint32)
     for step in (16, 8, 4, 2, 1):
@@ -318,7 +322,7 @@ def _first_crossings(crosses: jax.Array, slots: int) -> jax.Array:
         pos = jnp.where(jax.lax.population_count(w & ((jnp.uint32(1) << trial) - 1)) <= rank, trial, pos)
     # A slot s below the number of crossings holds one (its word starts at or before s); the
     # slots past them (no word, or a rank past their word's bits) take the last edge.
-    filled = slot < jnp.sum(count).astype(jnp.int32)
+    filled = jnp.arange(slots, dtype=jnp.int32) < jnp.sum(count).astype(jnp.int32)
     return jnp.where(filled, 32 * b + pos.astype(jnp.int32), n - 1)
 
 
