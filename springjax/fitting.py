@@ -590,7 +590,7 @@ class _Programs:
             "solve": _program_key(model, table, () if masked else spread, settings, mode) if stored else None,
             "spread": _program_key(model, table, spread, settings, mode) if stored else None,
         }
-        self.key = self.keys["spread"]  # the key of the fit data stored beside the programs
+        self.stored = stored  # the fit data is stored beside the programs too
         self.built: dict = {}
 
     def evaluators(self) -> Evaluators:
@@ -712,7 +712,7 @@ def _stored_data(model: SpringModel, programs: _Programs, names: tuple, settings
     """The :class:`FitData` of ``names``, from the program store when it has them (and the
     programs go through it)."""
     path = None
-    if programs.key is not None:
+    if programs.stored:
         path = compile_cache.program_dir() / f"{_data_key(model, names, settings)}.npz"
     if path is not None:
         try:

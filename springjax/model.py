@@ -26,7 +26,7 @@ from jaxtyping import Array, Float
 
 from . import assets, mapping, validate
 from . import pose as posing
-from ._limits import release_free_memory
+from ._limits import SETUPS, release_free_memory
 from ._pytree import pytree_class, static
 from ._typing import AnyArray
 from .compile_cache import use_compile_cache
@@ -370,7 +370,9 @@ class SpringModel:
         # traced measure, whose every section class holds a fast and a wide branch, and the
         # same J to rounding, since that takes the fast branch wherever it holds (the calibrated
         # local basis of a 50-body float32 model moved by 1.8e-7, its ulps).
-        measurer = Measurer(self.template, self.parameter_names)
+        # The set-up that measure() keeps for these names (training's own measuring built it).
+        names = resolve_names(self.parameter_names)
+        measurer = SETUPS.get("measure", self.template, names, lambda: Measurer(self.template, names))
         programs: dict[str, Callable] = {}
 
         def jacobian(mode: str, f, b, c) -> tuple[jax.Array, jax.Array]:
