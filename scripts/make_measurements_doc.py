@@ -19,6 +19,7 @@ from springjax.measure_plan import PLANE_OFFSET, links, planes
 from springjax.measurements import MEASUREMENTS, SEMANTIC_PARAMETERS, measure
 from springjax.render import render_views
 from springjax.sections import END_STEEPNESS
+from springjax.validate import POSE_LIMIT
 
 KIND_COLOURS = {"circumference": "tab:red", "surface": "tab:blue", "height": "tab:green", "length": "tab:purple"}
 
@@ -150,6 +151,12 @@ def main(out: Path = Path("docs/measurements.md"), image: Path = Path("docs/imag
         "",
         "The paper's 'check circumference' (Table I, 21) is read as the neck circumference. An alias is",
         "another name of the same quantity; naming one quantity twice in a fit is an error.",
+        "",
+        "Every measurement is defined on a body standing in the template's pose and frame (Y up,",
+        "facing +Z). A body in another frame is refused with the rotation that fixes it; a posed body",
+        f"(a limb turned more than {POSE_LIMIT:.0f}° from the template's: seated, walking, arms raised or",
+        "hanging) is measured with a `PostureWarning`, since its stature, girths and lengths are not",
+        "the standing ones: measure a registered scan's `rest_vertices`.",
         "",
         "![every girth, tape and height on the template](images/measurements.png)",
         "",

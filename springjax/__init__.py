@@ -33,6 +33,8 @@ _EXPORTS = {
     "SEMANTIC_PARAMETERS": "measurements",
     "TAPE_MEASURES": "measurements",
     "Measurer": "measurements",
+    "PostureWarning": "measurements",
+    "UndefinedMeasurementWarning": "measurements",
     "measure": "measurements",
     "SpringModel": "model",
     "load_default_model": "model",

@@ -59,6 +59,7 @@ __all__ = [
     "Measurement",
     "Measurements",
     "Measurer",
+    "PostureWarning",
     "UndefinedMeasurementWarning",
     "check_one_name_per_quantity",
     "edge_neighbours",
@@ -82,6 +83,30 @@ DEFAULT_DENSITY = 1000.0
 
 class UndefinedMeasurementWarning(UserWarning):
     """Some measurements could not be taken on some bodies (their values are NaN)."""
+
+
+class PostureWarning(UserWarning):
+    """A body is posed: a limb stands more than :data:`springjax.validate.POSE_LIMIT` degrees
+    from the template's standing pose, in which the measurements are defined (a seated body's
+    stature, hip and thigh girths, a walking one's leg lengths are not the standing ones).
+    Unpose it first: a registered scan's ``rest_vertices``, or :func:`springjax.pose.unpose`."""
+
+
+def _check_posture(vertices, template: Template) -> None:
+    """Warn (:class:`PostureWarning`) where a body of ``vertices`` is posed (:func:`validate.posture_problem`)."""
+    found = validate.posture_problem(np.asarray(vertices).reshape(-1, template.n_vertices, 3), template)
+    if found is not None:
+        i, segment, angle = found
+        n = int(np.prod(np.shape(vertices)[:-2]))
+        which = f"body {i} of {n}" if n > 1 else "the body"
+        warnings.warn(
+            f"{which} is posed: its {segment} is turned {angle:.0f}° from the template's standing pose "
+            f"(shape alone turns it by under {validate.POSE_LIMIT:.0f}°), and the measurements are defined "
+            "standing. Measure it unposed: a registered scan's result.rest_vertices, or "
+            "springjax.pose.unpose(skeleton, vertices, pose) where its pose is known",
+            PostureWarning,
+            stacklevel=4,
+        )
 
 
 class Measurements(ByName):
@@ -336,6 +361,11 @@ class Measurer:
         Raises:
             ValueError: wrong shape, NaN, a unit that looks wrong, a density out of range, an
                 unknown ``on_undefined``; with ``on_undefined="raise"``, an undefined measurement.
+
+        Warns:
+            PostureWarning: a concrete body is posed (a limb more than
+                :data:`springjax.validate.POSE_LIMIT` degrees from the template's standing
+                pose, in which the measurements are defined); it is measured all the same.
         """
         validate.choice(on_undefined, "on_undefined", ("warn", "raise", "ignore"))
         t = self.template
@@ -358,6 +388,7 @@ class Measurer:
         late = not traced and flat.shape[0] <= MEASURE_CHUNK and self.program.ready(flat, d)
         if not late and not isinstance(flat, jax.core.Tracer):
             validate.body_values(given, t)
+            _check_posture(given, t)
         if traced:
             both = self.one("both")
             vals = jax.vmap(lambda x: both(x, d))(flat) if flat.shape[0] != 1 else both(flat[0], d)[None]
@@ -366,6 +397,7 @@ class Measurer:
         vals = _in_chunks(self.program, flat, d)
         if late:
             validate.body_values(given, t)
+            _check_posture(given, t)
         host = np.array(vals)  # one transfer (a writable copy), for the NaN check and the result
         redo = np.flatnonzero(np.isnan(host).any(axis=1))
         if len(redo):  # a plane crossed more edges than the fast program holds

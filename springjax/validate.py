@@ -18,6 +18,15 @@ trochanter − right trochanter, front w = front waist − back waist. The body 
 - turned about its up axis where ∠(s, +x) > 60°.
 
 Inside a caller's ``jit`` (traced values) only the static checks (shape, dtype) run.
+
+The measurements are also defined in the template's standing pose, so :func:`posture_problem`
+tells a body whose limbs stand otherwise (sitting, walking, arms raised or hanging). Each limb
+segment s (trochanter → lateral knee, lateral knee → lateral malleolus, acromion → radiale,
+radiale → stylion, left and right) is compared with the template's s₀: the body is posed where
+∠(s, s₀) > :data:`POSE_LIMIT` for any segment. Shape alone turns these segments too (a heavier
+thigh or arm moves its landmarks): by at most 11.7° over 300 population bodies, 48 each of the
+sampler's heaviest, thinnest, tallest and shortest, and 500 bodies of the default model 4 sd
+from its mean. The example poses of :mod:`springjax.pose` turn one by 25–98°.
 """
 
 import math
@@ -30,9 +39,30 @@ import numpy as np
 from .errors import InputError
 from .units import body_height_hint
 
-__all__ = ["bodies", "body_values", "choice", "name_list", "number", "orientation_problem"]
+__all__ = [
+    "POSE_LIMIT",
+    "bodies",
+    "body_values",
+    "choice",
+    "name_list",
+    "number",
+    "orientation_problem",
+    "posture_problem",
+]
 
 Z_UP_FIX = "a Z-up body becomes Y-up with v[..., [0, 2, 1]] * [1, 1, -1]"
+
+POSE_LIMIT = 20.0  # degrees: a limb segment turned further from the template's is posed (module docstring)
+_SEGMENTS = {
+    f"{side} {what}": (f"{a}_{s}", f"{b}_{s}")
+    for s, side in (("l", "left"), ("r", "right"))
+    for what, a, b in (
+        ("thigh", "trochanter", "knee_lateral"),
+        ("lower leg", "knee_lateral", "lateral_malleolus"),
+        ("upper arm", "acromion", "radiale"),
+        ("forearm", "radiale", "stylion"),
+    )
+}
 
 
 def number(
@@ -152,6 +182,29 @@ def orientation_problem(vertices: np.ndarray, landmarks: dict[str, int]) -> tupl
             deg = 180.0 if deg < -179.5 else deg
             return i, f"is turned {deg:.0f}° about its up axis (it should face +z, its left side at +x); turn it back"
     return None
+
+
+def posture_problem(vertices: np.ndarray, template) -> tuple[int, str, float] | None:
+    """The first body of ``vertices`` (N, V, 3) that is posed, with the limb segment furthest
+    from the template's and its angle in degrees, or ``None``: a segment s of the body is turned
+    by ∠(s, s₀) = arccos(s·s₀ / ‖s‖‖s₀‖) from the template's s₀ (module docstring), and the body
+    is posed where one exceeds :data:`POSE_LIMIT`. Reads only the landmarks' rows."""
+    names = sorted({n for pair in _SEGMENTS.values() for n in pair})
+    at = {n: i for i, n in enumerate(names)}
+    index = [template.landmarks[n] for n in names]
+    rows = np.asarray(vertices)[:, index].astype(np.float64)
+    rest = np.asarray(template.vertices, np.float64)[index]
+    a, b = ([at[pair[k]] for pair in _SEGMENTS.values()] for k in (0, 1))
+    seg, seg0 = rows[:, b] - rows[:, a], rest[b] - rest[a]  # (N, S, 3), (S, 3)
+    norm = np.linalg.norm(seg, axis=-1) * np.linalg.norm(seg0, axis=-1)
+    cos = np.einsum("nsk,sk->ns", seg, seg0) / np.maximum(norm, 1e-300)
+    turned = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    posed = np.flatnonzero(turned.max(axis=1) > POSE_LIMIT)
+    if not len(posed):
+        return None
+    i = int(posed[0])
+    k = int(np.argmax(turned[i]))
+    return i, list(_SEGMENTS)[k], float(turned[i, k])
 
 
 def bodies(vertices: object, template, *, name: str = "vertices", upright: bool = True, values: bool = True) -> None:

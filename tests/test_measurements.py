@@ -7,13 +7,16 @@ import pytest
 import trimesh
 from scipy.spatial import ConvexHull
 
-from springjax import compile_cache, mesh
+from springjax import compile_cache, mesh, validate
 from springjax import measure_plan as plan
 from springjax import measurements as M
 from springjax import sections as S
 from springjax._reference import reference_section
 from springjax.measure_eval import evaluator
 from springjax.population import WEIGHT_MAX, SamplerSettings, sample_population
+from springjax.pose import N_POSE_ROWS, example_pose, lbs
+from springjax.skeleton import skeleton_for
+from springjax.template import PART_NAMES
 
 TOL_ANALYTIC = 5e-4  # 0.5 mm, the issue's bound for analytic shapes
 TOL_REFERENCE = 1e-3  # 1 mm against the trimesh/ConvexHull reference
@@ -600,3 +603,33 @@ def test_the_neck_girth_of_the_heaviest_bodies_is_the_whole_section(template):
     heavy = sample_population(1, seed=7, settings=SamplerSettings(weight=(WEIGHT_MAX, 0.01))).vertices[0]
     got = float(M.Measurer(template, ["neck_circumference"])(heavy)["neck_circumference"])
     assert got == pytest.approx(reference_section(heavy, "neck_circumference", template)[0], abs=5e-4)
+
+
+def test_a_posed_body_is_warned_about_and_a_standing_one_of_any_build_is_not(template):
+    """The measurements are defined standing: measuring a seated body gave a stature 387 mm
+    short and a thigh girth 298 mm long, silently. A body whose limb stands over POSE_LIMIT from
+    the template's pose is measured with a PostureWarning naming the body, the limb and the
+    angle; standing bodies of every build are not (the suite turns a warning into a failure)."""
+    skeleton = skeleton_for(template)
+    for name in ("t_pose", "arms_down", "walk", "sit", "wave"):
+        posed = np.asarray(lbs(skeleton, template.vertices, example_pose(name, PART_NAMES)))
+        with pytest.warns(M.PostureWarning, match=r"the body is posed: its (left|right) [a-z ]+ is turned \d+°"):
+            m = M.measure(posed, "stature")
+        assert np.isfinite(m["stature"])  # measured all the same
+    sit = np.asarray(lbs(skeleton, template.vertices, example_pose("sit", PART_NAMES)))
+    with pytest.warns(M.PostureWarning, match=r"body 1 of 2 is posed: its (left|right) thigh is turned 8[34]°"):
+        M.measure(np.stack([template.vertices, sit]), "stature")
+    # A thigh turned 15° is within what shape alone does to its landmarks (11.7° at most over
+    # the sampler's extremes and the model's 4 sd bodies); 25° is posed.
+    for degrees, posed in ((15, False), (25, True)):
+        pose = np.zeros((N_POSE_ROWS, 3))
+        pose[PART_NAMES.index("thigh_l")] = [np.radians(degrees), 0.0, 0.0]
+        v = np.asarray(lbs(skeleton, template.vertices, pose))
+        assert (validate.posture_problem(v[None], template) is not None) == posed, degrees
+    standing = [sample_population(6, seed=2).vertices]
+    standing += [
+        sample_population(3, seed=7, settings=SamplerSettings(weight=w)).vertices
+        for w in ((WEIGHT_MAX, 0.01), (0.0, 0.01))
+    ]
+    assert validate.posture_problem(np.concatenate(standing), template) is None
+    M.measure(np.concatenate(standing), "stature")  # no warning
