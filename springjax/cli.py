@@ -5,6 +5,7 @@ import os
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 from typing import Annotated, NoReturn
 
@@ -295,7 +296,7 @@ def measure_cmd(
     import numpy as np
     import trimesh
 
-    from springjax.measurements import MEASUREMENTS, measure
+    from springjax.measurements import MEASUREMENTS, PostureWarning, UndefinedMeasurementWarning, measure
     from springjax.units import LENGTH_UNITS
 
     if units not in LENGTH_UNITS:
@@ -306,7 +307,15 @@ def measure_cmd(
         _fail(f"could not read {mesh_file} as a mesh: {err}")
     if not isinstance(loaded, trimesh.Trimesh):
         _fail(f"{mesh_file} holds a {type(loaded).__name__}, not one body mesh: export the body alone")
-    values = measure(np.asarray(loaded.vertices, dtype=np.float64), names or None)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", PostureWarning)
+        warnings.simplefilter("always", UndefinedMeasurementWarning)
+        values = measure(np.asarray(loaded.vertices, dtype=np.float64), names or None)
+    for w in caught:  # a posed body or an undefined measurement: one line each, as the CLI words them
+        if issubclass(w.category, (PostureWarning, UndefinedMeasurementWarning)):
+            typer.secho(f"warning: {w.message}", err=True)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     scale = 1.0 / LENGTH_UNITS[units]
     out = {k: round(float(v) * (scale if MEASUREMENTS[k].unit == "m" else 1.0), 3) for k, v in values.items()}
     if json_out:

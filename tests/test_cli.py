@@ -13,7 +13,9 @@ from springjax import store
 from springjax.cli import app
 from springjax.compile_cache import prune as _prune_compile_cache
 from springjax.population import sample_population
+from springjax.pose import example_pose, lbs
 from springjax.scans import ScanSettings, simulate_scan, write_scan
+from springjax.skeleton import skeleton_for
 
 runner = CliRunner()
 
@@ -123,6 +125,14 @@ def test_measure_command(tmp_path, template):
     assert abs(values["stature"] - 100 * template.stature) < 0.01
     res = runner.invoke(app, ["measure", str(tmp_path / "t.obj"), "--names", "statue"])
     assert res.exit_code == 1 and "Did you mean stature" in res.output
+    # A posed body is measured, with one line that says so.
+    sit = lbs(skeleton_for(template), template.vertices, example_pose("sit", template.part_names))
+    trimesh.Trimesh(np.asarray(sit), template.faces, process=False).export(tmp_path / "sit.obj")
+    res = runner.invoke(app, ["measure", str(tmp_path / "sit.obj"), "--names", "stature", "--json"])
+    assert res.exit_code == 0, res.output
+    assert [line for line in res.output.splitlines() if line.startswith("warning: ")] == [
+        next(line for line in res.output.splitlines() if "the body is posed: its" in line and "thigh" in line)
+    ]
 
 
 def test_train_and_reshape_commands(tmp_path):
