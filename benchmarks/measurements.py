@@ -12,7 +12,9 @@ Run: python benchmarks/measurements.py [--n 100] [--outside 20] [--robust 1000] 
    gap; not the neck base, which a tape follows at a level, nor a wide tape) against libigl's
    exact geodesic between its ends, on the first 30 bodies of each set (target ≤ 1%).
 2. **Defined everywhere**: undefined measurements on ``robust`` bodies of the default model 4 sd
-   (Mahalanobis) from its population's mean, in random directions (target 0).
+   (Mahalanobis) from its population's mean, in random directions (target 0); and how many of
+   them the posture check takes for posed (none should be), against the template in each example
+   pose (each should be).
 3. **Continuity** along ``lines`` straight lines between consecutive bodies (population bodies,
    then the heaviest and the thinnest): each measurement at :data:`LINE_STEPS` + 1 evenly spaced
    bodies on the line; a step over 0.5 mm that is over 4× both its neighbours' is looked at again
@@ -43,11 +45,14 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 import springjax as sj
-from springjax import compile_cache
+from springjax import compile_cache, validate
 from springjax import measure_plan as plan
 from springjax._reference import reference_section, reference_tape
 from springjax.measurements import MEASUREMENTS, Measurer, _plan, hull_arc
 from springjax.population import sample_population
+from springjax.pose import EXAMPLE_POSES, example_pose, lbs
+from springjax.skeleton import skeleton_for
+from springjax.template import PART_NAMES
 
 SECTIONS = [n for n, m in MEASUREMENTS.items() if m.section_like]
 TAPES = [n for n, m in MEASUREMENTS.items() if m.kind == "surface"]
@@ -185,7 +190,25 @@ def robustness(n):
     undefined = int(sum(np.isnan(np.asarray(x)).sum() for x in m.values()))
     print(f"\nundefined measurements on {n} bodies 4 sd from the mean: {undefined} [target 0: "
           f"{'met' if undefined == 0 else 'MISSED'}]; named: {sorted(m.undefined)}")  # fmt: skip
-    return {"bodies": n, "undefined": undefined, "names": sorted(m.undefined)}
+    # The posture check (validate.posture_problem) on the same standing bodies, and on the
+    # template in each example pose: which are taken for posed.
+    flagged = sum(validate.posture_problem(b[None], model.template) is not None for b in bodies)
+    skeleton = skeleton_for(model.template)
+    poses = {
+        name: validate.posture_problem(
+            np.asarray(lbs(skeleton, model.template.vertices, example_pose(name, PART_NAMES)))[None], model.template
+        )
+        for name in EXAMPLE_POSES
+    }
+    print(f"taken for posed: {flagged} of these {n} standing bodies; of the template in the example poses: "
+          + ", ".join(f"{k} {'no' if p is None else f'{p[1]} {p[2]:.0f} deg'}" for k, p in poses.items()))  # fmt: skip
+    return {
+        "bodies": n,
+        "undefined": undefined,
+        "names": sorted(m.undefined),
+        "posed_standing": int(flagged),
+        "posed_examples": {k: None if p is None else [p[1], p[2]] for k, p in poses.items()},
+    }
 
 
 LINE_STEPS = 120

@@ -26,7 +26,9 @@ radiale → stylion, left and right) is compared with the template's s₀: the b
 ∠(s, s₀) > :data:`POSE_LIMIT` for any segment. Shape alone turns these segments too (a heavier
 thigh or arm moves its landmarks): by at most 11.7° over 300 population bodies, 48 each of the
 sampler's heaviest, thinnest, tallest and shortest, and 500 bodies of the default model 4 sd
-from its mean. The example poses of :mod:`springjax.pose` turn one by 25–98°.
+from its mean. The example poses of :mod:`springjax.pose` turn one by 25–98°. The test is
+coarse: a stance a few degrees off the template's (legs a little apart) passes it and still moves
+the leg lengths by centimetres.
 """
 
 import math
