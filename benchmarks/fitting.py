@@ -1,7 +1,7 @@
 """Fitting to tape measurements on held-out bodies, against a one-shot linear prediction.
 
 Run: python benchmarks/fitting.py [--n 500] [--budget 64] [--extremes 48] [--against MODEL.npz]
-        [--out benchmarks/results/fitting.json]
+        [--noisy 48] [--out benchmarks/results/fitting.json]
 
 Held-out bodies: sample_population(n, seed=0, start=3000) — bodies 3000.. of the default
 population stream, never seen by the default model (trained on bodies 0..2399 of that stream
@@ -21,6 +21,10 @@ training population), generated with the global and the local mapping.
 The full set fitted with the solver's step limit capped at 3, 4, 5, 6 and 8 steps and without a
 cap (accuracy and time per person against the number of steps), and the set's measures that
 are not tapes along the skin, and its tapes along the skin alone (steps and time per step).
+
+``--noisy`` (48; 0 skips it): the full set fitted to the first held-out bodies' own values plus
+tape errors of 5 and 10 mm sd (weight 0.5 and 1 kg), at the default 1 mm tolerance and at a
+tolerance of the error: how close each fit comes to the true body.
 
 ``--extremes`` (48; 0 skips it): the full set fitted on that many of the sampler's heaviest and
 thinnest bodies and on the held-out ones, by the default model and, with ``--against``, by a saved
@@ -247,6 +251,44 @@ def extremes(models: dict, n: int, held_out: np.ndarray, truth: dict) -> dict:
     return out
 
 
+NOISE_MM = (5.0, 10.0)  # the tape errors the noisy part adds (sd, mm; weight: a tenth of it in kg)
+
+
+def noisy(model, test, truth, n):
+    """The full tape set fitted to each held-out body's own values plus N(0, σ²) errors, as tapes
+    taken by hand carry, at the default 1 mm tolerance and at τ = σ: how close each fit comes to
+    the true body (vertices, and every tape re-measured on the fit against the truth), steps,
+    implausible share and batched time per person."""
+    names = SETS["a_full_tape"]
+    test, truth = test[:n], {k: np.asarray(truth[k], np.float64)[:n] for k in names}
+    kg = {k: MEASUREMENTS[k].unit == "kg" for k in names}
+    rng = np.random.default_rng(11)
+    rows = {}
+    print(f"\nnoisy: the full set on {n} held-out bodies, each target plus a N(0, sd^2) error, batched")
+    for sigma in (0.0, *NOISE_MM):
+        noise = {k: rng.normal(size=n) * sigma * (0.1 if kg[k] else 1e-3) for k in names}
+        targets = {k: truth[k] + noise[k] for k in names}
+        for tol in (None, sigma) if sigma else (None,):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                fit, ms = _timed_fit(model, targets, **({} if tol is None else {"tolerances": tol / 1000}))
+            got = measure(fit.vertices, TAPE_MEASURES)
+            row = {
+                "vertex_mm": vertex_error(fit.vertices, test),
+                "tapes_vs_truth_mm": float(np.mean([np.mean(np.abs(np.asarray(got[k]) - truth[k])) * 1000
+                                                    for k in names if not kg[k]])),
+                "mean_steps": float(np.mean(np.asarray(fit.steps))),
+                "implausible": float(np.mean(np.asarray(fit.implausible))),
+                "ms": ms,
+            }  # fmt: skip
+            key = f"sd {sigma:g} mm, tolerance {1 if tol is None else tol:g} mm"
+            rows[key] = row
+            print(f"  {key:<28}: vertices {row['vertex_mm']:6.2f} mm from the true body, tapes "
+                  f"{row['tapes_vs_truth_mm']:5.2f} mm from its own, {row['mean_steps']:5.1f} steps, "
+                  f"implausible {row['implausible']:.0%}, {ms:5.1f} ms per person")  # fmt: skip
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=500)
@@ -255,6 +297,7 @@ def main():
     ap.add_argument("--budget", type=int, default=64, help="bodies of the step-limit part (0: skip it)")
     ap.add_argument("--extremes", type=int, default=48, help="bodies of each extreme build fitted (0: skip)")
     ap.add_argument("--against", help="a saved model to fit the extremes with too, e.g. an earlier default")
+    ap.add_argument("--noisy", type=int, default=48, help="bodies of the noisy-tapes part (0: skip it)")
     ap.add_argument("--out", default="benchmarks/results/fitting.json")
     args = ap.parse_args()
     model = load_default_model()
@@ -312,6 +355,8 @@ def main():
         report[label] = rows
     if args.budget:
         report["budget"] = budget(model, truth, min(args.budget, args.n))
+    if args.noisy:
+        report["noisy"] = noisy(model, test, truth, min(args.noisy, args.n))
     if args.extremes:
         models = {"default": model}
         if args.against:

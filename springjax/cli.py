@@ -578,6 +578,27 @@ def _parse_value(name: str, text: str) -> float:
     return value
 
 
+_TOLERANCE_HELP = (
+    "How far each tape may be off, e.g. 5mm for tapes taken by hand (default 1 mm: every target exact); "
+    "weight keeps 0.1 kg."
+)
+
+
+def _parse_tolerance(text: str | None) -> float | None:
+    """``--tolerance 5mm`` -> 0.005 (metres); ``None`` where not given."""
+    from springjax.units import parse_quantity
+
+    if text is None:
+        return None
+    try:
+        value, kind = parse_quantity(text)
+    except ValueError:
+        _fail(f"--tolerance needs a length with a unit (e.g. 5mm), got {text!r}")
+    if kind != "m" or not 0 < value < 0.5:
+        _fail(f"--tolerance is a length between 0 and 50 cm (e.g. 5mm), got {text!r}")
+    return value
+
+
 def _render_png(path: Path, bodies: list, faces, titles: list[str]) -> None:
     import matplotlib
 
@@ -624,6 +645,7 @@ def fit(
         Path | None, typer.Option("--model", help="Model file; the default model if omitted.")
     ] = None,
     png: Annotated[bool, typer.Option("--png", help="Also write a front and side render beside the mesh.")] = False,
+    tolerance: Annotated[str | None, typer.Option(help=_TOLERANCE_HELP)] = None,
 ) -> None:
     """Fit a body to tape measurements; print target / achieved / error and write the mesh (and a PNG with --png)."""
     import numpy as np
@@ -657,9 +679,10 @@ def fit(
     targets = {k: _parse_value(k, v) for k, v in given.items() if v is not None}
     if not targets:
         _fail("give at least one measurement, e.g. --stature 178cm --waist 86cm")
+    tol = _parse_tolerance(tolerance)
     _writable(out, "--out")
     model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
-    result = fit_measurements(model, targets)
+    result = fit_measurements(model, targets, tolerances=tol)
     meshfiles.write_mesh(out, np.asarray(result.vertices), model.template.faces)
     if png:
         _render_png(out.with_suffix(".png"), [result.vertices], model.template.quads, ["fitted body"])
@@ -699,6 +722,7 @@ def fit_table_cmd(
     model_path: Annotated[
         Path | None, typer.Option("--model", help="Model file; the default model if omitted.")
     ] = None,
+    tolerance: Annotated[str | None, typer.Option(help=_TOLERANCE_HELP)] = None,
 ) -> None:
     """Fit a body to every person of a table of tape measurements (resumably; a bad row is reported in its output
     row); write fitted parameters, achieved values, residuals, flags and predicted measurements with uncertainties."""
@@ -713,6 +737,7 @@ def fit_table_cmd(
     _option(chunk, "--chunk", low=1, integer=True)
     if workers is not None:
         _option(workers, "--workers", low=1, integer=True)
+    tol = _parse_tolerance(tolerance)
     model = SpringModel.load(model_path) if model_path else load_default_model(on_progress=_say)
     columns = (TextColumn("people"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*columns) as bar:
@@ -721,6 +746,7 @@ def fit_table_cmd(
             fit_table(
                 model, people, out, units=units, weight_units=weight_units, keep=keep or None, meshes=meshes,
                 chunk=chunk, executor=executor, on_progress=lambda d, n: bar.update(task, completed=d, total=n),
+                options=None if tol is None else {"tolerances": tol},
             )  # fmt: skip
     import pyarrow.parquet as pq
 

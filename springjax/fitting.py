@@ -33,6 +33,12 @@ directions' prior sd is only the part of each PCA coefficient's sd that the sema
 parameters leave unexplained (:func:`~springjax.fit_problem.unexplained_std`; the solve's prior counts the shared
 part twice). ``benchmarks/fitting.py`` measures how well these uncertainties are calibrated.
 
+τ is what a target is worth against the prior: the 1 mm default treats every target as exact.
+Tapes taken by hand carry errors of several millimetres, which no body meets all together; at
+τ = 1 mm the solve bends the body to meet the errors, and it lands further from the person and
+beyond the population (``benchmarks/fitting.py --noisy``). Give such targets a tolerance of
+their error (``tolerances=0.005`` for 5 mm): the targets then count as r_t ~ N(0, 1) draws.
+
 A :class:`Fitter` is set up once for a model and a set of target names (it holds the compiled
 programs and the weight form) and then fits any number of people; :func:`fit_measurements` is
 its one-shot form.
@@ -40,6 +46,7 @@ its one-shot form.
 
 import dataclasses
 import functools
+import numbers
 import os
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -203,7 +210,9 @@ class Fitter:
         model: a :class:`~springjax.SpringModel`.
         target_names: the measurements every call gives values for; names or aliases from
             :data:`springjax.MEASUREMENTS`.
-        tolerances: ``{name: τ}`` per-target tolerance (defaults: 1 mm, 0.1 kg for weight).
+        tolerances: ``{name: τ}`` per-target tolerance (defaults: 1 mm, 0.1 kg for weight), or
+            one number τ (metres) for every target in metres, weight keeping its 0.1 kg: for
+            tapes taken by hand, their error (e.g. 0.005; see the module docstring).
         prior_weight: w, the weight of the population prior.
         n_residual: K, PCA residual directions used beyond the semantic parameters (0: none).
         residual_scale: prior scale of those directions, as a fraction of their training sd.
@@ -233,7 +242,7 @@ class Fitter:
         model: SpringModel,
         target_names: str | tuple[str, ...] | list[str],
         *,
-        tolerances: Mapping[str, float | int] | None = None,
+        tolerances: Mapping[str, float | int] | float | int | None = None,
         prior_weight: float | int = 1.0,
         n_residual: int = 40,
         residual_scale: float | int = 1.0,
@@ -252,9 +261,23 @@ class Fitter:
             raise InputError("no targets given: pass at least one measurement, e.g. {'stature': 1.78}")
         check_one_name_per_quantity(requested)
         names = resolve_names(requested)
-        tol = {n: (0.1 if MEASUREMENTS[n].unit == "kg" else 1e-3) for n in names}
-        if tolerances is not None and not isinstance(tolerances, Mapping):
-            raise InputError(f"tolerances must be a mapping {{name: tolerance}}, got {type(tolerances).__name__}")
+        length_tol = 1e-3
+        if isinstance(tolerances, numbers.Real) and not isinstance(tolerances, bool):
+            length_tol = validate.number(
+                tolerances, "tolerances", low=0, low_open=True, hint=" (metres: e.g. 0.005 for tapes taken by hand)"
+            )
+            if length_tol >= 0.5:
+                raise InputError(
+                    f"tolerances={tolerances:g} is in metres and would leave the targets almost unweighed: "
+                    "give a tape's error in metres, e.g. 0.005 for 5 mm"
+                )
+            tolerances = None
+        elif tolerances is not None and not isinstance(tolerances, Mapping):
+            raise InputError(
+                f"tolerances must be a number (metres, for every target in metres) or a mapping "
+                f"{{name: tolerance}}, got {type(tolerances).__name__}"
+            )
+        tol = {n: (0.1 if MEASUREMENTS[n].unit == "kg" else length_tol) for n in names}
         for k, v in (tolerances or {}).items():
             canon = resolve_names(k)[0]
             if canon not in names:
@@ -388,7 +411,7 @@ def fit_measurements(
     model: SpringModel,
     targets: Mapping[str, object],
     *,
-    tolerances: Mapping[str, float | int] | None = None,
+    tolerances: Mapping[str, float | int] | float | int | None = None,
     prior_weight: float | int = 1.0,
     n_residual: int = 40,
     residual_scale: float | int = 1.0,

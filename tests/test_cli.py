@@ -160,6 +160,16 @@ def test_fit_and_demo_commands(tmp_path, small_model_file):
     assert res.exit_code == 0 and out.with_suffix(".png").is_file(), res.output
     res = runner.invoke(app, ["fit", "--model", str(model), "--stature", "172", "--out", str(out)])
     assert res.exit_code == 1 and "needs a number with a unit" in res.output
+    # Tapes taken by hand: a tolerance of their error, as a length.
+    res = runner.invoke(
+        app, ["fit", "--model", str(model), "--stature", "172cm", "--tolerance", "5mm", "--out", str(out)]
+    )
+    assert res.exit_code == 0 and "stature" in res.output, res.output
+    for bad in ("5", "5kg", "2m"):
+        res = runner.invoke(
+            app, ["fit", "--model", str(model), "--stature", "172cm", "--tolerance", bad, "--out", str(out)]
+        )
+        assert res.exit_code == 1 and "--tolerance" in res.output, (bad, res.output)
     res = runner.invoke(app, ["demo", "--model", str(model), "--out", str(tmp_path / "demo")])
     assert res.exit_code == 0, res.output
     names = {p.name for p in (tmp_path / "demo").iterdir()}

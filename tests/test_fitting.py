@@ -65,6 +65,28 @@ def test_implausible_holds_at_the_population_extremes(model, small_population):
     assert bool(beyond.implausible)
 
 
+def test_one_tolerance_for_every_tape_weighs_noisy_targets_as_their_error(model, small_population):
+    """``tolerances=τ`` is the mapping with τ for every target in metres (weight keeps 0.1 kg).
+    Tapes taken by hand are off by millimetres: weighed at 1 mm the solve bends the body to meet
+    those errors, and at their own error it stays nearer the population (a smaller prior
+    distance) while every target stays within a few errors."""
+    names = ["stature", "chest_circumference", "natural_waist_circumference", "hip_circumference", "weight"]
+    bodies = small_population.vertices[[3, 11, 19, 27]]
+    truth = measure(bodies, names)
+    rng = np.random.default_rng(5)
+    noisy = {n: np.asarray(truth[n]) + rng.normal(size=4) * (1.0 if n == "weight" else 0.01) for n in names}
+    one = fit_measurements(model, noisy, tolerances=0.01, uncertainty_for=())
+    mapped = fit_measurements(model, noisy, tolerances={n: 0.01 for n in names[:-1]}, uncertainty_for=())
+    np.testing.assert_array_equal(one.vertices, mapped.vertices)
+    exact = fit_measurements(model, noisy, uncertainty_for=())
+    assert (one.prior_distance < exact.prior_distance).all(), (one.prior_distance, exact.prior_distance)
+    for n in names[:-1]:
+        assert (np.abs(one.residuals[n]) < 0.03).all(), n
+    for bad, match in ((5, "is in metres"), (0.0, "tolerances must be"), (float("nan"), "tolerances must be")):
+        with pytest.raises(ValueError, match=match):
+            fit_measurements(model, noisy, tolerances=bad)
+
+
 def test_bad_targets_fail_before_solving(model):
     with pytest.raises(ValueError, match="Did you mean stature"):
         fit_measurements(model, {"statue": 1.7})
