@@ -7,7 +7,8 @@ logic stays in Python, on the server, beside the model. Each visitor (browser ta
 :class:`~springjax.app_session.Session`, which does the work; this module only lays out the
 panels and shows what the session returns:
 
-* **Measurements**: any subset of tape measures in cm or inches (kg or lb), *Fit*, then a table
+* **Measurements**: any subset of tape measures in cm or inches (kg or lb), how far off they may
+  be (exact, or taken by hand: 5 or 10 mm), *Fit*, then a table
   of target, achieved and error (missed targets marked) and the predicted unstated measures
   with ± one sd; warnings for a fit that did not converge or lies beyond the population;
 * **Reshape**: a slider for each of the 23 semantic parameters (cm), the local / global
@@ -29,7 +30,7 @@ import numpy as np
 import trimesh
 import viser
 
-from .app_session import FIT_FIELDS, LENGTH_UNITS, MASS_UNITS, POSES, FieldError, FitView, Session
+from .app_session import FIT_FIELDS, LENGTH_UNITS, MASS_UNITS, POSES, TAPE_ERRORS, FieldError, FitView, Session
 from .errors import InputError
 from .measurements import MEASUREMENTS
 from .model import SpringModel, load_default_model
@@ -112,6 +113,12 @@ class _Page:
                 self.field_errors[name] = gui.add_markdown("", visible=False)
             self.fields[_OTHER] = gui.add_text("Other", "", hint="name = value, …  e.g. knee = 38, neck_base = 42")
             self.field_errors[_OTHER] = gui.add_markdown("", visible=False)
+            self.tape_error = gui.add_dropdown(
+                "Tape error",
+                tuple(TAPE_ERRORS),
+                initial_value="exact (1 mm)",
+                hint="how far the tapes may be off; taken by hand, a few mm (taken as exact, they bend the body)",
+            )
             fit = gui.add_button("Fit")
             self.fit_status = gui.add_markdown("Enter any of the measurements, then press *Fit*.")
             self.fit_table = gui.add_markdown("")
@@ -226,7 +233,7 @@ class _Page:
             "them after an upgrade: seconds to a couple of minutes)"
         )
         t0 = time.perf_counter()
-        view = self.session.fit(targets)
+        view = self.session.fit(targets, TAPE_ERRORS[self.tape_error.value])
         self._sync_sliders()
         self._show(self.session.vertices)
         self.fit_table.content = self._render_fit(view)

@@ -42,7 +42,17 @@ from .model import SpringModel
 from .skeleton import skeleton_for
 from .units import PLAUSIBLE, parse_quantity
 
-__all__ = ["FIT_FIELDS", "LENGTH_UNITS", "MASS_UNITS", "POSES", "FieldError", "FitView", "Session", "parse_field"]
+__all__ = [
+    "FIT_FIELDS",
+    "LENGTH_UNITS",
+    "MASS_UNITS",
+    "POSES",
+    "TAPE_ERRORS",
+    "FieldError",
+    "FitView",
+    "Session",
+    "parse_field",
+]
 
 # The page's tape-measure fields: (name, label), in the order a tailor takes them.
 FIT_FIELDS: tuple[tuple[str, str], ...] = (
@@ -64,6 +74,10 @@ FIT_FIELDS: tuple[tuple[str, str], ...] = (
 LENGTH_UNITS = {"cm": 0.01, "in": 0.0254}
 MASS_UNITS = {"kg": 1.0, "lb": 0.45359237}
 POSES = {"A-pose": "a_pose", "T-pose": "t_pose", "Arms down": "arms_down"}
+# How far the typed tapes may be off: a fit's tolerance for every length target (None: the 1 mm
+# default, exact targets). Tapes taken by hand are off by millimetres, and a fit that takes them
+# as exact bends the body to meet their errors (springjax.fitting's module docstring).
+TAPE_ERRORS = {"exact (1 mm)": None, "by hand (5 mm)": 0.005, "by hand, roughly (10 mm)": 0.01}
 # A body part's colour on the page, and the ramp of the displacement colour map (blue: still,
 # through white, to red: moved by COLOUR_SCALE metres or more).
 SKIN = (200, 170, 150)
@@ -311,11 +325,13 @@ class Session:
             f"(1st–99th percentile {lo / factor:.4g}–{hi / factor:.4g} {unit})",
         )
 
-    def fit(self, targets: Mapping[str, float]) -> FitView:
-        """Fit the body to ``targets`` (metres, kg) and show it; the fit as the page shows it."""
+    def fit(self, targets: Mapping[str, float], tolerance: float | None = None) -> FitView:
+        """Fit the body to ``targets`` (metres, kg) and show it; the fit as the page shows it.
+        ``tolerance`` (metres) is every length target's, for tapes taken by hand (:data:`TAPE_ERRORS`);
+        ``None``: the fit's default, 1 mm."""
         with self.lock:
             canon = {resolve_names(n)[0]: float(v) for n, v in targets.items()}
-            result = fit_measurements(self.model, canon, mapping=self.mapping)
+            result = fit_measurements(self.model, canon, mapping=self.mapping, tolerances=tolerance)
             # The sliders show the fitted body's own semantic parameters (what the fit's
             # parameters and residual PCA directions make of it), and the rest of its shape is
             # kept as a displacement, so an edit reshapes this body (as model.reshape does).

@@ -23,7 +23,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from springjax import app as page_module
-from springjax.app_session import FieldError, Session, parse_field
+from springjax.app_session import TAPE_ERRORS, FieldError, Session, parse_field
 from springjax.cli import app as cli_app
 from springjax.errors import InputError
 
@@ -88,6 +88,10 @@ def test_a_fit_is_shown_target_by_target_and_moves_the_sliders(session):
     assert view.predicted and all(sd > 0 for _, _, sd in view.predicted)
     # The sliders show the fitted body's own semantic parameters.
     assert session.parameters == pytest.approx(np.asarray(session.model.measure(session.vertices)), abs=1e-5)
+    # Tapes taken by hand: each target may be off by the chosen error, and is not marked missed within it.
+    by_hand = session.fit(targets, TAPE_ERRORS["by hand (5 mm)"])
+    for _, _, _, error, missed in by_hand.rows:
+        assert abs(error) < 5e-3 and not missed
     session.reset()
 
 
