@@ -77,6 +77,20 @@ display(HTML("<b>predicted</b><table><tr><th>measurement</th><th>value</th><th>u
              + "".join(rows) + "</table>"))  # fmt: skip
 
 # %% [markdown]
+# ## Tapes taken by hand
+#
+# Each target counts by its tolerance, 1 mm by default: taken as exact. Tapes taken by hand are
+# off by several millimetres, and a fit that takes them as exact bends the body to meet those
+# errors. Give them a tolerance of their error: the body stays nearer the population, and the
+# fit of tapes 5 mm off lands nearer the person (the README's "Tapes taken by hand" measures it).
+
+# %%
+by_hand = sj.fit_measurements(model, targets, tolerances=0.005)  # metres, every length target
+print(by_hand.table(targets))
+print(f"distance from the population mean: {float(by_hand.prior_distance):.2f} sd "
+      f"(exact targets: {float(fit.prior_distance):.2f} sd)")  # fmt: skip
+
+# %% [markdown]
 # ## Contradictory targets do not crash
 #
 # A very short person with a very long inseam cannot exist; the fit says which targets it missed.
