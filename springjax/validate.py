@@ -189,24 +189,40 @@ def orientation_problem(vertices: np.ndarray, landmarks: dict[str, int]) -> tupl
 def posture_problem(vertices: np.ndarray, template) -> tuple[int, str, float] | None:
     """The first body of ``vertices`` (N, V, 3) that is posed, with the limb segment furthest
     from the template's and its angle in degrees, or ``None``: a segment s of the body is turned
-    by ∠(s, s₀) = arccos(s·s₀ / ‖s‖‖s₀‖) from the template's s₀ (module docstring), and the body
-    is posed where one exceeds :data:`POSE_LIMIT`. Reads only the landmarks' rows."""
-    names = sorted({n for pair in _SEGMENTS.values() for n in pair})
-    at = {n: i for i, n in enumerate(names)}
-    index = [template.landmarks[n] for n in names]
+    by ∠(s, s₀) = arccos(s·ŝ₀ / ‖s‖) from the template's s₀ (module docstring), and the body is
+    posed where one exceeds :data:`POSE_LIMIT`. Reads only the landmarks' rows."""
+    index, a, b, rest = _segments(template)
     rows = np.asarray(vertices)[:, index].astype(np.float64)
-    rest = np.asarray(template.vertices, np.float64)[index]
-    a, b = ([at[pair[k]] for pair in _SEGMENTS.values()] for k in (0, 1))
-    seg, seg0 = rows[:, b] - rows[:, a], rest[b] - rest[a]  # (N, S, 3), (S, 3)
-    norm = np.linalg.norm(seg, axis=-1) * np.linalg.norm(seg0, axis=-1)
-    cos = np.einsum("nsk,sk->ns", seg, seg0) / np.maximum(norm, 1e-300)
-    turned = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    posed = np.flatnonzero(turned.max(axis=1) > POSE_LIMIT)
+    seg = rows[:, b] - rows[:, a]  # (N, S, 3)
+    cos = np.einsum("nsk,sk->ns", seg, rest) / np.maximum(np.linalg.norm(seg, axis=-1), 1e-300)
+    posed = np.flatnonzero(cos.min(axis=1) < _COS_LIMIT)
     if not len(posed):
         return None
     i = int(posed[0])
-    k = int(np.argmax(turned[i]))
-    return i, list(_SEGMENTS)[k], float(turned[i, k])
+    k = int(np.argmin(cos[i]))
+    return i, list(_SEGMENTS)[k], float(np.degrees(np.arccos(np.clip(cos[i, k], -1.0, 1.0))))
+
+
+_COS_LIMIT = math.cos(math.radians(POSE_LIMIT))
+_SEGMENT_CACHE: dict[int, tuple] = {}
+
+
+def _segments(template) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(the landmarks' vertex rows, each segment's two ends among them, the template's unit
+    segments ŝ₀ (S, 3)), kept per template: a one-body call checks its posture in a few array
+    operations."""
+    kept = _SEGMENT_CACHE.get(id(template))
+    if kept is None or kept[0] is not template:
+        names = sorted({n for pair in _SEGMENTS.values() for n in pair})
+        at = {n: i for i, n in enumerate(names)}
+        index = np.asarray([template.landmarks[n] for n in names])
+        a, b = (np.asarray([at[pair[k]] for pair in _SEGMENTS.values()]) for k in (0, 1))
+        rest = np.asarray(template.vertices, np.float64)[index]
+        rest = rest[b] - rest[a]
+        kept = (template, index, a, b, rest / np.linalg.norm(rest, axis=-1, keepdims=True))
+        _SEGMENT_CACHE.clear()  # one template at a time is the common case; never more than one kept
+        _SEGMENT_CACHE[id(template)] = kept
+    return kept[1:]
 
 
 def bodies(vertices: object, template, *, name: str = "vertices", upright: bool = True, values: bool = True) -> None:
