@@ -159,7 +159,7 @@ class FitView:
         return not self.warnings and not any(r[4] for r in self.rows)
 
 
-def _view(result: FitResult, targets: Mapping[str, float]) -> FitView:
+def _view(result: FitResult, targets: Mapping[str, float], tolerance: float | None = None) -> FitView:
     rows = tuple(
         (
             name,
@@ -181,6 +181,11 @@ def _view(result: FitResult, targets: Mapping[str, float]) -> FitView:
         warnings.append(
             f"this body lies beyond the training population ({float(result.prior_distance):.1f} sd from its "
             "mean): its shape is the model's extrapolation"
+        )
+    if warnings and tolerance is None and len(rows) >= 2:
+        warnings.append(
+            "if these tapes were taken by hand, choose their Tape error (e.g. 5 mm): taken as exact, their "
+            "errors bend the body"
         )
     return FitView(rows, predicted, tuple(warnings))
 
@@ -338,7 +343,7 @@ class Session:
             fitted = np.asarray(result.vertices, np.float64)
             self.parameters = np.asarray(self.model.measure(fitted.astype(np.float32)), np.float64)
             self.extra = fitted - self._rest(self.parameters)
-            view = _view(result, canon)
+            view = _view(result, canon, tolerance)
             self.last_fit = view
             self._edit()
             return view

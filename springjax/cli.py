@@ -539,6 +539,8 @@ def register(
         f"surface distance median {np.median(fit):.2f} / p95 {np.percentile(fit, 95):.2f}"
         + (" mm" if units is None else f" {units}")
     )
+    if write == "posed":  # measurements are defined standing, in the template's pose
+        typer.echo("  it stands as the scan does: to measure it, write it in the template's pose too (--write both)")
     if not res.success:
         _fail(res.message)
 
@@ -695,6 +697,13 @@ def fit(
         )
     if not bool(result.success):
         typer.secho(f"warning: {result.message}", err=True)
+    missed = any(bool(m) for m in result.missed.values())
+    if (missed or bool(result.implausible)) and tol is None and len(targets) >= 2:
+        typer.secho(
+            "hint: if these tapes were taken by hand, give their error (e.g. --tolerance 5mm): "
+            "taken as exact, their errors bend the body",
+            err=True,
+        )
     typer.echo(f"wrote {out}" + (f" and {out.with_suffix('.png')}" if png else ""))
 
 

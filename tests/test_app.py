@@ -92,6 +92,11 @@ def test_a_fit_is_shown_target_by_target_and_moves_the_sliders(session):
     by_hand = session.fit(targets, TAPE_ERRORS["by hand (5 mm)"])
     for _, _, _, error, missed in by_hand.rows:
         assert abs(error) < 5e-3 and not missed
+    # Tapes that make no plausible body, taken as exact: the warnings suggest a tape error.
+    odd = {"stature": 1.50, "waist": 1.40}
+    exact = session.fit(odd)
+    assert not exact.ok and "choose their Tape error" in exact.warnings[-1]
+    assert not any("Tape error" in w for w in session.fit(odd, TAPE_ERRORS["by hand (5 mm)"]).warnings)
     session.reset()
 
 

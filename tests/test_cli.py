@@ -186,6 +186,7 @@ def test_register_command(tmp_path, small_model_file):
     res = runner.invoke(app, ["register", str(scans / "a.ply"), "--model", str(model), "--out", str(out)])
     assert res.exit_code == 0, res.output
     assert "of the vertices on data" in res.output and len(trimesh.load(out, process=False).vertices) == 13380
+    assert "--write both" in res.output  # the posed body is written: how to get one to measure
     res = runner.invoke(app, ["register", str(scans), "--model", str(model), "--out", str(tmp_path / "many")])
     assert res.exit_code == 0, res.output
     assert "1 meshes" in res.output and (tmp_path / "many" / "a.registration.json").is_file()
