@@ -92,13 +92,14 @@ class PostureWarning(UserWarning):
     Unpose it first: a registered scan's ``rest_vertices``, or :func:`springjax.pose.unpose`."""
 
 
-def _check_posture(vertices, template: Template) -> None:
-    """Warn (:class:`PostureWarning`) where a body of ``vertices`` is posed (:func:`validate.posture_problem`)."""
-    found = validate.posture_problem(np.asarray(vertices).reshape(-1, template.n_vertices, 3), template)
+def _check_values(given, flat, template: Template) -> None:
+    """:func:`validate.body_values` of the bodies as given, then a :class:`PostureWarning` where
+    one of them, ``flat`` (N, V, 3), is posed (:func:`validate.posture_problem`)."""
+    validate.body_values(given, template)
+    found = validate.posture_problem(flat, template)
     if found is not None:
         i, segment, angle = found
-        n = int(np.prod(np.shape(vertices)[:-2]))
-        which = f"body {i} of {n}" if n > 1 else "the body"
+        which = f"body {i} of {len(flat)}" if len(flat) > 1 else "the body"
         warnings.warn(
             f"{which} is posed: its {segment} is turned {angle:.0f}° from the template's standing pose "
             f"(shape alone turns it by under {validate.POSE_LIMIT:.0f}°), and the measurements are defined "
@@ -387,8 +388,7 @@ class Measurer:
         # checked first; traced bodies have no values to check.
         late = not traced and flat.shape[0] <= MEASURE_CHUNK and self.program.ready(flat, d)
         if not late and not isinstance(flat, jax.core.Tracer):
-            validate.body_values(given, t)
-            _check_posture(given, t)
+            _check_values(given, flat, t)
         if traced:
             both = self.one("both")
             vals = jax.vmap(lambda x: both(x, d))(flat) if flat.shape[0] != 1 else both(flat[0], d)[None]
@@ -396,8 +396,7 @@ class Measurer:
             return Measurements({n: vals[..., i] for i, n in enumerate(self.names)})
         vals = _in_chunks(self.program, flat, d)
         if late:
-            validate.body_values(given, t)
-            _check_posture(given, t)
+            _check_values(given, flat, t)
         host = np.array(vals)  # one transfer (a writable copy), for the NaN check and the result
         redo = np.flatnonzero(np.isnan(host).any(axis=1))
         if len(redo):  # a plane crossed more edges than the fast program holds

@@ -38,6 +38,7 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
+from ._limits import SETUPS
 from .errors import InputError
 from .units import body_height_hint
 
@@ -204,25 +205,23 @@ def posture_problem(vertices: np.ndarray, template) -> tuple[int, str, float] | 
 
 
 _COS_LIMIT = math.cos(math.radians(POSE_LIMIT))
-_SEGMENT_CACHE: dict[int, tuple] = {}
 
 
 def _segments(template) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(the landmarks' vertex rows, each segment's two ends among them, the template's unit
-    segments ŝ₀ (S, 3)), kept per template: a one-body call checks its posture in a few array
-    operations."""
-    kept = _SEGMENT_CACHE.get(id(template))
-    if kept is None or kept[0] is not template:
+    segments ŝ₀ (S, 3)), kept per template in :data:`~springjax._limits.SETUPS`: a one-body
+    call checks its posture in a few array operations."""
+
+    def build() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         names = sorted({n for pair in _SEGMENTS.values() for n in pair})
         at = {n: i for i, n in enumerate(names)}
         index = np.asarray([template.landmarks[n] for n in names])
         a, b = (np.asarray([at[pair[k]] for pair in _SEGMENTS.values()]) for k in (0, 1))
         rest = np.asarray(template.vertices, np.float64)[index]
         rest = rest[b] - rest[a]
-        kept = (template, index, a, b, rest / np.linalg.norm(rest, axis=-1, keepdims=True))
-        _SEGMENT_CACHE.clear()  # one template at a time is the common case; never more than one kept
-        _SEGMENT_CACHE[id(template)] = kept
-    return kept[1:]
+        return index, a, b, rest / np.linalg.norm(rest, axis=-1, keepdims=True)
+
+    return SETUPS.get("indices", template, "posture", build)
 
 
 def bodies(vertices: object, template, *, name: str = "vertices", upright: bool = True, values: bool = True) -> None:
