@@ -96,7 +96,7 @@ def _check_values(given, flat, template: Template) -> None:
     """:func:`validate.body_values` of the bodies as given, then a :class:`PostureWarning` where
     one of them, ``flat`` (N, V, 3), is posed (:func:`validate.posture_problem`)."""
     validate.body_values(given, template)
-    found = validate.posture_problem(flat, template)
+    found = validate.posture_problem(np.asarray(flat), template)  # a view of a concrete JAX array
     if found is not None:
         i, segment, angle = found
         which = f"body {i} of {len(flat)}" if len(flat) > 1 else "the body"
