@@ -31,7 +31,19 @@ from jax import export
 from .fit_rows import Loops, looped
 from .measurements import DEFAULT_DENSITY, MEASUREMENTS, fit_plan, restricted_evaluator
 
-__all__ = ["TABLE", "Evaluators", "FitData", "Settings", "fit_data", "solve_fn", "spread_fn", "unexplained_std"]
+__all__ = [
+    "CONTROLS",
+    "TABLE",
+    "Evaluators",
+    "FitData",
+    "Settings",
+    "fit_data",
+    "solve_fn",
+    "solver_controls",
+    "solver_structure",
+    "spread_fn",
+    "unexplained_std",
+]
 
 TABLE = tuple(MEASUREMENTS)
 """The rows of the masked residual: every measurement, in the table's order."""
@@ -49,8 +61,41 @@ class Settings(NamedTuple):
     dtype: jnp.dtype
 
     def structure(self) -> tuple:
-        """What the compiled programs depend on: the rest is data (:class:`FitData`)."""
-        return (self.n_residual, self.solver, self.max_steps, self.dtype)
+        """What the compiled programs depend on: the rest is data (:class:`FitData`), the
+        default solver's tolerances included (:func:`solver_structure`)."""
+        return (self.n_residual, solver_structure(self.solver), self.max_steps, self.dtype)
+
+
+CONTROLS = ("rtol", "atol", "ftol")
+"""The tolerances of :class:`~springjax.fit_solver.FitLevenbergMarquardt` that a fit passes to
+its solve as data (:attr:`FitData.controls`), so that fits differing only in them share one
+compiled program."""
+
+
+def solver_structure(solver) -> Any:
+    """What a fit's program depends on of its ``solver``: ``None`` for the default; a
+    :class:`~springjax.fit_solver.FitLevenbergMarquardt` with its :data:`CONTROLS` set to 0
+    (their values are data, :func:`solver_controls`); any other solver whole."""
+    if solver is None:
+        return None
+    # Imported only when a solver is given: a default fit whose solve is stored needs no optimistix.
+    import equinox as eqx  # noqa: PLC0415 (see the comment)
+
+    from .fit_solver import FitLevenbergMarquardt  # noqa: PLC0415 (the same)
+
+    if type(solver) is not FitLevenbergMarquardt:
+        return solver
+    return eqx.tree_at(lambda s: [getattr(s, c) for c in CONTROLS], solver, [0.0] * len(CONTROLS))
+
+
+def solver_controls(solver) -> tuple[float, ...]:
+    """The :data:`CONTROLS` of a fit's ``solver`` (``None``: the default
+    :class:`~springjax.fit_solver.FitLevenbergMarquardt`'s); another solver's program does
+    not read them, so it gets the default's."""
+    from .fit_solver import FitLevenbergMarquardt  # noqa: PLC0415 (as in solver_structure)
+
+    own = solver if type(solver) is FitLevenbergMarquardt else FitLevenbergMarquardt()
+    return tuple(float(getattr(own, c)) for c in CONTROLS)
 
 
 class FitData(NamedTuple):
@@ -74,6 +119,7 @@ class FitData(NamedTuple):
     bank_offset: jax.Array  # (NB, 3)
     place_rows: jax.Array  # (n_x, NP, 3): at Loops.place
     place_offset: jax.Array  # (NP, 3)
+    controls: jax.Array  # (3,): the solver's CONTROLS (solver_controls)
     subs: dict
 
 
@@ -251,6 +297,7 @@ def fit_data(
         bank_offset=jnp.asarray(offset3[ev.loops.bank], dt),
         place_rows=jnp.asarray(rows3[:, ev.loops.place], dt),
         place_offset=jnp.asarray(offset3[ev.loops.place], dt),
+        controls=jnp.asarray(solver_controls(settings.solver), dt),
         subs=subs,
     )
 
@@ -316,11 +363,14 @@ def solve_fn(ev: Evaluators, table: tuple, settings: Settings, *, masked: bool) 
 
     def solve(data: FitData, tol, active, target):
         # Imported when a solve is traced: a stored one is loaded and run without optimistix.
-        import optimistix as optx  # noqa: PLC0415 (see the comment)
+        import equinox as eqx  # noqa: PLC0415 (see the comment)
+        import optimistix as optx  # noqa: PLC0415 (the same)
 
         from .fit_solver import FitLevenbergMarquardt, last_jacobian  # noqa: PLC0415 (the same)
 
         solver = FitLevenbergMarquardt() if settings.solver is None else settings.solver
+        if type(solver) is FitLevenbergMarquardt:  # its tolerances are data: one program serves all
+            solver = eqx.tree_at(lambda s: [getattr(s, c) for c in CONTROLS], solver, list(data.controls))
         dt = settings.dtype
         measured = _measured(ev, data, table, active if masked else None)
         weight = active.astype(dt) if masked else jnp.ones(len(table), dt)

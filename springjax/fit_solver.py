@@ -87,6 +87,9 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
     people fitted to the full tape set this took 0.56 steps per person off 11.7 and moved
     the targets' mean error by 0.0002 mm.
     The accuracy and step counts of these settings are measured by ``benchmarks/fitting.py``.
+
+    In a fit ``rtol``, ``atol`` and ``ftol`` are data of the compiled solve
+    (:data:`springjax.fit_problem.CONTROLS`), so fits that differ only in them share one program.
     """
 
     rtol: float = 0.1
@@ -112,7 +115,8 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
             small &= optx.max_norm(jnp.abs(change) / (self.atol + self.rtol * jnp.abs(new_state.f_info.residual))) < 1
             weak = new_state.search_state.step_size >= 10.0
             new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | (accepted & weak & small))
-        if self.ftol > 0:
+        # (ftol may be a traced scalar, program data of a fit: so the test is masked, not skipped.)
+        if not isinstance(self.ftol, (int, float)) or self.ftol > 0:
             # A crawl: the step just accepted lowered the loss by under ftol of it.
             before = jnp.sum(state.f_info.residual**2)
             after = jnp.sum(new_state.f_info.residual**2)
@@ -124,6 +128,7 @@ class FitLevenbergMarquardt(optx.AbstractGaussNewton):
                 rejected = ~accepted & ~state.first_step
                 ahead = state.f_info.jac.mv(state.y_eval - y) + state.f_info.residual
                 crawl |= rejected & (before - jnp.sum(ahead**2) < self.ftol * before)
+            crawl &= jnp.asarray(self.ftol) > 0
             new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | crawl)
         # The aux of the point returned (optimistix's step returns that of the previous one).
         return new_y, new_state, new_state.aux

@@ -60,7 +60,17 @@ from . import model as model_module
 from ._limits import SETUPS
 from ._threads import run_calls
 from .errors import InputError, SolveError
-from .fit_problem import TABLE, Evaluators, FitData, Settings, fit_data, solve_fn, spread_fn
+from .fit_problem import (
+    TABLE,
+    Evaluators,
+    FitData,
+    Settings,
+    fit_data,
+    solve_fn,
+    solver_controls,
+    solver_structure,
+    spread_fn,
+)
 from .fit_rows import looped
 from .measurements import MEASUREMENTS, TAPE_MEASURES, ByName, check_one_name_per_quantity, resolve_names
 from .model import SpringModel
@@ -322,9 +332,17 @@ class Fitter:
         self.settings = settings
         self._structure = (model, table, spread, settings, masked, stored)
         self.programs: _Programs = self._programs("fast")
-        self.data: FitData = SETUPS.get(
-            "fit_data", model, (data_names, settings), lambda: _stored_data(model, self.programs, data_names, settings)
+        # Kept per structure: fits that differ only in the solver's tolerances share the data
+        # too, each with its own controls (fit_problem.solver_controls).
+        data_key = (data_names, settings._replace(solver=solver_structure(solver)))
+        data: FitData = SETUPS.get(
+            "fit_data", model, data_key, lambda: _stored_data(model, self.programs, data_names, settings)
         )
+        if solver is not None:
+            controls = np.asarray(solver_controls(solver), settings.dtype)
+            if not np.array_equal(np.asarray(data.controls), controls):
+                data = data._replace(controls=jax.device_put(controls))
+        self.data = data
         self._rows = np.asarray([table.index(n) for n in names], np.int32)
         self._active = np.zeros(len(table), bool)
         self._active[self._rows] = True

@@ -276,8 +276,9 @@ def test_step_ahead_stop_saves_the_confirming_step(model):
     targets = {n: float(v) for n, v in measure(body, names).items()}
     # (Without the stop on a crawl, which test_a_crawl_stops_the_fit checks.)
     ahead = fit_measurements(model, targets, uncertainty_for=(), solver=FitLevenbergMarquardt(ftol=0.0))
+    # The solver's tolerances are data: these two share one program (max_steps is its structure).
     taken = fit_measurements(
-        model, targets, uncertainty_for=(), solver=FitLevenbergMarquardt(predicted_stop=False, ftol=0.0)
+        model, targets, uncertainty_for=(), solver=FitLevenbergMarquardt(predicted_stop=False, ftol=0.0), max_steps=200
     )
     tight = FitLevenbergMarquardt(rtol=1e-5, atol=1e-5, predicted_stop=False, ftol=0.0)
     exact = fit_measurements(model, targets, uncertainty_for=(), solver=tight, max_steps=200)
@@ -304,8 +305,11 @@ def test_a_crawl_stops_the_fit(model):
     body = sample_population(1, seed=83).vertices[0]
     targets = {n: float(v) for n, v in measure(body, TAPE_MEASURES).items()}
     tight = {"rtol": 3e-2, "atol": 3e-2}
-    stopped = fit_measurements(model, targets, uncertainty_for=(), solver=FitLevenbergMarquardt(**tight))
-    crawled = fit_measurements(model, targets, uncertainty_for=(), solver=FitLevenbergMarquardt(ftol=0.0, **tight))
+    stopper = Fitter(model, TAPE_MEASURES, uncertainty_for=(), solver=FitLevenbergMarquardt(**tight))
+    crawler = Fitter(model, TAPE_MEASURES, uncertainty_for=(), solver=FitLevenbergMarquardt(ftol=0.0, **tight))
+    # The solver's tolerances are data: one program and one FitData's arrays serve both.
+    assert crawler.programs is stopper.programs and crawler.data.rows is stopper.data.rows
+    stopped, crawled = stopper(targets), crawler(targets)
     assert bool(stopped.success) and int(stopped.steps) < int(crawled.steps)
 
     def mean_error(fit):
