@@ -10,8 +10,8 @@ are built once per run and hard-linked into each test's folder.
 
 XLA's compiled programs depend on the code alone, so the run shares one persistent compile
 cache (``JAX_COMPILATION_CACHE_DIR``, also seen by the processes tests start: the CLI, the
-notebooks' kernels), as a user's second run shares the first's; it starts empty, so every
-program is still compiled once.
+notebooks' kernels, and by both worker processes of ``pytest -n 2``), as a user's second run
+shares the first's; it starts empty, so every program is still compiled once.
 """
 
 import os
@@ -53,8 +53,19 @@ def data_files(tmp_path_factory) -> dict[str, Path | None]:
 
 @pytest.fixture(scope="session")
 def compile_cache(tmp_path_factory) -> Path:
-    """The run's persistent XLA compile cache (empty at the start of the run)."""
-    folder = tmp_path_factory.mktemp("jax-compile-cache")
+    """The run's persistent XLA compile cache (empty at the start of the run), one folder for
+    every worker process of a ``pytest -n`` run: a program one worker compiled, the other loads
+    (both train the small model and measure bodies, for one). JAX hashes the folder's path into
+    its keys (``jax_persistent_cache_enable_xla_caches``), so it must be one folder, not a copy.
+    A worker may read a program the other is still writing: JAX then warns that the entry could
+    not be read and compiles it (pyproject.toml lets that warning through). JAX's locking, which
+    a size limit turns on, would prevent that but rescans the whole folder at every write
+    (0.17 s per write at the run's 2,800 programs)."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        folder = tmp_path_factory.getbasetemp().parent / "jax-compile-cache"  # the workers' common folder
+        folder.mkdir(exist_ok=True)
+    else:
+        folder = tmp_path_factory.mktemp("jax-compile-cache")
     jax.config.update("jax_compilation_cache_dir", str(folder))
     # Every program, as springjax.compile_cache.use_compile_cache keeps them for a user (a
     # folder set by the environment is used as it is, so the processes tests start get this
