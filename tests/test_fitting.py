@@ -156,26 +156,28 @@ def test_looped_sections_and_tapes_equal_each_measurements_own_gradient(model):
     names = ("chest_circumference", "hip_circumference", "hip_breadth", "stature")
     names += ("arm_length", "total_crotch_length", "outside_leg_length", "cervicale_to_wrist_length")  # taut: a fan
     fitter = Fitter(model, ["stature"], n_residual=6)
-    rng = np.random.default_rng(3)
-    for mode in ("fast", "wide"):
-        ev = Evaluators(model, names, mode)
+    evs = {mode: Evaluators(model, names, mode) for mode in ("fast", "wide")}
+    body = fit_data(model, evs["fast"], fitter.settings)
+    x = jnp.asarray(np.random.default_rng(3).normal(size=body.rows.shape[0]) * 0.5)
+    v = (np.asarray(body.offset) + np.asarray(x) @ np.asarray(body.rows)).reshape(-1, 3)
+    full = measure(v - [0.0, v[model.template.floor_vertices, 1].min(), 0.0], names)
+    # Their own evaluators (not looped), all in one program, and one reverse pass each: the
+    # reference for both slot modes (the body's rows and offset do not depend on the mode).
+    index, own = restricted_evaluator(names, model.template, evs["fast"].soles)
+    rows3 = np.asarray(body.rows).reshape(len(x), -1, 3)[:, index]
+    base = np.asarray(body.offset).reshape(-1, 3)[index]
+
+    def measured(y):
+        return own(base + jnp.tensordot(y, rows3, axes=1), body.density)
+
+    value, grad = jax.jit(lambda y: (measured(y), jax.jacrev(measured)(y)))(x)
+    active = jnp.asarray([True, False, True, False, True, False, True, True])
+    for mode, ev in evs.items():
         assert set(ev.loops.names) == set(names) - {"stature"}
         data = fit_data(model, ev, fitter.settings)
-        x = jnp.asarray(rng.normal(size=data.rows.shape[0]) * 0.5)
+        np.testing.assert_array_equal(np.asarray(data.rows), np.asarray(body.rows))
         vals, jac = jax.jit(lambda d, x, ev=ev: ev.values_and_jacobian(d, x, names))(data, x)
-        active = jnp.asarray([True, False, True, False, True, False, True, True])
         masked = jax.jit(lambda d, x, a, ev=ev: ev.values_and_jacobian(d, x, names, a))(data, x, active)
-        v = (np.asarray(data.offset) + np.asarray(x) @ np.asarray(data.rows)).reshape(-1, 3)
-        full = measure(v - [0.0, v[model.template.floor_vertices, 1].min(), 0.0], names)
-        # Their own evaluators (not looped), all in one program, and one reverse pass each.
-        index, own = restricted_evaluator(names, model.template, ev.soles)
-        rows3 = np.asarray(data.rows).reshape(len(x), -1, 3)[:, index]
-        base = np.asarray(data.offset).reshape(-1, 3)[index]
-
-        def measured(y, own=own, base=base, rows3=rows3, density=data.density):
-            return own(base + jnp.tensordot(y, rows3, axes=1), density)
-
-        value, grad = jax.jit(lambda y, f=measured: (f(y), jax.jacrev(f)(y)))(x)
         for i, name in enumerate(names):
             assert float(vals[i]) == pytest.approx(float(value[i]), abs=1e-10), (mode, name)
             assert float(vals[i]) == pytest.approx(float(full[name]), abs=1e-9), (mode, name)
