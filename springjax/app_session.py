@@ -182,7 +182,7 @@ def _view(result: FitResult, targets: Mapping[str, float], tolerance: float | No
             f"this body lies beyond the training population ({float(result.prior_distance):.1f} sd from its "
             "mean): its shape is the model's extrapolation"
         )
-    if warnings and tolerance is None and len(rows) >= 2:
+    if result.may_be_tape_error(tolerance):
         warnings.append(
             "if these tapes were taken by hand, choose their Tape error (e.g. 5 mm): taken as exact, their "
             "errors bend the body"

@@ -697,8 +697,7 @@ def fit(
         )
     if not bool(result.success):
         typer.secho(f"warning: {result.message}", err=True)
-    missed = any(bool(m) for m in result.missed.values())
-    if (missed or bool(result.implausible)) and tol is None and len(targets) >= 2:
+    if result.may_be_tape_error(tol):
         typer.secho(
             "hint: if these tapes were taken by hand, give their error (e.g. --tolerance 5mm): "
             "taken as exact, their errors bend the body",

@@ -152,6 +152,25 @@ class FitResult:
     implausible: np.ndarray
     message: str
 
+    def may_be_tape_error(self, tolerance: float | None) -> bool:
+        """Whether these fits suggest tapes taken by hand, not exactly: two or more targets
+        fitted as exact (``tolerance``, the length tolerance the fit was given, is ``None``:
+        the 1 mm default), and some target missed or some body beyond the training population.
+
+        Taken as exact, a tape's error of a few millimetres bends the body to meet it; a
+        tolerance of that error (``fit_measurements(..., tolerances=0.005)``) lets the prior
+        absorb it instead (``benchmarks/fitting.py --noisy``). The command line and the app
+        print their hint on this.
+
+        Example::
+
+            fit = fit_measurements(model, targets)
+            if fit.may_be_tape_error(None):
+                fit = fit_measurements(model, targets, tolerances=0.005)
+        """
+        missed = any(bool(np.any(m)) for m in self.missed.values())
+        return tolerance is None and len(self.residuals) >= 2 and (missed or bool(np.any(self.implausible)))
+
     def table(self, targets: Mapping[str, float], index: int | None = None) -> str:
         """A plain-text table target / achieved / error (one body, or body ``index``)."""
         pick = (lambda a: np.asarray(a)) if index is None else (lambda a: np.asarray(a)[index])

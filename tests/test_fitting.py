@@ -39,6 +39,18 @@ def test_fit_reaches_targets_of_a_real_body(model):
     # An unstated measurement comes with a finite, positive uncertainty.
     assert 0 < float(fit.uncertainty["inseam"]) < 0.1
     assert "stature" in fit.table(targets)
+    assert not fit.may_be_tape_error(None)  # every target met, the body plausible: no hint
+
+
+def test_a_tape_error_is_suggested_for_several_exact_targets_only(model):
+    # A miss or an implausible body, of two or more targets taken as exact: the hint of the CLI
+    # and the app. One target alone, or targets given a tolerance, get none.
+    odd = {"stature": 1.50, "waist": 1.40}
+    exact = fit_measurements(model, odd, uncertainty_for=())
+    assert bool(exact.implausible) or any(bool(m) for m in exact.missed.values())
+    assert exact.may_be_tape_error(None) and not exact.may_be_tape_error(0.005)
+    tall = fit_measurements(model, {"stature": 2.6}, uncertainty_for=())
+    assert bool(tall.implausible) and not tall.may_be_tape_error(None)
 
 
 def test_unreachable_and_implausible_targets_are_reported_not_crashed(model):
