@@ -79,13 +79,18 @@ def solver_structure(solver) -> Any:
     if solver is None:
         return None
     # Imported only when a solver is given: a default fit whose solve is stored needs no optimistix.
-    import equinox as eqx  # noqa: PLC0415 (see the comment)
-
-    from .fit_solver import FitLevenbergMarquardt  # noqa: PLC0415 (the same)
+    from .fit_solver import FitLevenbergMarquardt  # noqa: PLC0415 (see the comment)
 
     if type(solver) is not FitLevenbergMarquardt:
         return solver
-    return eqx.tree_at(lambda s: [getattr(s, c) for c in CONTROLS], solver, [0.0] * len(CONTROLS))
+    return _with_controls(solver, [0.0] * len(CONTROLS))
+
+
+def _with_controls(solver, values) -> Any:
+    """``solver`` with its :data:`CONTROLS` set to ``values`` (numbers, or traced scalars in a solve)."""
+    import equinox as eqx  # noqa: PLC0415 (as in solver_structure)
+
+    return eqx.tree_at(lambda s: [getattr(s, c) for c in CONTROLS], solver, list(values))
 
 
 def solver_controls(solver) -> tuple[float, ...]:
@@ -363,14 +368,13 @@ def solve_fn(ev: Evaluators, table: tuple, settings: Settings, *, masked: bool) 
 
     def solve(data: FitData, tol, active, target):
         # Imported when a solve is traced: a stored one is loaded and run without optimistix.
-        import equinox as eqx  # noqa: PLC0415 (see the comment)
-        import optimistix as optx  # noqa: PLC0415 (the same)
+        import optimistix as optx  # noqa: PLC0415 (see the comment)
 
         from .fit_solver import FitLevenbergMarquardt, last_jacobian  # noqa: PLC0415 (the same)
 
         solver = FitLevenbergMarquardt() if settings.solver is None else settings.solver
         if type(solver) is FitLevenbergMarquardt:  # its tolerances are data: one program serves all
-            solver = eqx.tree_at(lambda s: [getattr(s, c) for c in CONTROLS], solver, list(data.controls))
+            solver = _with_controls(solver, data.controls)
         dt = settings.dtype
         measured = _measured(ev, data, table, active if masked else None)
         weight = active.astype(dt) if masked else jnp.ones(len(table), dt)
