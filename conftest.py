@@ -59,8 +59,8 @@ def compile_cache(tmp_path_factory) -> Path:
     its keys (``jax_persistent_cache_enable_xla_caches``), so it must be one folder, not a copy.
     A worker may read a program the other is still writing: JAX then warns that the entry could
     not be read and compiles it (pyproject.toml lets that warning through). JAX's locking, which
-    a size limit turns on, would prevent that but rescans the whole folder at every write
-    (0.17 s per write at the run's 2,800 programs)."""
+    a size limit turns on, would prevent that but rescans the whole folder at every write (the
+    README's "Tests and benchmarks" says what that cost)."""
     if os.environ.get("PYTEST_XDIST_WORKER"):
         folder = tmp_path_factory.getbasetemp().parent / "jax-compile-cache"  # the workers' common folder
         folder.mkdir(exist_ok=True)
