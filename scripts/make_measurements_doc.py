@@ -30,6 +30,8 @@ def _rule(m) -> str:
         extra.append("longest closed piece")
     if m.reach is not None:
         extra.append(f"faces within {100 * m.reach:.0f} cm of the neck's axis on the template")
+    if m.facing_out:
+        extra.append("faces facing away from the limb's axis on the template (not the torso's side)")
     if m.kind == "surface":
         extra.append("bulging " + "/".join(dict.fromkeys(m.bulges)))
         if m.bridge and m.seat:

@@ -46,6 +46,7 @@ __all__ = [
     "TAUT_BLEND",
     "TAUT_TURNS",
     "Plan",
+    "facing_away",
     "link_ends",
     "planes",
     "restricted_plan",
@@ -84,14 +85,16 @@ TAUT_BLEND = 5e-4  # metres
 
 def section_key(m: Measurement) -> tuple:
     """Measurements with one key are one section (a girth, its breadth and depth)."""
-    return (m.parts, m.landmarks, m.plane, m.sweep, m.extremum, m.pieces, m.reach)
+    return (m.parts, m.landmarks, m.plane, m.sweep, m.extremum, m.pieces, m.reach, m.facing_out)
 
 
 def section_faces(m: Measurement, template: Template) -> np.ndarray:
     """(F,) which of the template's faces the section ``m`` cuts: its parts' faces; with a
     :attr:`~springjax.measure_table.Measurement.reach` r only those whose corners x all lie
     within r of the neck's axis on the template, ‖(x − c) − ((x − c)·n̂) n̂‖ < r, with n̂ the
-    template plane's unit normal and c the middle of its front and back points.
+    template plane's unit normal and c the middle of its front and back points; with
+    :attr:`~springjax.measure_table.Measurement.facing_out` only those that face away from the
+    line a→b through its two landmarks on the template (:func:`facing_away`).
 
     The selection is made once, on the template, so the section stays a continuous function of
     the body (no face comes or goes as the body changes).
@@ -105,15 +108,56 @@ def section_faces(m: Measurement, template: Template) -> np.ndarray:
         True
     """
     sel = np.isin(template.face_parts, [template.part_index(p) for p in m.parts])
-    if m.reach is None or m.plane is None:  # a reach comes with a front-back plane (checked)
-        return sel
     v = np.asarray(template.vertices, dtype=np.float64)
     lm = [v[template.landmarks[n]] for n in m.landmarks]
+    if m.facing_out:
+        sel = sel & facing_away(template, lm[0], lm[1])
+    if m.reach is None or m.plane is None:  # a reach comes with a front-back plane (checked)
+        return sel
     (_, normal, _), *_ = planes(lm, m, np)
     n = normal / np.linalg.norm(normal)
     rel = v - 0.5 * sum(_front_back(lm, m.plane[1]))
     near = np.linalg.norm(rel - np.outer(rel @ n, n), axis=1) < m.reach
     return sel & near[np.asarray(template.faces)].all(axis=1)
+
+
+def facing_away(template: Template, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(F,) which of the template's faces face away from the line through ``a`` and ``b``: the mean
+    over a face's corners of n̂_v·r̂_v is positive, with n̂_v the vertex's normal (the area-weighted
+    sum of its faces' normals, normalised) and r̂_v the unit offset of the vertex from the line,
+    r_v = (x_v − a) − ((x_v − a)·û) û, û = (b − a)/‖b − a‖.
+
+    Skin round a limb faces away from the limb's line; the side of the torso under the armpit,
+    which the upper arm's part also holds, faces the arm. Vertex normals average a face's
+    neighbours, so the selection's edge is less ragged than one by face normals (on the
+    continuity benchmark's lines the upper arm girth jumped on 3 lines, not 5). The line through
+    the acromion and the radiale runs along the arm's outer side; through the centre of the arm's
+    section the torso's front and back by the armpit faced away from it too (jumps on 7 lines).
+
+    Example:
+        >>> from springjax.template import load_template
+        >>> t = load_template()
+        >>> v = np.asarray(t.vertices, np.float64)
+        >>> out = facing_away(t, v[t.landmarks["acromion_l"]], v[t.landmarks["radiale_l"]])
+        >>> arm = t.face_parts == t.part_index("upper_arm_l")
+        >>> bool(0.9 < out[arm].mean() < 1.0)  # the arm's skin, less the torso's side by the armpit
+        True
+    """
+    v = np.asarray(template.vertices, dtype=np.float64)
+    faces = np.asarray(template.faces)
+    corners = v[faces]
+    normal = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(normal, faces[:, k], np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
+    axis = (b - a) / np.linalg.norm(b - a)
+    off = v - a
+    off = off - np.outer(off @ axis, axis)
+    used = np.zeros(len(v), bool)
+    used[faces] = True  # every vertex of a face has a normal; off the line, an offset
+    facing = np.zeros(len(v))
+    size = np.linalg.norm(normal[used], axis=1) * np.linalg.norm(off[used], axis=1)
+    facing[used] = np.einsum("vi,vi->v", normal[used], off[used]) / np.where(size > 0, size, 1.0)
+    return facing[faces].mean(axis=1) > 0
 
 
 def links(m: Measurement) -> list[tuple[str, str, str]]:

@@ -120,6 +120,16 @@ class Measurement:
             axis); on bodies whose shoulders rise to the mid-neck plane the tape would otherwise
             be read round the shoulders, where a tape round the neck does not go. ``None``: all of
             its parts' faces.
+        facing_out: for an ``axis`` section round a limb: only the faces of its parts that face away
+            from the line through its two landmarks on the template are read
+            (:func:`~springjax.measure_plan.facing_away`). A tape round the arm touches only the
+            arm's skin; the upper arm's part also holds the side of the torso under the armpit,
+            which faces the arm. Where the arm meets the side (heavier bodies) the mid-arm plane
+            crossed the armpit faces that join the two, the arm's closed ring became one open
+            piece with the torso's, and the girth took both: on 8 of the continuity benchmark's 20
+            lines between bodies (``benchmarks/measurements.py``) it jumped by 12-45 mm between
+            nearly equal bodies; with the selection on 3, by 3.4-6.3 mm, where a sliver of skin
+            beyond the end of an open section comes or goes (``tests/test_measurements.py``).
         aliases: other names of the same quantity.
         binds: for the paper's semantic parameters, the rigid parts the parameter belongs to
             (its geodesic mask φ, paper §IV-B); ``()`` for the rest.
@@ -146,6 +156,7 @@ class Measurement:
     last_fraction: float = 1.0
     band: float = 0.12
     reach: float | None = None
+    facing_out: bool = False
     aliases: tuple[str, ...] = ()
     binds: tuple[str, ...] = ()
 
@@ -167,6 +178,8 @@ class Measurement:
             return "a front-back plane takes four landmarks (two in front, two at the back), no sweep"
         if self.reach is not None and (self.plane is None or self.plane[0] != "front_back" or self.reach <= 0):
             return "a reach (a positive distance from the neck's axis) is for front-back planes"
+        if self.facing_out and (self.plane is None or self.plane[0] != "axis"):
+            return "facing_out (faces facing away from a limb's axis) is for axis planes"
         if self.kind in SECTION_KINDS and self.plane is None:
             return "a section measurement needs a plane"
         if self.sweep is not None and len(self.landmarks) < 2:
@@ -231,7 +244,7 @@ _SEMANTIC = [
        aliases=["head_girth", "head"], binds=["head"]),
     _m("upper_arm_circumference", "circumference", ["upper_arm_l"],
        "normal to the upper arm, half-way acromion-radiale (mid upper arm)", landmarks=["acromion_l", "radiale_l"],
-       plane=("axis", 0.5), pieces="largest", standard="ISO 8559-1 upper arm girth",
+       plane=("axis", 0.5), pieces="largest", facing_out=True, standard="ISO 8559-1 upper arm girth",
        aliases=["biceps_circumference", "upper_arm_girth", "upper_arm", "arm_circumference"],
        binds=_BOTH["upper_arm"]),
     _m("forearm_circumference", "circumference", ["forearm_l"], "normal to the forearm, 30% of the way radiale-stylion",

@@ -58,7 +58,9 @@ __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "default_model_n
 # legs (measure_table.Measurement.seat), so its range changed (the template's by -1.7 cm).
 # 12: the neck circumference reads the neck's faces within 7 cm of its axis only
 # (measure_table.Measurement.reach), so on bodies whose shoulders rise to it the parameter changed.
-MODEL_FORMAT_VERSION = 12
+# 13: the upper arm circumference reads only the faces facing away from the arm's axis
+# (measure_table.Measurement.facing_out), so where the arm meets the side the parameter changed.
+MODEL_FORMAT_VERSION = 13
 
 # Bodies (an even subsample of the training set) whose measurements give the model's ranges.
 RANGE_BODIES = 600

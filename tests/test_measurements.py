@@ -480,14 +480,32 @@ def test_an_open_longest_piece_keeps_every_piece():
     assert [float(a) for a in _cut_pieces(v, e, f, True)] == [float(a) for a in _cut_pieces(v, e, f, False)]
 
 
+def _whole_part(v, template, name):
+    """The hull perimeter of the plane section of every face of the measurement's parts (all pieces)."""
+    m = M.MEASUREMENTS[name]
+    faces = template.faces[np.isin(template.face_parts, [template.part_index(p) for p in m.parts])]
+    ((origin, normal, ref),) = plan.planes([v[template.landmarks[n]] for n in m.landmarks], m, np)
+    normal = normal / np.linalg.norm(normal)
+    cut = trimesh.intersections.mesh_plane(trimesh.Trimesh(v, faces, process=False), normal, origin)
+    pts = cut.reshape(-1, 3) - origin
+    e1 = ref - (ref @ normal) * normal  # the plane's reference direction, in the plane
+    e1 = e1 / np.linalg.norm(e1)
+    return ConvexHull(np.stack([pts @ e1, pts @ np.cross(normal, e1)], axis=1)).area
+
+
 @pytest.mark.parametrize(("index", "name"), [(3009, "upper_arm_circumference"), (3122, "underbust_circumference")])
 def test_pieces_off_the_tape_are_left_out_on_population_bodies(template, index, name):
     # Found over 200 population bodies: an armpit sliver beside the upper-arm ring, and hanging
-    # breasts cut as loops of their own below the underbust ring.
+    # breasts cut as loops of their own below the underbust ring. The upper arm's sliver, the
+    # torso's side, is no longer among its faces (Measurement.facing_out); the breasts' loops are
+    # left out by the piece rule.
     v = np.asarray(sample_population(1, seed=0, start=index).vertices[0], np.float64)
     got = float(M.measure(v, name)[name])
     assert got == pytest.approx(reference_section(v, name, template)[0], abs=TOL_REFERENCE)
+    assert got < _whole_part(v, template, name) - 0.01
     m = M.MEASUREMENTS[name]
+    if m.facing_out:
+        return
     c = M._plan(template)
     lm = [jnp.asarray(v[c.landmark_index[n]]) for n in m.landmarks]
     key = plan.section_key(m)
@@ -566,6 +584,32 @@ def test_a_new_measurer_loads_its_program_from_the_store(bodies, tmp_path, monke
         np.testing.assert_array_equal(np.asarray(again[n]), np.asarray(first[n]))
 
 
+def test_the_upper_arm_girth_is_read_round_the_arm_not_the_side_under_the_armpit(template):
+    # Between population bodies 9 and 10 of seed 5 the arm meets the side: at 70.15% of the way
+    # the mid-arm plane crosses the armpit faces that join the arm's ring to the torso's side
+    # (which the part upper_arm_l holds), and the part's whole section reads about 399 mm where
+    # the arm's own ring is 354 mm. Only the faces facing away from the arm's axis count, so a
+    # step of 0.05% moves the girth by a fraction of a millimetre, not 45 mm.
+    m = M.MEASUREMENTS["upper_arm_circumference"]
+    arm = template.face_parts == template.part_index("upper_arm_l")
+    g = np.asarray(sample_population(11, seed=5).vertices[9:11], np.float64)
+
+    near, far = ((1 - s) * g[0] + s * g[1] for s in (0.701, 0.7015))
+    got = M.measure(np.stack([near, far]), "upper_arm_circumference")["upper_arm_circumference"]
+    assert abs(float(got[1] - got[0])) < 1e-3
+    assert float(got[1]) == pytest.approx(reference_section(far, m.name, template)[0], abs=TOL_REFERENCE)
+    assert _whole_part(far, template, m.name) > float(got[1]) + 0.03
+    # The selection drops the side's faces, none of the template's own ring: there the girth is
+    # the part's whole section.
+    kept = plan.section_faces(m, template)
+    assert kept.sum() < arm.sum() and not (kept & ~arm).any()
+    t = np.asarray(template.vertices, np.float64)
+    assert float(M.measure(t, m.name)[m.name]) == pytest.approx(_whole_part(t, template, m.name), abs=TOL_REFERENCE)
+    with pytest.raises(ValueError, match="facing_out"):
+        M.Measurement("bad", "circumference", "m", ("thigh_l",), "", landmarks=("crotch",),
+                      plane=("horizontal", 0.0), facing_out=True)  # fmt: skip
+
+
 def test_the_neck_girth_is_read_round_the_neck_not_over_the_shoulders(template):
     # Population body 3031: its shoulders rise to the mid-neck plane, and the neck part's faces
     # over them (more than 7 cm from the neck's axis on the template) read 565 mm, more than
@@ -573,23 +617,16 @@ def test_the_neck_girth_is_read_round_the_neck_not_over_the_shoulders(template):
     m = M.MEASUREMENTS["neck_circumference"]
     neck = template.face_parts == template.part_index("neck")
 
-    def whole_part(v):  # the hull of the plane's section of every neck face
-        ((origin, normal, ref),) = plan.planes([v[template.landmarks[n]] for n in m.landmarks], m, np)
-        normal = normal / np.linalg.norm(normal)
-        cut = trimesh.intersections.mesh_plane(trimesh.Trimesh(v, template.faces[neck], process=False), normal, origin)
-        pts = cut.reshape(-1, 3) - origin
-        return ConvexHull(np.stack([pts @ ref, pts @ np.cross(normal, ref)], axis=1)).area
-
     v = np.asarray(sample_population(1, seed=0, start=3031).vertices[0], np.float64)
     got = float(M.measure(v, "neck")["neck_circumference"])
     assert got == pytest.approx(reference_section(v, "neck_circumference", template)[0], abs=TOL_REFERENCE)
-    assert got < whole_part(v) - 0.015
+    assert got < _whole_part(v, template, "neck_circumference") - 0.015
     # The reach leaves the neck itself whole: it drops faces, but none the template's plane cuts.
     assert plan.section_faces(m, template).sum() < neck.sum()
     t = np.asarray(template.vertices, np.float64)
     on_template = float(M.measure(t, "neck")["neck_circumference"])
     assert on_template == pytest.approx(reference_section(t, "neck_circumference", template)[0], abs=TOL_REFERENCE)
-    assert on_template == pytest.approx(whole_part(t), abs=TOL_REFERENCE)
+    assert on_template == pytest.approx(_whole_part(t, template, "neck_circumference"), abs=TOL_REFERENCE)
     with pytest.raises(ValueError, match="reach"):
         M.Measurement(
             "bad", "circumference", "m", ("neck",), "", landmarks=("chin",), plane=("horizontal", 0.0), reach=0.07
