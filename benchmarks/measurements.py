@@ -123,10 +123,10 @@ def _convex_links(v, t, c):
             nrm /= np.linalg.norm(nrm)
             e2 = np.cross(nrm, chord / np.linalg.norm(chord))
             skin = _skin_path(whole, a, b, nrm, e2)
-            # A tape held at a level round the neck (not free to slide), a wide tape, and a tape
-            # that bridges a hollow or a gap (the skin under it longer than it, or not joining
-            # its ends) are not geodesics.
-            if m.closed or m.bridge or not skin <= 1.01 * least:
+            # A wide tape, and a tape that bridges a hollow or a gap (the skin under it longer
+            # than it, or not joining its ends) are not geodesics. A closed tape's links are
+            # (the neck base's, from landmark to landmark over the skin).
+            if m.bridge or not skin <= 1.01 * least:
                 continue
             geo = float(
                 igl.exact_geodesic(

@@ -43,7 +43,8 @@ def _rule(m) -> str:
             extra.append(f"tape {200 * m.bridge:.0f} cm wide")
         if m.taut:
             ends = [f"{a}→{b}" for i, (a, b, _) in enumerate(links(m)) if i in m.taut]
-            extra.append(f"taut over {', '.join(ends)}: the shortest of a fan of planes")
+            over = "every link" if len(ends) == len(links(m)) > 1 else ", ".join(ends)
+            extra.append(f"taut over {over}: the shortest of a fan of planes")
         if m.closed:
             extra.append("closed")
     return m.definition + (f" ({'; '.join(extra)})" if extra else "")

@@ -13,8 +13,7 @@ evaluates one body by it, calling the pure geometry of :mod:`springjax.sections`
 * **surface**: Σ arc(l_i, l_{i+1}) of :func:`~springjax.sections.hull_arc` over the links (and
   back to l₀ where ``closed``), plus y(l_last) − y_floor where ``to_floor``. A link bulges to a
   body axis, to the sum of the unit surface normals at its ends n̂(l_i) + n̂(l_{i+1}) (each the
-  area-weighted normal of the vertex's faces), or level away from the centroid of the path's
-  landmarks. A ``taut`` link is read in each plane of a fan turned about its chord
+  area-weighted normal of the vertex's faces). A ``taut`` link is read in each plane of a fan turned about its chord
   (:func:`turned`, by :data:`TAUT_TURNS`), and its arc is the fan's :func:`shortest`;
 * **circumference / breadth / depth**: :func:`~springjax.sections.section_extents` of the plane;
   an extremum girth is the largest (or smallest) perimeter over the planes of its sweep: each is
@@ -210,7 +209,7 @@ def tape_faces(m: Measurement, template: Template) -> np.ndarray:
 
 
 def link_key(m: Measurement, link: tuple[str, str, str]) -> tuple:
-    return (m.parts, *link, m.bridge, m.seat, m.landmarks if link[2] == "outward" else ())
+    return (m.parts, *link, m.bridge, m.seat)
 
 
 def link_rows(m: Measurement, link: tuple[str, str, str]) -> list[tuple]:
@@ -247,7 +246,7 @@ def link_ends(xp, m: Measurement, link, pos: dict, normal_of: Callable, rows) ->
     """(start, end, bulge) of each plane a link is read in, one per key of ``rows`` (from
     :func:`link_rows`): its ends, and its bulge (:func:`_bulge`) :func:`turned` by the row's turn."""
     a, b = pos[link[0]], pos[link[1]]
-    bulge = _bulge(xp, m, link, pos, normal_of)
+    bulge = _bulge(xp, link, pos, normal_of)
     return [(a, b, turned(xp, bulge, a, b, row_turn(k))) for k in rows]
 
 
@@ -335,17 +334,13 @@ def _level(lm, frac):
     return lm[0][1] if len(lm) == 1 or frac == 0 else lm[0][1] + frac * (lm[1][1] - lm[0][1])
 
 
-def _bulge(xp, m: Measurement, link, pos: dict, normal_of: Callable):
+def _bulge(xp, link, pos: dict, normal_of: Callable):
     """The direction a tape link bulges to (see the module docstring)."""
     a, b, kind = link
     if BULGES[kind] is not None:
         return xp.asarray(BULGES[kind], dtype=pos[a].dtype)
-    if kind == "normal":
-        na, nb = normal_of(a), normal_of(b)
-        return na / xp.linalg.norm(na) + nb / xp.linalg.norm(nb)
-    centre = sum(pos[n] for n in m.landmarks) / len(m.landmarks)
-    out = 0.5 * (pos[a] + pos[b]) - centre
-    return out * xp.asarray([1.0, 0.0, 1.0], dtype=out.dtype)
+    na, nb = normal_of(a), normal_of(b)  # "normal"
+    return na / xp.linalg.norm(na) + nb / xp.linalg.norm(nb)
 
 
 def _ring_normal(xp, v, ring: np.ndarray):

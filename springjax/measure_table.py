@@ -43,8 +43,8 @@ __all__ = [
 KINDS = ("length", "surface", "height", "circumference", "breadth", "depth", "weight")
 SECTION_KINDS = ("circumference", "breadth", "depth")
 # The side a tape bulges to, per link of a surface path: a body axis (Y up, +Z forward, +X the
-# body's left), "normal" (the surface normals at the link's ends, summed) or "outward" (away
-# from the centre of the path's landmarks, level: a tape round the neck).
+# body's left) or "normal" (the surface normals at the link's ends, summed: the plane of the
+# chord and the skin's normal, where a tape pulled taut over the skin lies).
 BULGES = {
     "up": (0.0, 1.0, 0.0),
     "down": (0.0, -1.0, 0.0),
@@ -54,7 +54,6 @@ BULGES = {
     "right": (-1.0, 0.0, 0.0),
     "up_back": (0.0, 1.0, -1.0),
     "normal": None,
-    "outward": None,
 }
 
 
@@ -195,8 +194,8 @@ class Measurement:
                 return f"taut names links by position (0 to {links - 1}), each once, not {self.taut}"
             if self.seat is not None and not self.bridge:
                 return "a seat is where a wide tape spans the cleft: it needs a bridge"
-            if self.taut and (self.bridge or self.closed):
-                return "a taut link slides to its shortest path: not on a wide (bridged) or closed tape"
+            if self.taut and self.bridge:
+                return "a taut link slides to its shortest path: not on a wide (bridged) tape"
         return ""
 
     @property
@@ -337,10 +336,21 @@ _TAPE = [
        "hip_girth"]),
     _m("gluteal_hip_circumference", "circumference", HIPS, "horizontal, at the buttock points",
        landmarks=["gluteal_l"], plane=("horizontal", 0.0), aliases=["seat_circumference"]),
-    _m("neck_base_circumference", "surface", ["neck"],
+    # The base of the neck is where the neck part meets the torso's: a tape there lies on both.
+    # Read level (bulging away from the landmarks' centre) on the neck part alone, its planes
+    # ran along the part's edge and crossed a few faces, which came and went: on 6 of the
+    # continuity benchmark's 20 lines it jumped by 11-46 mm, and on heavy bodies it read less
+    # than the mid-neck girth (527 against 597 mm). Level on both parts, it read over the
+    # shoulders (935 mm). Each link in the plane of the skin's normals at its ends, taut (a
+    # tape pulled from landmark to landmark): no jumps on those lines; on 32 bodies (20 of the
+    # population, 12 of its extremes) every link lay on convex skin and read within 0.45% of
+    # the exact geodesic; 2-9 cm over the mid-neck girth on 28. On the template the front links
+    # bridge the hollows above the collarbones (71.8 mm, the geodesic 75.7 mm), as a tape does.
+    _m("neck_base_circumference", "surface", ("neck", "upper_torso"),
        "a tape round the base of the neck through the front neck point, the side neck points and the cervicale",
        landmarks=["suprasternale", "side_neck_point_l", "cervicale", "side_neck_point_r"],
-       bulges=["outward"] * 4, closed=True, standard="ISO 8559-1 neck base girth", aliases=["neck_base_girth"]),
+       bulges=["normal"] * 4, taut=[0, 1, 2, 3], closed=True, standard="ISO 8559-1 neck base girth",
+       aliases=["neck_base_girth"]),
     _m("elbow_circumference", "circumference", ("upper_arm_l", "forearm_l"), "normal to the forearm, at the radiale",
        landmarks=["radiale_l", "stylion_l"], plane=("axis", 0.0), band=0.05, standard="ISO 8559-1 elbow girth",
        aliases=["elbow_girth", "elbow"]),

@@ -60,7 +60,9 @@ __all__ = ["MODEL_FORMAT_VERSION", "ModelError", "SpringModel", "default_model_n
 # (measure_table.Measurement.reach), so on bodies whose shoulders rise to it the parameter changed.
 # 13: the upper arm circumference reads only the faces facing away from the arm's axis
 # (measure_table.Measurement.facing_out), so where the arm meets the side the parameter changed.
-MODEL_FORMAT_VERSION = 13
+# 14: the neck base circumference is a taut tape on the neck and the torso, in the planes of the
+# skin's normals (measure_table), so the population's ranges changed.
+MODEL_FORMAT_VERSION = 14
 
 # Bodies (an even subsample of the training set) whose measurements give the model's ranges.
 RANGE_BODIES = 600

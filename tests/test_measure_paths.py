@@ -15,7 +15,7 @@ from springjax import measure_eval, mesh
 from springjax import measure_plan as plan
 from springjax import measure_table as table
 from springjax import measurements as M
-from springjax._reference import reference_section
+from springjax._reference import reference_section, reference_tape
 from springjax.measure_eval import _partition
 from springjax.population import WEIGHT_MAX, SamplerSettings, sample_population
 from springjax.sections import hull_arc, section_extents
@@ -244,11 +244,14 @@ def test_too_many_crossings_make_a_tape_nan():
 @pytest.mark.parametrize(
     ("name", "which"),
     [("arm_length", None), ("back_waist_length", None), ("outside_leg_length", None), ("across_back_width", None),
-     ("inside_leg_length", 1)],
+     ("inside_leg_length", 1), ("neck_base_circumference", 1)],
 )  # fmt: skip
 def test_tapes_on_convex_stretches_of_the_body_agree_with_exact_geodesics(template, name, which):
     # Where the skin under a tape is convex the taut tape is a geodesic: along the arm, down the
-    # back, over the hip, across the back, knee to ankle (libigl's exact geodesics, whole mesh).
+    # back, over the hip, across the back, knee to ankle, round the back of the neck's base
+    # (libigl's exact geodesics, whole mesh). In front the neck base tape bridges the hollows
+    # above the collarbones, where the geodesic dips into them (on the template 71.8 against
+    # 75.7 mm).
     v = np.asarray(template.vertices, np.float64)
     c = M._plan(template)
     m = M.MEASUREMENTS[name]
@@ -273,6 +276,21 @@ def test_a_taut_tape_over_the_heaviest_shoulders_is_their_geodesic(template):
         assert m.taut == (0,)
         geodesic = _geodesic(v, template.faces, template.landmarks[link[0]], template.landmarks[link[1]])
         assert _link_tape(v, c, m, link) == pytest.approx(geodesic, rel=0.01)
+
+
+def test_the_neck_base_girth_does_not_jump_where_the_neck_meets_the_torso(template):
+    # The base of the neck is the neck part's edge. Read level on the neck's faces alone, the
+    # planes ran along that edge and crossed a few faces, which came and went: between
+    # population bodies 4 and 5 of seed 5 the girth read 458.3 mm at 77% of the way and 412.3 mm
+    # at 77.5%. On both parts, in the skin's normal planes and taut, it is a geodesic from
+    # landmark to landmark (above) and moves with the body.
+    g = np.asarray(sample_population(6, seed=5).vertices[4:6], np.float64)
+    near, far = ((1 - s) * g[0] + s * g[1] for s in (0.770, 0.775))
+    got = M.measure(np.stack([near, far]), ["neck_base_circumference", "neck_circumference"])
+    base = np.asarray(got["neck_base_circumference"], np.float64)
+    assert abs(base[1] - base[0]) < 1e-3
+    assert base[1] == pytest.approx(reference_tape(far, "neck_base_circumference", template)[0], abs=1e-4)
+    assert (base > np.asarray(got["neck_circumference"]) + 0.02).all()
 
 
 def test_surface_lengths_on_the_template_read_like_a_tape(template):
