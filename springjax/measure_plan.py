@@ -12,9 +12,10 @@ evaluates one body by it, calling the pure geometry of :mod:`springjax.sections`
   link times ``last_fraction``);
 * **surface**: Σ arc(l_i, l_{i+1}) of :func:`~springjax.sections.hull_arc` over the links (and
   back to l₀ where ``closed``), plus y(l_last) − y_floor where ``to_floor``. A link bulges to a
-  body axis, to the sum of the unit surface normals at its ends n̂(l_i) + n̂(l_{i+1}) (each the
-  area-weighted normal of the vertex's faces). A ``taut`` link is read in each plane of a fan turned about its chord
-  (:func:`turned`, by :data:`TAUT_TURNS`), and its arc is the fan's :func:`shortest`;
+  body axis, or to the sum of the unit surface normals at its ends n̂(l_i) + n̂(l_{i+1}) (each the
+  area-weighted normal of the vertex's faces). A ``taut`` link is read in each plane of a fan
+  turned about its chord (:func:`turned`, by :data:`TAUT_TURNS`), and its arc is the fan's
+  :func:`shortest`;
 * **circumference / breadth / depth**: :func:`~springjax.sections.section_extents` of the plane;
   an extremum girth is the largest (or smallest) perimeter over the planes of its sweep: each is
   sectioned without derivatives, and the extreme one again with them;
