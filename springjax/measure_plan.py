@@ -143,21 +143,11 @@ def facing_away(template: Template, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         >>> bool(0.9 < out[arm].mean() < 1.0)  # the arm's skin, less the torso's side by the armpit
         True
     """
-    v = np.asarray(template.vertices, dtype=np.float64)
-    faces = np.asarray(template.faces)
-    corners = v[faces]
-    normal = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(normal, faces[:, k], np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
     axis = (b - a) / np.linalg.norm(b - a)
-    off = v - a
+    off = np.asarray(template.vertices, dtype=np.float64) - a
     off = off - np.outer(off @ axis, axis)
-    used = np.zeros(len(v), bool)
-    used[faces] = True  # every vertex of a face has a normal; off the line, an offset
-    facing = np.zeros(len(v))
-    size = np.linalg.norm(normal[used], axis=1) * np.linalg.norm(off[used], axis=1)
-    facing[used] = np.einsum("vi,vi->v", normal[used], off[used]) / np.where(size > 0, size, 1.0)
-    return facing[faces].mean(axis=1) > 0
+    facing = np.einsum("vi,vi->v", template.vertex_normals, off) / np.maximum(np.linalg.norm(off, axis=1), 1e-300)
+    return facing[np.asarray(template.faces)].mean(axis=1) > 0
 
 
 def links(m: Measurement) -> list[tuple[str, str, str]]:
