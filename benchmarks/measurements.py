@@ -106,7 +106,7 @@ def _convex_links(v, t, c):
             keys = plan.link_rows(m, link)
             fan = []  # one plane, or a taut link's fan of them: (arc, bulge) each
             for key, (_, _, bulge) in zip(
-                keys, plan.link_ends(np, m, link, pos, lambda k: plan._ring_normal(np, v, c.ring_faces[k]), keys),
+                keys, plan.link_ends(np, link, pos, lambda k: plan._ring_normal(np, v, c.ring_faces[k]), keys),
                 strict=True,
             ):  # fmt: skip
                 arc = hull_arc(

@@ -104,8 +104,7 @@ def reference_tape(vertices: np.ndarray, name: str, template: Template) -> tuple
         # The planes are part of the definition (like the sections'): the plan's own rule. A taut
         # link: each plane of its fan, and the fan's shortest (the path drawn is the least arc's).
         fan = [
-            _slice_arc(sub, *ends, tape_offsets(m))
-            for ends in link_ends(np, m, link, pos, normal_of, link_rows(m, link))
+            _slice_arc(sub, *ends, tape_offsets(m)) for ends in link_ends(np, link, pos, normal_of, link_rows(m, link))
         ]
         total += float(shortest(np, [arc for arc, _ in fan]))
         paths.append(min(fan, key=lambda x: x[0])[1])

@@ -205,7 +205,7 @@ class Loops:
         def ends(p, m, link, rows):
             """(R, 3, 3): start, end and bulge of each of a link's R rows (its fan's planes)."""
             at = {lm: pos(p, lm) for lm in m.landmarks}
-            placed = link_ends(jnp, m, link, at, lambda n: _ring_normal(jnp, p, self._rings[n]), rows)
+            placed = link_ends(jnp, link, at, lambda n: _ring_normal(jnp, p, self._rings[n]), rows)
             return jnp.stack([jnp.stack(e) for e in placed])
 
         def extra(p, m):

@@ -256,7 +256,7 @@ def evaluator(names: Sequence[str], c: Plan) -> Callable[[jax.Array, jax.Array],
             ends = []
             for key in k.rows:
                 m, link = by_link[key]
-                ends += link_ends(jnp, m, link, {n: at[n] for n in m.landmarks}, normal_of, [key])
+                ends += link_ends(jnp, link, {n: at[n] for n in m.landmarks}, normal_of, [key])
             arc = _link_class(k, v, ends, tape_offsets(by_link[k.rows[0]][0]))
             arcs.update({key: arc[j] for j, key in enumerate(k.rows)})
         return jnp.stack([_evaluate_one(v, at, m, c, density, floor, sections, arcs) for m in ms])

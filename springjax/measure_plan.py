@@ -233,7 +233,7 @@ def turned(xp, bulge, start, end, degrees: float):
     return float(np.cos(theta)) * g + float(np.sin(theta)) * xp.cross(c, g)
 
 
-def link_ends(xp, m: Measurement, link, pos: dict, normal_of: Callable, rows) -> list[tuple[Any, Any, Any]]:
+def link_ends(xp, link, pos: dict, normal_of: Callable, rows) -> list[tuple[Any, Any, Any]]:
     """(start, end, bulge) of each plane a link is read in, one per key of ``rows`` (from
     :func:`link_rows`): its ends, and its bulge (:func:`_bulge`) :func:`turned` by the row's turn."""
     a, b = pos[link[0]], pos[link[1]]
@@ -416,7 +416,7 @@ class Plan:
                     rings.setdefault(n, _faces_round(faces, template.landmarks[n]))
                 for link in links(m):
                     rows = [k for k in link_rows(m, link) if k not in link_edges]
-                    ends = link_ends(np, m, link, pos, lambda n: _ring_normal(np, v, rings[n]), rows)
+                    ends = link_ends(np, link, pos, lambda n: _ring_normal(np, v, rings[n]), rows)
                     for key, (a, b, bulge) in zip(rows, ends, strict=True):
                         link_edges[key], most = _link_candidates(v, mesh.edges(f), a, b, bulge, tape_offsets(m))
                         slots[key] = _capacity(most, len(link_edges[key]))

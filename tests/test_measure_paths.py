@@ -123,7 +123,7 @@ def _link_tape(v, c, m, link):
     vj = jnp.asarray(v)
     pos = {n: vj[c.landmark_index[n]] for n in m.landmarks}
     rows = plan.link_rows(m, link)
-    ends = plan.link_ends(jnp, m, link, pos, lambda n: plan._ring_normal(jnp, vj, c.ring_faces[n]), rows)
+    ends = plan.link_ends(jnp, link, pos, lambda n: plan._ring_normal(jnp, vj, c.ring_faces[n]), rows)
     fan = [
         float(hull_arc(vj[c.link_verts[k]], c.link_edges[k], *e, plan.tape_offsets(m)))
         for k, e in zip(rows, ends, strict=True)
